@@ -1,0 +1,3 @@
+"""mindvla: reproduce and extend Mind-VLA (instruction-aware spatial representation alignment for VLAs)."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""The ``mindvla`` command: argument parsing only; every subcommand calls the library."""
