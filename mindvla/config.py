@@ -130,30 +130,41 @@ def _tiny() -> Config:
 
 PRESETS = {"paper": _paper, "tiny": _tiny}
 
-# Ablation variants (the seed's Table III). Each is a set of overrides on the objective; all share
-# backbone, initial checkpoint, base objective, optimiser and seed.
+# Ablation variants (the seed's Table III). Each is the full set of objective switches the seed varies
+# (L_tri on/off, L_geo on/off, L_geo's VGGT target, temporal target assignment); everything else --
+# backbone, object queries, initial checkpoint, base objective (L_act, L_pred, L_dyn), optimiser and
+# seed -- is shared, so ``diff(make_config(v), make_config("A6"))`` lists only these switches.
+# The object queries are kept in every variant (A0, A2, A3 included): the grid then compares training
+# signals on one architecture with one parameter set, and one initial checkpoint loads into all of
+# them. Without L_tri the queries are ordinary learned tokens that the action queries may read (L_act
+# trains them). The strict DreamVLA baseline of the main table is ``--variant A0 --set
+# model.object_queries=false``.
 VARIANTS: dict[str, dict[str, Any]] = {
-    "A0": {"model.object_queries": False, "objective.use_tri": False, "objective.use_geo": False},
-    "A1": {"objective.use_tri": True, "objective.use_geo": False},
-    "A2": {"model.object_queries": False, "objective.use_tri": False, "objective.use_geo": True,
-           "objective.geo_target": "scene"},
-    "A3": {"model.object_queries": False, "objective.use_tri": False, "objective.use_geo": True,
-           "objective.geo_target": "canonical"},
-    "A4": {"objective.use_tri": True, "objective.use_geo": True, "objective.geo_target": "scene"},
+    "A0": {"objective.use_tri": False, "objective.use_geo": False, "objective.geo_target": "canonical",
+           "objective.temporal_assignment": True},
+    "A1": {"objective.use_tri": True, "objective.use_geo": False, "objective.geo_target": "canonical",
+           "objective.temporal_assignment": True},
+    "A2": {"objective.use_tri": False, "objective.use_geo": True, "objective.geo_target": "scene",
+           "objective.temporal_assignment": True},
+    "A3": {"objective.use_tri": False, "objective.use_geo": True, "objective.geo_target": "canonical",
+           "objective.temporal_assignment": True},
+    "A4": {"objective.use_tri": True, "objective.use_geo": True, "objective.geo_target": "scene",
+           "objective.temporal_assignment": True},
     "A5": {"objective.use_tri": True, "objective.use_geo": True, "objective.geo_target": "canonical",
            "objective.temporal_assignment": False},
     "A6": {"objective.use_tri": True, "objective.use_geo": True, "objective.geo_target": "canonical",
            "objective.temporal_assignment": True},
-    "TC": {"objective.use_tri": True, "objective.use_geo": True, "objective.geo_target": "crop"},
+    "TC": {"objective.use_tri": True, "objective.use_geo": True, "objective.geo_target": "crop",
+           "objective.temporal_assignment": True},
 }
 
 VARIANT_DESCRIPTIONS = {
     "A0": "base (DreamVLA objectives only)",
     "A1": "+ L_tri only",
-    "A2": "Spatial-Forcing style: L_geo to scene-frame VGGT, no L_tri",
+    "A2": "matched Spatial-Forcing reimplementation: L_geo to scene-frame VGGT, no L_tri",
     "A3": "L_geo only, canonical target views",
     "A4": "L_tri + scene-VGGT control",
-    "A5": "Mind-VLA without temporal target assignment",
+    "A5": "Mind-VLA without temporal target assignment (first target throughout)",
     "A6": "full Mind-VLA",
     "TC": "target-crop control: L_geo to the target's crop",
 }
