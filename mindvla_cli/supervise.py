@@ -1,0 +1,71 @@
+"""mindvla supervise: parse instructions; build the instruction-aware supervision cache.
+
+    mindvla supervise parse "put both moka pots on the stove" "turn on the stove"
+    mindvla supervise parse --parser qwen:/models/Qwen3-VL-2B "open the drawer"
+    mindvla supervise build --demos demos/libero_10 --out supervision/libero_10 \\
+        [--vggt PATH --vae PATH --clip PATH --sam3 PATH --parser qwen:PATH] \\
+        [--reconstruct sim-mesh|rgbd-fusion] [--workers N] [--no-rrd]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from mindvla.errors import UsageError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", parser_class=type(parser))
+    p = sub.add_parser("parse", help="print the ordered target phrases of each instruction (one JSON array a line)")
+    p.add_argument("text", nargs="+", help="instructions")
+    p.add_argument("--parser", default="rules", help="'rules' (default, the embedded parser) or qwen:PATH")
+    b = sub.add_parser("build", help="build supervision/<suite>/ from a directory of demo files")
+    b.add_argument("--demos", required=True, help="directory of task HDF5 files (searched recursively)")
+    b.add_argument("--out", required=True, help="output supervision directory")
+    b.add_argument("--vggt", help="local VGGT checkpoint (default: the teachers' default backend)")
+    b.add_argument("--vae", help="local VAE (diffusers AutoencoderKL) directory")
+    b.add_argument("--clip", help="local CLIP directory (semantic ranking)")
+    b.add_argument("--sam3", help="local SAM 3 directory (candidate backend instead of recorded segmentation)")
+    b.add_argument("--parser", default="rules", help="'rules' (default) or qwen:PATH")
+    b.add_argument("--reconstruct", choices=("sim-mesh", "rgbd-fusion"), default="sim-mesh")
+    b.add_argument("--workers", type=int, default=1, help="processes (one task per worker)")
+    b.add_argument("--device", default="cpu", help="torch device for the teachers")
+    b.add_argument("--no-rrd", action="store_true", help="do not write supervision.rrd")
+
+
+def _parser_path(spec: str) -> str | None:
+    if spec in ("rules", "", None):
+        return None
+    if not spec.startswith("qwen:") or len(spec) <= 5:
+        raise UsageError(f"--parser {spec!r}: expected 'rules' or qwen:PATH")
+    return spec[5:]
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.action is None:
+        raise UsageError("supervise: choose an action: parse or build")
+    if args.action == "parse":
+        path = _parser_path(args.parser)
+        if path is None:
+            from mindvla.supervision.parse import parse_targets as fn
+        else:
+            from mindvla.teachers.registry import load_teachers
+
+            fn = load_teachers(parser=path).parser.parse
+        for text in args.text:
+            print(json.dumps(fn(text)), flush=True)
+        return 0
+    from mindvla.supervision.build import build_supervision
+
+    if args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: must be >= 1")
+    audit = build_supervision(
+        args.demos, args.out, teachers=None, workers=args.workers, reconstruct=args.reconstruct,
+        teacher_paths={"vggt": args.vggt, "vae": args.vae, "clip": args.clip, "sam3": args.sam3,
+                       "parser": _parser_path(args.parser), "device": args.device},
+        rrd=not args.no_rrd)
+    s = audit["summary"]
+    print(f"{s['tasks']} tasks, {s['targets']} targets; BDDL goal objects {s['bddl_match']}/{s['bddl_tasks']}; "
+          f"phase consistency {s['phase_ok']}/{s['demos']} demos -> {args.out}")
+    return 0
