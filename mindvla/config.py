@@ -37,6 +37,7 @@ class ModelConfig:
     vision_path: str | None = None  # local dir with a transformers ViTMAEModel (paper preset)
     vision_width: int = 64  # channels of the small conv encoder (vision="cnn")
     n_resampler_latents: int = 4  # perceiver-resampler tokens per camera (paper: 16)
+    resampler_depth: int = 2  # perceiver-resampler layers
     text: str = "small"  # "small": trainable text encoder over a vocabulary built from the data; "clip"
     text_path: str | None = None  # local dir with a transformers CLIPTextModel (text="clip")
     max_text_tokens: int = 24  # instruction length after tokenisation
@@ -47,6 +48,10 @@ class ModelConfig:
     n_object_queries: int = 9  # object-level queries (Mind-VLA)
     n_action_queries: int = 3  # action queries
     future_offset: int = 3  # dream queries predict the frame at t + future_offset
+    dream_patch: int = 8  # patch side of the MAE-style future-frame decoder (paper: 16)
+    dream_dec_width: int = 64  # future-frame decoder width
+    dream_dec_depth: int = 1  # future-frame decoder transformer layers
+    head_hidden: int = 0  # hidden width of the 2-layer latent / projection heads (0 = n_embd)
     # --- Mind-VLA supervision shapes ---
     latent_shape: tuple[int, int, int, int] = (3, 4, 8, 8)  # stacked three-view VAE latent [3, C, h, w]
     align_layers: tuple[int, ...] = (3, 6, 9, 11)  # VLA layers whose visual tokens are aligned (L_geo)
@@ -56,6 +61,7 @@ class ModelConfig:
     chunk: int = 3  # actions predicted per step
     dit_layers: int = 2  # DiT blocks
     dit_width: int = 128  # DiT width
+    dit_heads: int = 4  # DiT attention heads
     diffusion_train_steps: int = 100  # DDPM steps (squaredcos_cap_v2, epsilon prediction)
     diffusion_infer_steps: int = 10  # DDIM steps at inference
     cond_dropout: float = 0.1  # classifier-free guidance: condition dropout while training
@@ -74,6 +80,7 @@ class ObjectiveConfig:
     lambda_dyn: float = 0.1  # weight of L_dyn
     lambda_tri: float = 0.01  # weight of L_tri (the seed's value)
     lambda_geo: float = 0.1  # weight of L_geo (the seed's value)
+    dyn_threshold: float = 0.05  # L_dyn without a dyn_mask: pixels whose colour changes by more are dynamic
     geo_target: str = "canonical"  # "canonical" target views | "scene" frame | "crop" of the target
     temporal_assignment: bool = True  # False: every step supervised by the first target (A5)
 
@@ -117,6 +124,8 @@ def _paper() -> Config:
             n_layer=24, n_head=16, n_embd=1024, dropout=0.1, image_size=224, vision="mae",
             n_resampler_latents=16, text="clip", max_text_tokens=77, history=7, n_dream_queries=9,
             latent_shape=(3, 4, 28, 28), align_layers=(3, 6, 9, 11), dit_layers=12, dit_width=768,
+            dit_heads=12, resampler_depth=3, dream_patch=16, dream_dec_width=512, dream_dec_depth=4,
+            head_hidden=1024,
         ),
         train=TrainConfig(steps=100_000, batch_size=8, lr=1e-4, warmup_steps=2000, checkpoint_every=5000,
                           log_every=50, num_workers=4),
@@ -350,6 +359,11 @@ def validate(cfg: Config) -> None:
     for name in ("history", "chunk", "n_action_queries", "image_size", "n_resampler_latents"):
         if getattr(m, name) < 1:
             raise ConfigError(f"model.{name} must be >= 1")
+    if m.image_size % m.dream_patch:
+        raise ConfigError(f"model.image_size ({m.image_size}) must be a multiple of model.dream_patch "
+                          f"({m.dream_patch})")
+    if m.dit_width % m.dit_heads:
+        raise ConfigError(f"model.dit_width ({m.dit_width}) must be divisible by model.dit_heads ({m.dit_heads})")
     if len(m.latent_shape) != 4:
         raise ConfigError("model.latent_shape must be [views, C, h, w]")
     t = cfg.train

@@ -1,0 +1,118 @@
+"""DiT action head: denoises an action chunk conditioned on the action-query outputs.
+
+Training: diffusers ``DDPMScheduler`` (100 steps, ``squaredcos_cap_v2``, epsilon prediction);
+the condition is replaced by a learned null condition with probability ``cond_dropout``
+(classifier-free guidance). Inference: ``DDIMScheduler`` with ``diffusion_infer_steps`` steps
+(eta 0) and guidance ``eps_u + s (eps_c - eps_u)``; deterministic given a ``torch.Generator``.
+Sequence per sample: [timestep token, condition tokens, action tokens], bidirectional attention,
+adaLN-zero modulation from timestep + mean condition (DiT).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+from diffusers import DDIMScheduler, DDPMScheduler
+
+
+def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of integer timesteps [N] -> [N, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class DiTBlock(nn.Module):
+    def __init__(self, dim: int, n_head: int):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.attn = nn.MultiheadAttention(dim, n_head, batch_first=True)
+        self.ln_2 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(approximate="tanh"), nn.Linear(4 * dim, dim))
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+        nn.init.zeros_(self.ada[1].weight)
+        nn.init.zeros_(self.ada[1].bias)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        s1, b1, g1, s2, b2, g2 = self.ada(c).unsqueeze(1).chunk(6, dim=-1)  # each [N, 1, dim]
+        h = self.ln_1(x) * (1 + s1) + b1
+        x = x + g1 * self.attn(h, h, h, need_weights=False)[0]
+        h = self.ln_2(x) * (1 + s2) + b2
+        return x + g2 * self.mlp(h)
+
+
+class DiTActionHead(nn.Module):
+    """eps_theta(noisy chunk [N, chunk, A], t [N], cond [N, Q, E]) -> [N, chunk, A]."""
+
+    def __init__(self, action_dim: int, chunk: int, cond_dim: int, n_cond: int, width: int, depth: int,
+                 n_head: int = 4, train_steps: int = 100, infer_steps: int = 10, cond_dropout: float = 0.1,
+                 cfg_scale: float = 1.5):
+        super().__init__()
+        self.action_dim, self.chunk, self.width = action_dim, chunk, width
+        self.cond_dropout, self.cfg_scale, self.infer_steps = cond_dropout, cfg_scale, infer_steps
+        self.x_in = nn.Linear(action_dim, width)
+        self.c_in = nn.Linear(cond_dim, width)
+        self.null_cond = nn.Parameter(torch.randn(n_cond, cond_dim) * 0.02)
+        self.t_mlp = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.pos = nn.Parameter(torch.randn(1 + n_cond + chunk, width) * 0.02)
+        self.blocks = nn.ModuleList(DiTBlock(width, n_head) for _ in range(depth))
+        self.ln_f = nn.LayerNorm(width, elementwise_affine=False)
+        self.ada_f = nn.Sequential(nn.SiLU(), nn.Linear(width, 2 * width))
+        self.out = nn.Linear(width, action_dim)
+        for m in (self.ada_f[1], self.out):
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
+        sched = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+                     clip_sample=False)
+        self.train_scheduler = DDPMScheduler(**sched)
+        self.infer_scheduler = DDIMScheduler(**sched)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        temb = self.t_mlp(timestep_embedding(t, self.width))  # [N, W]
+        c = self.c_in(cond)  # [N, Q, W]
+        h = torch.cat([temb.unsqueeze(1), c, self.x_in(x)], dim=1) + self.pos
+        mod = temb + c.mean(1)
+        for block in self.blocks:
+            h = block(h, mod)
+        shift, scale = self.ada_f(mod).unsqueeze(1).chunk(2, dim=-1)
+        h = self.ln_f(h[:, -self.chunk:]) * (1 + scale) + shift
+        return self.out(h)  # [N, chunk, A]
+
+    def drop_condition(self, cond: torch.Tensor) -> torch.Tensor:
+        """Training-time classifier-free dropout: each sample's condition -> null with p=cond_dropout."""
+        if not self.training or self.cond_dropout <= 0:
+            return cond
+        drop = torch.rand(cond.shape[0], 1, 1, device=cond.device) < self.cond_dropout
+        return torch.where(drop, self.null_cond.to(cond.dtype).expand_as(cond), cond)
+
+    def noise_pred(self, actions: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training: (predicted eps, true eps) for clean chunks [N, chunk, A]; uses the global torch RNG."""
+        noise = torch.randn_like(actions)
+        steps = self.train_scheduler.config.num_train_timesteps
+        t = torch.randint(0, steps, (actions.shape[0],), device=actions.device)
+        noisy = self.train_scheduler.add_noise(actions, noise, t)
+        return self(noisy, t, self.drop_condition(cond)), noise
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None,
+               cfg_scale: float | None = None) -> torch.Tensor:
+        """DDIM sampling with classifier-free guidance: cond [N, Q, E] -> actions [N, chunk, A]."""
+        s = self.cfg_scale if cfg_scale is None else cfg_scale
+        N = cond.shape[0]
+        sched = DDIMScheduler.from_config(self.infer_scheduler.config)
+        sched.set_timesteps(self.infer_steps, device=cond.device)
+        gen_device = generator.device if generator is not None else cond.device
+        x = torch.randn(N, self.chunk, self.action_dim, generator=generator, device=gen_device)
+        x = x.to(cond.device, cond.dtype)
+        both = torch.cat([cond, self.null_cond.to(cond.dtype).expand_as(cond)], dim=0) if s != 1.0 else cond
+        for t in sched.timesteps:
+            tt = t.expand(both.shape[0]).to(cond.device)
+            eps = self(torch.cat([x, x], 0) if s != 1.0 else x, tt, both)
+            if s != 1.0:
+                eps_c, eps_u = eps.chunk(2)
+                eps = eps_u + s * (eps_c - eps_u)
+            x = sched.step(eps, t, x).prev_sample
+        return x
