@@ -1,0 +1,173 @@
+"""Offscreen MuJoCo rendering: GL backend check, fast settings, RGB / depth / segmentation, camera matrices.
+
+MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is first imported; importing this
+module sets ``MUJOCO_GL=egl`` if it is unset. ``check_gl()`` opens a 1x1 context and, when that fails,
+raises one line naming the variable (and, probed in a subprocess, which backend would work instead).
+
+Camera conventions of ``CameraRenderer`` (images upright: row 0 at the top)::
+
+    K             [3, 3]  pinhole intrinsics in pixels, principal point at (W/2, H/2)
+    T_world       [4, 4]  world -> camera, OpenCV frame (x right, y down, z forward), metres
+    pixel (u, v)  = K @ (T_world @ [p, 1])[:3] / z   for a world point p
+    depth         [H, W]  float32 z-depth along the optical axis in metres (0 where nothing was hit)
+    seg           [H, W]  int32 instance id per pixel: ``model.body_rootid`` of the geom's body (-1 background)
+
+``flip=True`` (metaworld's corner cameras, mounted upside down) rotates the image 180 degrees; the
+returned K / T_world describe the rotated (upright) image, so back-projection stays consistent.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from functools import lru_cache
+
+import numpy as np
+
+from mindvla.errors import UserError
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402  (after MUJOCO_GL is set)
+
+GL_BACKENDS = ("egl", "osmesa")
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL camera (y up, looks -z) -> OpenCV (y down, looks +z)
+_ROT180 = np.diag([-1.0, -1.0, 1.0])  # image rotated 180 degrees about the optical axis
+
+
+class GLBackendError(UserError):
+    """No offscreen OpenGL backend works; the message names MUJOCO_GL."""
+
+
+def _probe_backend(backend: str) -> bool:
+    """Whether ``MUJOCO_GL=backend`` can open an offscreen context (in a fresh subprocess)."""
+    code = "import mujoco; c = mujoco.GLContext(1, 1); c.make_current(); c.free()"
+    env = {**os.environ, "MUJOCO_GL": backend}
+    env.pop("PYOPENGL_PLATFORM", None)
+    try:
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return r.returncode == 0
+
+
+@lru_cache(maxsize=1)
+def check_gl() -> str:
+    """Open a tiny offscreen context with the current ``MUJOCO_GL``; returns the backend name.
+
+    Raises GLBackendError (one line) naming MUJOCO_GL and the backends that do work, if any.
+    """
+    backend = os.environ.get("MUJOCO_GL", "")
+    try:
+        ctx = mujoco.GLContext(1, 1)
+        ctx.make_current()
+        ctx.free()
+        return backend
+    except Exception as e:  # noqa: BLE001 - any GL failure means the same thing to the user
+        err = str(e).splitlines()[0] if str(e) else type(e).__name__
+        others = [b for b in GL_BACKENDS if b != backend and _probe_backend(b)]
+        hint = (f"MUJOCO_GL={others[0]} works here, rerun with it" if others else
+                "neither MUJOCO_GL=egl (EGL/GPU driver, libEGL) nor MUJOCO_GL=osmesa (libOSMesa) works; "
+                "install one of them")
+        raise GLBackendError(f"offscreen rendering failed with MUJOCO_GL={backend or '(unset)'} ({err}); "
+                             f"{hint}") from None
+
+
+def fast_render_settings(model: mujoco.MjModel) -> None:
+    """Model-side speed settings that do not change the task: no anti-aliasing, no shadows."""
+    model.vis.quality.offsamples = 0
+    model.light_castshadow[:] = 0
+
+
+def camera_intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
+    """[3, 3] pinhole K of a MuJoCo camera with vertical field of view ``fovy_deg``."""
+    f = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2)
+    return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+
+
+def camera_extrinsics(data: mujoco.MjData, cam_id: int, flip: bool = False) -> np.ndarray:
+    """[4, 4] world -> camera (OpenCV frame) of camera ``cam_id`` in the current state."""
+    R_wc = data.cam_xmat[cam_id].reshape(3, 3) @ _GL_TO_CV  # columns: camera axes in world (OpenCV)
+    if flip:
+        R_wc = R_wc @ _ROT180
+    T = np.eye(4)
+    T[:3, :3] = R_wc.T
+    T[:3, 3] = -R_wc.T @ data.cam_xpos[cam_id]
+    return T
+
+
+class CameraRenderer:
+    """One ``mujoco.Renderer`` per env, shared by its cameras; fast settings applied.
+
+    ``flip_cameras``: names of cameras whose images are rotated 180 degrees to come out upright.
+    """
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, flip_cameras: tuple[str, ...] = ()):
+        check_gl()
+        fast_render_settings(model)
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        self.model, self.height, self.width = model, height, width
+        self.flip_cameras = set(flip_cameras)
+        self._r = mujoco.Renderer(model, height, width)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+            self._r.scene.flags[flag] = False
+        self._mode = "rgb"
+
+    def _set_mode(self, mode: str) -> None:
+        if mode == self._mode:
+            return
+        self._r.disable_depth_rendering()
+        self._r.disable_segmentation_rendering()
+        if mode == "depth":
+            self._r.enable_depth_rendering()
+        elif mode == "seg":
+            self._r.enable_segmentation_rendering()
+        self._mode = mode
+
+    def _render(self, data: mujoco.MjData, camera: str, mode: str) -> np.ndarray:
+        self._set_mode(mode)
+        self._r.update_scene(data, camera=camera)
+        img = self._r.render()
+        if camera in self.flip_cameras:
+            img = img[::-1, ::-1]
+        return np.ascontiguousarray(img)
+
+    def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """[H, W, 3] uint8, upright."""
+        return self._render(data, camera, "rgb")
+
+    def depth(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """[H, W] float32 metric z-depth, upright."""
+        return self._render(data, camera, "depth").astype(np.float32)
+
+    def geom_ids(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """[H, W] int32 geom id per pixel (-1 where no geom), upright."""
+        raw = self._render(data, camera, "seg")
+        ids = raw[..., 0].astype(np.int32)
+        ids[raw[..., 1] != int(mujoco.mjtObj.mjOBJ_GEOM)] = -1
+        return ids
+
+    def seg(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """[H, W] int32 instance id (root body id of the geom's body; -1 background), upright."""
+        g = self.geom_ids(data, camera)
+        lut = self.model.body_rootid[self.model.geom_bodyid]
+        return np.where(g >= 0, lut[np.maximum(g, 0)], -1).astype(np.int32)
+
+    def K(self, camera: str) -> np.ndarray:
+        cam = self.model.camera(camera)
+        return camera_intrinsics(float(self.model.cam_fovy[cam.id]), self.height, self.width)
+
+    def T_world(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        return camera_extrinsics(data, self.model.camera(camera).id, flip=camera in self.flip_cameras)
+
+    def close(self) -> None:
+        self._r.close()
+
+
+def project(K: np.ndarray, T_world: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World points [N, 3] -> pixel coordinates [N, 2] (u = column, v = row) and depth [N]."""
+    p = (T_world[:3, :3] @ np.asarray(points, float).T).T + T_world[:3, 3]
+    uv = (K @ p.T).T
+    return np.concatenate([uv[:, :2] / uv[:, 2:3], p[:, 2:3]], axis=1)
