@@ -1,0 +1,675 @@
+"""Run a plan: simulator workers, one batched policy, ``episodes.jsonl``, resume, torchrun shards.
+
+    main process                                   worker process k (spawn)
+    policy.act([obs_0 .. obs_{W-1}])  --action-->  env (built lazily, one per task, reused)
+                                      <--obs-----  step, success / cap / contact, video, rerun
+    on "done": append one line to episodes.jsonl (flushed), give the slot the next entry
+
+``episodes.jsonl`` holds one JSON line per finished episode. Running the same command again reads
+it and skips the entries already there (a line is reused only if its plan entry and checkpoint
+hash match), so a killed evaluation resumed gives the same table, no episode lost or doubled.
+At the end the file is rewritten in plan order (atomically), so it does not depend on timing.
+
+Under ``torchrun --nproc-per-node N -m mindvla_cli eval ...`` rank r takes every N-th entry, writes
+``episodes.rank<r>.jsonl``; after a gloo barrier rank 0 merges everything into ``episodes.jsonl``
+and writes the tables. ``--shard i/n`` (one process) writes ``episodes.shard<i>of<n>.jsonl``; a
+later run or ``mindvla eval table`` on the same folder reads those parts too.
+
+Policies (all the same API: ``reset(batch_size)``, ``act(obs_batch) -> [B, A]``):
+    --run RUN_DIR        ``mindvla.policy.load_policy``
+    --policy expert      the suite's scripted expert; it needs privileged simulator state, so each
+                         worker runs it and puts ``expert_action`` into the observation, and
+                         ``ExpertPolicy.act`` returns those (same batching path as a network)
+    --policy replay:F    open-loop replay of demo ``episode mod n_demos`` from F (one task's HDF5, or a
+                         folder of ``<task>.hdf5``); blind, the quick benchmark's floor
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import multiprocessing as mp
+import os
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from mindvla.errors import UsageError, UserError
+from mindvla.evaluation.protocols import entry_key, entry_signature, goal_of
+
+EPISODES = "episodes.jsonl"
+
+
+class EvalError(UserError):
+    """An evaluation that cannot run as asked (dimension mismatch, foreign episodes.jsonl...)."""
+
+
+# ---------------------------------------------------------------- policies
+
+
+class ExpertPolicy:
+    """The suite's scripted expert through the policy API (actions computed in the workers)."""
+
+    needs_expert = True
+    needs_images = False
+    action_dim = None
+    state_dim = None
+    checkpoint_hash = "expert"
+    config: dict[str, Any] = {"policy": "expert"}
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def reset_env(self, i: int) -> None:
+        pass
+
+    def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
+        return np.stack([np.asarray(o["expert_action"], np.float32) for o in obs_batch])
+
+
+class ReplayPolicy:
+    """Open-loop replay of a demonstration's actions (blind): episode e replays demo e mod n."""
+
+    needs_expert = False
+    needs_images = False
+    state_dim = None
+
+    def __init__(self, path: str | Path):
+        from mindvla.data.hdf5 import DemoFile
+        from mindvla.runs import file_sha256
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise EvalError(f"{self.path}: no such demo file or folder")
+        files = sorted(self.path.glob("*.hdf5")) if self.path.is_dir() else [self.path]
+        if not files:
+            raise EvalError(f"{self.path}: folder holds no .hdf5 demo files")
+        self.actions: dict[str, list[np.ndarray]] = {}
+        h = []
+        for f in files:
+            with DemoFile(f) as d:
+                self.actions[f.stem] = [np.asarray(d.require(n, "actions")[()], np.float32)
+                                        for n in d.demo_names()]
+            if not self.actions[f.stem]:
+                raise EvalError(f"{f}: holds no demos")
+            h.append(file_sha256(f))
+        self.action_dim = int(next(iter(self.actions.values()))[0].shape[-1])
+        import hashlib
+
+        self.checkpoint_hash = "replay-" + hashlib.sha256("".join(h).encode()).hexdigest()[:12]
+        self.config = {"policy": f"replay:{self.path}"}
+        self._t: list[int] = []
+
+    def _demos_for(self, task: str) -> list[np.ndarray]:
+        if task in self.actions:
+            return self.actions[task]
+        if len(self.actions) == 1:
+            return next(iter(self.actions.values()))
+        raise EvalError(f"{self.path}: no demo file for task {task!r} (expected {task}.hdf5)")
+
+    def reset(self, batch_size: int) -> None:
+        self._t = [0] * batch_size
+
+    def reset_env(self, i: int) -> None:
+        self._t[i] = 0
+
+    def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
+        out = np.zeros((len(obs_batch), self.action_dim), np.float32)
+        for i, o in enumerate(obs_batch):
+            demos = self._demos_for(o["eval_task"])
+            acts = demos[int(o["eval_episode"]) % len(demos)]
+            out[i] = acts[min(self._t[i], len(acts) - 1)]  # hold the last action past the demo's end
+            self._t[i] += 1
+        return out
+
+
+def make_policy(run: str | None = None, policy: str | None = None, device: str = "cpu") -> Any:
+    """The policy named on the command line: ``--run RUN_DIR``, ``expert`` or ``replay:FILE``."""
+    if (run is None) == (policy is None):
+        raise UsageError("give exactly one of --run RUN_DIR or --policy expert|replay:FILE")
+    if policy == "expert":
+        return ExpertPolicy()
+    if policy is not None:
+        if not policy.startswith("replay:") or len(policy) == len("replay:"):
+            raise UsageError(f"unknown --policy {policy!r}; valid: expert, replay:DEMO_HDF5")
+        return ReplayPolicy(policy[len("replay:"):])
+    from mindvla.policy import load_policy
+
+    try:
+        return load_policy(run, device=device)
+    except TypeError:
+        return load_policy(run)
+
+
+# ---------------------------------------------------------------- episodes.jsonl
+
+
+def _read_jsonl(path: Path, repair: bool = False) -> list[dict[str, Any]]:
+    """Lines of one episodes file; a half-written last line (killed run) is dropped (and cut if repair)."""
+    if not path.exists():
+        return []
+    raw = path.read_bytes()
+    complete = raw[: raw.rfind(b"\n") + 1]
+    if repair and len(complete) != len(raw):
+        from mindvla.runs import atomic_write_bytes
+
+        atomic_write_bytes(path, complete)
+    out = []
+    for n, line in enumerate(complete.decode(errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            raise EvalError(f"{path}:{n}: corrupt line (not JSON)") from None
+        if not isinstance(rec, dict) or "suite" not in rec:
+            raise EvalError(f"{path}:{n}: not an episode record")
+        out.append(rec)
+    return out
+
+
+def episode_files(out_dir: str | Path) -> list[Path]:
+    """``episodes.jsonl`` and its parts (``episodes.rank*.jsonl``, ``episodes.shard*.jsonl``)."""
+    d = Path(out_dir)
+    return sorted(p for p in d.glob("episodes*.jsonl") if p.is_file())
+
+
+def read_episodes(out_dir_or_file: str | Path, repair: bool = False) -> list[dict[str, Any]]:
+    """Every finished episode in a folder (main file + parts) or one file; later duplicates dropped."""
+    p = Path(out_dir_or_file)
+    files = [p] if p.is_file() else episode_files(p)
+    seen: dict[str, dict[str, Any]] = {}
+    for f in files:
+        for rec in _read_jsonl(f, repair=repair):
+            key = rec.get("key") or entry_key(rec)
+            seen.setdefault(key, rec)
+    return list(seen.values())
+
+
+def _merge_in_plan_order(out_dir: Path, entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rewrite ``episodes.jsonl`` with every part merged, plan order first; remove merged parts."""
+    from mindvla.runs import atomic_write_text
+
+    records = read_episodes(out_dir)
+    order = {entry_key(e): i for i, e in enumerate(entries)}
+    records.sort(key=lambda r: (order.get(r["key"], len(order)), r["key"]))
+    atomic_write_text(out_dir / EPISODES, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    for f in episode_files(out_dir):
+        if f.name.startswith("episodes.rank"):  # torchrun parts; --shard parts are kept for the user
+            f.unlink()
+    return records
+
+
+# ---------------------------------------------------------------- worker side
+
+
+def _noop(action_dim: int) -> np.ndarray:
+    a = np.zeros(action_dim, np.float32)
+    if action_dim == 7:
+        a[-1] = -1.0  # LIBERO: gripper open
+    return a
+
+
+def _contact(info: dict[str, Any]) -> bool:
+    for k in ("occluder_contact", "contact"):
+        if k in info:
+            return bool(info[k])
+    return False
+
+
+def _occluded(info: dict[str, Any]) -> float | None:
+    for k in ("occluded_fraction", "occluded"):
+        if k in info and info[k] is not None:
+            return float(info[k])
+    return None
+
+
+class EpisodeRunner:
+    """Simulator side of the harness: runs episodes step by step for one slot (in a worker or inline)."""
+
+    def __init__(self, suite: str, *, image_size: int = 128, cameras: bool = True, needs_expert: bool = False,
+                 out_dir: str | Path | None = None, keep_envs: bool = True,
+                 env_factory: Callable[..., Any] | None = None):
+        self.suite, self.image_size, self.cameras = suite, image_size, cameras
+        self.needs_expert, self.keep_envs = needs_expert, keep_envs
+        self.out_dir = Path(out_dir) if out_dir else None
+        self.env_factory = env_factory
+        self.envs: dict[tuple[str, Any], Any] = {}
+        self.env = self.entry = self.expert = None
+
+    # -- envs
+    def _env_for(self, entry: dict[str, Any]) -> Any:
+        if self.suite == "chains":
+            from mindvla.sims.libero import CHAIN_SCENE_TASK
+
+            suite, task = "libero_goal", CHAIN_SCENE_TASK
+        else:
+            suite, task = entry["suite"], entry["task"]
+        key = (task, entry.get("occlusion"))
+        if key not in self.envs:
+            if not self.keep_envs:
+                self.close()
+            factory = self.env_factory
+            if factory is None:
+                from mindvla.sims import make_env as factory
+            kw: dict[str, Any] = {"image_size": self.image_size, "cameras": self.cameras}
+            if entry.get("occlusion") is not None:
+                kw["occlusion"] = entry["occlusion"]
+            self.envs[key] = factory(suite, task, **kw)
+        return self.envs[key]
+
+    def _language(self) -> str:
+        if self.suite == "chains":
+            from mindvla.sims.libero import task_language
+
+            return task_language("libero_goal", self.entry["subtasks"][self.sub])
+        return self.env.language
+
+    def _observe(self, obs: dict[str, Any]) -> dict[str, Any]:
+        obs = dict(obs)
+        obs["language"] = self._language()
+        obs["eval_task"] = self.entry["subtasks"][self.sub] if self.suite == "chains" else self.entry["task"]
+        obs["eval_episode"] = self.entry.get("episode", self.entry.get("chain"))
+        if self.needs_expert:
+            obs["expert_action"] = np.asarray(self.expert.act(obs), np.float32)
+        self.last_obs = obs
+        return obs
+
+    def _new_expert(self, obs: dict[str, Any]) -> None:
+        from mindvla.sims import make_expert
+
+        if self.suite == "chains":
+            try:
+                self.expert = make_expert(self.env, task=self.entry["subtasks"][self.sub])
+            except TypeError:
+                raise UsageError("--policy expert: the LIBERO experts cannot follow chain subtasks") from None
+        else:
+            self.expert = make_expert(self.env)
+        self.expert.reset(obs)
+
+    # -- episode protocol
+    def start(self, entry: dict[str, Any], video: bool = False, rrd: bool = False) -> dict[str, Any]:
+        """Reset for ``entry``, run its no-op steps; returns the first observation for the policy."""
+        self.entry, self.sub, self.t, self.steps = entry, 0, 0, 0
+        self.sub_steps: list[int] = []
+        self.contact, self.occ = False, []
+        self.env = self._env_for(entry)
+        if hasattr(self.env, "set_language") and self.suite == "chains":
+            self.env.set_language(self._language())
+        obs = self.env.reset(int(entry["init_state"]), int(entry["seed"]))
+        noop = _noop(self.env.action_dim)
+        for _ in range(int(entry.get("wait_steps", 0))):
+            obs, _, _, info = self.env.step(noop)
+        self.frames: list[np.ndarray] | None = [] if video else None
+        self.rec = self._open_rrd() if rrd else None
+        self._record(obs, None)
+        if self.needs_expert:
+            self._new_expert(obs)
+        return self._observe(obs)
+
+    def step(self, action: np.ndarray) -> tuple[str, Any]:
+        """Apply one policy action. Returns ("obs", obs), ("subtask", obs) or ("done", record)."""
+        obs, _, success, info = self.env.step(np.asarray(action, np.float32))
+        self.t += 1
+        self.steps += 1
+        self._record(obs, action)
+        occ = _occluded(info)
+        occ = _occluded(obs) if occ is None else occ
+        if occ is not None:
+            self.occ.append(occ)
+        if _contact(info):
+            self.contact = True
+            return "done", self._finish(False)
+        if self.suite == "chains":
+            if self.env.check_predicates(goal_of(self.entry["subtasks"][self.sub])):
+                self.sub_steps.append(self.t)
+                self.sub += 1
+                self.t = 0
+                if self.sub == len(self.entry["subtasks"]):
+                    return "done", self._finish(True)
+                if self.needs_expert:
+                    self._new_expert(obs)
+                return "subtask", self._observe(obs)
+            if self.t >= int(self.entry["max_steps"]):
+                return "done", self._finish(False)
+            return "obs", self._observe(obs)
+        if success:
+            return "done", self._finish(True)
+        if self.t >= int(self.entry["max_steps"]):
+            return "done", self._finish(False)
+        return "obs", self._observe(obs)
+
+    def _finish(self, success: bool) -> dict[str, Any]:
+        rec: dict[str, Any] = {**self.entry, "key": entry_key(self.entry), "success": bool(success),
+                               "steps": self.steps, "contact": self.contact,
+                               "occluded_fraction": float(np.mean(self.occ)) if self.occ else None}
+        if self.suite == "chains":
+            rec["completed"] = self.sub
+            rec["subtask_steps"] = self.sub_steps
+        self._write_media()
+        return rec
+
+    # -- media
+    def _record(self, obs: dict[str, Any], action: Any) -> None:
+        img = obs.get("agentview_rgb")
+        if self.frames is not None and img is not None:
+            self.frames.append(np.asarray(img))
+        if self.rec is not None:
+            import rerun as rr
+
+            self.rec.set_time("step", sequence=self.steps)
+            for cam in ("agentview_rgb", "eye_in_hand_rgb"):
+                if cam in obs:
+                    self.rec.log(f"camera/{cam}", rr.Image(np.asarray(obs[cam])))
+            if action is not None:
+                for j, v in enumerate(np.asarray(action).reshape(-1)):
+                    self.rec.log(f"action/{j}", rr.Scalars(float(v)))
+
+    def _media_path(self, sub: str, ext: str) -> Path:
+        name = entry_key(self.entry).replace("/", "__")
+        d = (self.out_dir or Path(".")) / sub
+        d.mkdir(parents=True, exist_ok=True)
+        return d / f"{name}.{ext}"
+
+    def _open_rrd(self) -> Any:
+        import rerun as rr
+
+        rec = rr.RecordingStream("mindvla_eval", recording_id=entry_key(self.entry))
+        self.rrd_path = self._media_path("rrd", "rrd")
+        rec.save(str(self.rrd_path))
+        rec.log("language", rr.TextLog(self._language()), static=True)
+        return rec
+
+    def _write_media(self) -> None:
+        if self.frames:
+            import imageio.v2 as imageio
+
+            path = self._media_path("videos", "mp4")
+            tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.mp4")
+            with imageio.get_writer(tmp, fps=20, codec="libx264", macro_block_size=1) as w:
+                for f in self.frames:
+                    w.append_data(f)
+            os.replace(tmp, path)
+        self.frames = None
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec = None
+
+    def dims(self) -> dict[str, int | None]:
+        state = self.last_obs.get("state")
+        return {"action_dim": int(self.env.action_dim),
+                "state_dim": None if state is None else int(np.asarray(state).shape[-1])}
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            with contextlib.suppress(Exception):
+                env.close()
+        self.envs.clear()
+
+
+def _worker_main(conn: Any, kwargs: dict[str, Any]) -> None:
+    """Worker process loop: ("start", entry, video, rrd) / ("step", action) / ("close",)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    runner = EpisodeRunner(**kwargs)
+    try:
+        while True:
+            msg = conn.recv()
+            try:
+                if msg[0] == "start":
+                    obs = runner.start(msg[1], msg[2], msg[3])
+                    conn.send(("obs", obs, runner.dims()))
+                elif msg[0] == "step":
+                    kind, payload = runner.step(msg[1])
+                    conn.send((kind, payload, None))
+                else:
+                    break
+            except UserError as e:
+                conn.send(("usererror", (type(e).__name__, str(e), getattr(e, "exit_code", 1)), None))
+            except Exception:
+                conn.send(("error", traceback.format_exc(), None))
+    except (EOFError, KeyboardInterrupt, BrokenPipeError):
+        pass
+    finally:
+        runner.close()
+
+
+class _InlineWorker:
+    """The worker protocol without a process (``workers=0``): for tests and debugging."""
+
+    def __init__(self, kwargs: dict[str, Any]):
+        self.runner = EpisodeRunner(**kwargs)
+        self._reply: Any = None
+
+    def send(self, msg: tuple) -> None:
+        if msg[0] == "start":
+            obs = self.runner.start(msg[1], msg[2], msg[3])
+            self._reply = ("obs", obs, self.runner.dims())
+        elif msg[0] == "step":
+            kind, payload = self.runner.step(msg[1])
+            self._reply = (kind, payload, None)
+        else:
+            self.runner.close()
+
+    def recv(self) -> Any:
+        return self._reply
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+class _ProcessWorker:
+    def __init__(self, ctx: Any, kwargs: dict[str, Any]):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, kwargs), daemon=True)
+        self.proc.start()
+        child.close()
+
+    def send(self, msg: tuple) -> None:
+        self.conn.send(msg)
+
+    def recv(self) -> Any:
+        try:
+            reply = self.conn.recv()
+        except EOFError:
+            raise RuntimeError(f"evaluation worker {self.proc.pid} died (exit code {self.proc.exitcode})") from None
+        if reply[0] == "usererror":
+            name, msg, code = reply[1]
+            raise (UsageError(msg) if code == 2 else EvalError(msg))
+        if reply[0] == "error":
+            raise RuntimeError(f"evaluation worker {self.proc.pid} failed:\n{reply[1]}")
+        return reply
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.conn.send(("close",))
+        self.proc.join(timeout=10)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(timeout=5)
+
+
+# ---------------------------------------------------------------- main loop
+
+
+def _check_dims(policy: Any, suite: str, dims: dict[str, int | None]) -> None:
+    bad = []
+    for name in ("action_dim", "state_dim"):
+        want, have = dims.get(name), getattr(policy, name, None)
+        if want is not None and have is not None and int(have) != int(want):
+            bad.append(f"{name} {have} but {suite} has {name} {want}")
+    if bad:
+        raise EvalError(f"checkpoint {getattr(policy, 'checkpoint_hash', '?')}: " + "; ".join(bad))
+
+
+def _rates_text(records: list[dict[str, Any]], suite: str) -> str:
+    n = len(records)
+    if not n:
+        return ""
+    if suite == "chains":
+        comp = [int(r.get("completed", 0)) for r in records]
+        rates = " ".join(f"{k}/5 {sum(c >= k for c in comp) / n:.0%}" for k in range(1, 6))
+        return f"{rates} len {sum(comp) / n:.2f}"
+    s = sum(bool(r["success"]) for r in records)
+    return f"success {s}/{n} {s / n:.1%}"
+
+
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, world
+
+
+def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: str | Path, *,
+             plan_hash: str, full_plan: list[dict[str, Any]] | None = None, shard: tuple[int, int] = (0, 1),
+             workers: int = 1, videos: int = 0, rrd: bool = False, image_size: int = 128,
+             progress: bool | None = None, env_factory: Callable[..., Any] | None = None,
+             extra: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Evaluate ``entries`` (this shard of ``full_plan``) with ``policy``; returns the finished records.
+
+    ``videos`` = MP4s of the first k entries of the full plan; ``workers`` = simulator processes
+    (0 = run the simulator in this process); ``env_factory`` replaces ``mindvla.sims.make_env``.
+    Under torchrun (WORLD_SIZE > 1) each rank runs its part and rank 0 merges.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    full_plan = full_plan if full_plan is not None else entries
+    rank, world = _dist_info()
+    if world > 1:
+        import torch.distributed as dist
+
+        if not dist.is_initialized():
+            dist.init_process_group("gloo", timeout=_dt.timedelta(hours=72))
+        entries = entries[rank::world]
+        part = out_dir / f"episodes.rank{rank}.jsonl"
+    elif shard[1] > 1:
+        part = out_dir / f"episodes.shard{shard[0]}of{shard[1]}.jsonl"
+    else:
+        part = out_dir / EPISODES
+
+    ckpt = str(getattr(policy, "checkpoint_hash", None))
+    done = {r["key"]: r for r in read_episodes(out_dir, repair=(world == 1))} if out_dir.exists() else {}
+    todo, finished = [], []
+    for e in entries:
+        r = done.get(entry_key(e))
+        if r is None:
+            todo.append(e)
+            continue
+        if entry_signature(r) != entry_signature(e) or str(r.get("checkpoint_hash")) != ckpt:
+            raise EvalError(f"{out_dir}: episode {entry_key(e)} there was run with a different plan entry or "
+                            f"checkpoint ({r.get('checkpoint_hash')}); use another --out")
+        finished.append(r)
+    video_keys = {entry_key(e) for e in full_plan[:videos]}
+
+    if todo:
+        _run_entries(policy, suite, todo, part, finished, ckpt=ckpt, plan_hash=plan_hash, workers=workers,
+                     video_keys=video_keys, rrd=rrd, image_size=image_size, out_dir=out_dir,
+                     progress=progress, env_factory=env_factory, extra=extra or {},
+                     desc=f"eval {suite}" + (f" rank {rank}/{world}" if world > 1 else ""))
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+        if rank == 0:
+            _merge_in_plan_order(out_dir, full_plan)
+        dist.barrier()
+        dist.destroy_process_group()
+    elif shard[1] == 1:
+        _merge_in_plan_order(out_dir, full_plan)
+    return finished
+
+
+def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path,
+                 finished: list[dict[str, Any]], *, ckpt: str, plan_hash: str, workers: int,
+                 video_keys: set[str], rrd: bool, image_size: int, out_dir: Path, progress: bool | None,
+                 env_factory: Callable[..., Any] | None, extra: dict[str, Any], desc: str) -> None:
+    n_slots = max(1, min(workers, len(todo)))
+    needs_images = getattr(policy, "needs_images", True) or bool(video_keys) or rrd
+    kwargs = {"suite": suite, "image_size": image_size, "cameras": needs_images,
+              "needs_expert": getattr(policy, "needs_expert", False), "out_dir": str(out_dir),
+              "env_factory": env_factory}
+    if workers == 0:
+        pool: list[Any] = [_InlineWorker(kwargs)]
+    else:
+        ctx = mp.get_context("spawn")
+        pool = [_ProcessWorker(ctx, kwargs) for _ in range(n_slots)]
+    per_slot = hasattr(policy, "reset_env")  # start a new episode in one slot only
+    queue = list(reversed(todo))
+    obs: list[dict[str, Any] | None] = [None] * len(pool)
+    checked = False
+    bar = tqdm(total=len(todo), desc=desc, disable=None if progress is None else not progress,
+               dynamic_ncols=True)
+    bar.set_postfix_str(_rates_text(finished, suite))
+    try:
+        with open(part, "a") as log:
+            policy.reset(len(pool))
+
+            def start(i: int) -> None:
+                nonlocal checked
+                e = queue.pop()
+                pool[i].send(("start", e, entry_key(e) in video_keys, rrd and entry_key(e) in video_keys))
+                _, o, dims = pool[i].recv()
+                if not checked:
+                    _check_dims(policy, suite, dims)
+                    checked = True
+                obs[i] = o
+
+            active = [False] * len(pool)
+            while queue or any(active):
+                free = [i for i in range(len(pool)) if not active[i]]
+                if queue and free and (per_slot or not any(active)):
+                    if per_slot:
+                        for i in free:
+                            if queue:
+                                start(i)
+                                active[i] = True
+                        for i in free:
+                            if active[i]:
+                                policy.reset_env(i)
+                    else:  # no per-slot reset: run in waves of len(pool) episodes
+                        for i in free:
+                            if queue:
+                                start(i)
+                                active[i] = True
+                        policy.reset(len(pool))
+                filler = next(o for o in obs if o is not None)
+                batch = [o if o is not None else filler for o in obs]
+                actions = np.asarray(policy.act(batch))
+                reset = []
+                for i in range(len(pool)):
+                    if active[i]:
+                        pool[i].send(("step", actions[i]))
+                for i in range(len(pool)):
+                    if not active[i]:
+                        continue
+                    kind, payload, _ = pool[i].recv()
+                    if kind == "done":
+                        rec = {**payload, **extra, "checkpoint_hash": ckpt, "plan_hash": plan_hash}
+                        log.write(json.dumps(rec, sort_keys=True) + "\n")
+                        log.flush()
+                        os.fsync(log.fileno())
+                        finished.append(rec)
+                        active[i] = False
+                        bar.update(1)
+                        bar.set_postfix_str(_rates_text(finished, suite))
+                    else:
+                        obs[i] = payload
+                        if kind == "subtask":
+                            reset.append(i)
+                if per_slot:  # a new chain subtask starts from a fresh policy, as in CALVIN
+                    for i in reset:
+                        policy.reset_env(i)
+    finally:
+        bar.close()
+        for w in pool:
+            w.close()
