@@ -1,0 +1,287 @@
+"""Candidate instances for the target phrases, found in a demo's frames.
+
+Backends:
+
+* ``recorded`` (default): the instance segmentation the demo recorded (``obs/agentview_seg``) and the
+  instance names of its ``env_args`` (``instance_names``: id → name). Every visible instance that is not
+  robot, table, arena or background is a candidate, with segmentation confidence 1.
+* ``sam3``: SAM 3 (``teachers.sam3.segment``) on key frames with a low threshold, prompted with the phrase
+  and its head noun (generic category); masks are linked across key frames by IoU. Official LIBERO files
+  (no depth, no segmentation) need this backend.
+
+For each candidate the module measures where it is per frame (world points from depth + camera matrices,
+or recorded object poses, or pixel centroids when neither exists) and how much it moves while the end
+effector is near it (``rank.motion_scores``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mindvla.data.hdf5 import DemoFile, DemoFileError
+
+NON_OBJECT = ("panda", "gripper", "robot", "mount", "arena", "background", "table", "floor", "wall", "world",
+              "mocap", "tablelink", "retainingwall", "sawyer", "pedestal", "controller", "occluder", "right_",
+              "camera", "light", "skybox")
+ROBOT_ROOTS = ("base",)
+MIN_PIXELS = 12  # an instance must cover this many pixels in some key frame
+KEY_FRAMES = 32  # frames analysed per demo
+
+
+# ---------------------------------------------------------------------------- demo view
+@dataclass
+class DemoView:
+    """What supervision needs from one demo, on key frames ``frames`` (indices into the T steps)."""
+
+    path: Path
+    name: str
+    T: int
+    frames: np.ndarray  # [F] step indices
+    rgb: np.ndarray  # [F, H, W, 3] uint8
+    depth: np.ndarray | None  # [F, H, W] float32 metric z-depth
+    seg: np.ndarray | None  # [F, H, W] int32 instance ids
+    ee: np.ndarray | None  # [T, 3] end-effector position (world)
+    closed: np.ndarray  # [T] bool gripper closed (commanded)
+    poses: dict[str, np.ndarray]  # name -> [T, 7]
+    K: np.ndarray | None  # [3, 3]
+    T_world: np.ndarray | None  # [4, 4] world -> camera (OpenCV)
+    instance_names: dict[int, str]
+    rgb_all: Any = None  # lazily read full-rate frames (h5py dataset) for tracking
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return self.rgb.shape[1], self.rgb.shape[2]
+
+    def world_points(self, k: int, mask: np.ndarray) -> np.ndarray | None:
+        """World points [N, 3] of mask pixels in key frame k (None without depth/camera)."""
+        if self.depth is None or self.K is None or self.T_world is None:
+            return None
+        ys, xs = np.nonzero(mask)
+        z = self.depth[k][ys, xs]
+        ok = z > 0
+        xs, ys, z = xs[ok], ys[ok], z[ok]
+        if len(z) == 0:
+            return np.zeros((0, 3))
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        cam = np.stack([(xs + 0.5 - cx) / fx * z, (ys + 0.5 - cy) / fy * z, z], -1)
+        R, t = self.T_world[:3, :3], self.T_world[:3, 3]
+        return (cam - t) @ R  # R^T (p - t)
+
+
+def _find(d: dict, *keys: str) -> Any:
+    for k in keys:
+        if k in d and d[k] is not None:
+            return d[k]
+    return None
+
+
+def camera_from_env_args(env_args: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(K, T_world) of the agentview camera from a demo's env_args (several spellings accepted)."""
+    K = _find(env_args, "camera_K", "agentview_K", "K")
+    T = _find(env_args, "camera_T_world", "agentview_T_world", "T_world")
+    cams = env_args.get("cameras") or env_args.get("camera_matrices")
+    if (K is None or T is None) and isinstance(cams, dict) and cams:
+        cam = cams.get("agentview") or cams.get(env_args.get("agentview_camera", "")) or next(iter(cams.values()))
+        if isinstance(cam, dict):
+            K = K if K is not None else _find(cam, "K", "camera_K")
+            T = T if T is not None else _find(cam, "T_world", "camera_T_world")
+    return (None if K is None else np.asarray(K, float).reshape(3, 3),
+            None if T is None else np.asarray(T, float).reshape(4, 4))
+
+
+def instance_names_from_env_args(env_args: dict) -> dict[int, str]:
+    raw = _find(env_args, "instance_names", "instances", "seg_names")
+    if isinstance(raw, dict):
+        return {int(k): str(v) for k, v in raw.items()}
+    if isinstance(raw, list):
+        return dict(enumerate(str(v) for v in raw))
+    return {}
+
+
+def key_frame_indices(T: int, n: int = KEY_FRAMES) -> np.ndarray:
+    return np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))
+
+
+def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: int = KEY_FRAMES) -> DemoView:
+    """Read one demo's key frames and signals; a missing key raises one line naming file and key."""
+    g = f.data[name]
+    T = f.length(name)
+    if "obs" not in g:
+        raise DemoFileError(f"{f.path}: data/{name} has no 'obs'")
+    obs = g["obs"]
+    for key in ("agentview_rgb",) + (("agentview_seg",) if need_seg else ()):
+        if key not in obs:
+            hint = " (recorded segmentation needed; pass --sam3 PATH for files without it)" if key.endswith(
+                "seg") else ""
+            raise DemoFileError(f"{f.path}: data/{name}/obs has no '{key}'{hint}")
+    idx = key_frame_indices(T, key_frames)
+    rgb = np.asarray(obs["agentview_rgb"][idx])
+    depth = np.asarray(obs["agentview_depth"][idx], np.float32) if "agentview_depth" in obs else None
+    seg = np.asarray(obs["agentview_seg"][idx], np.int32) if "agentview_seg" in obs else None
+    ee = np.asarray(obs["ee_states"], np.float64)[:, :3] if "ee_states" in obs else None
+    actions = np.asarray(f.require(name, "actions"))
+    closed = actions[:, -1] > 0
+    poses = {k: np.asarray(v) for k, v in g["object_poses"].items()} if "object_poses" in g else {}
+    env_args = f.env_args
+    K, Tw = camera_from_env_args(env_args)
+    if K is None and "camera_K" in obs:
+        K = np.asarray(obs["camera_K"][0], float)
+    if Tw is None and "camera_T_world" in obs:
+        Tw = np.asarray(obs["camera_T_world"][0], float)
+    names = instance_names_from_env_args(env_args)
+    if not names and "instance_names" in f.data.attrs:
+        try:
+            names = {int(k): v for k, v in json.loads(f.attrs["instance_names"]).items()}
+        except (json.JSONDecodeError, TypeError, ValueError):
+            names = {}
+    if seg is not None and not names and need_seg:
+        raise DemoFileError(f"{f.path}: data.env_args has no 'instance_names' (needed to name segmentation ids)")
+    return DemoView(f.path, name, T, idx, rgb, depth, seg, ee, closed, poses, K, Tw, names,
+                    rgb_all=obs["agentview_rgb"])
+
+
+# ---------------------------------------------------------------------------- candidates
+@dataclass
+class Candidate:
+    """One candidate instance: its masks on the key frames and its per-frame position."""
+
+    instance: int
+    name: str
+    masks: np.ndarray  # [F, H, W] bool
+    seg_score: float
+    source: str  # "recorded" | "sam3"
+    position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [F, 3]
+    valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [F]
+    world: bool = False  # positions in metres (world frame)
+
+    def first_visible(self) -> int:
+        area = self.masks.reshape(len(self.masks), -1).sum(1)
+        return int(np.argmax(area >= MIN_PIXELS)) if (area >= MIN_PIXELS).any() else 0
+
+
+def is_object_name(name: str) -> bool:
+    n = name.lower()
+    return n not in ROBOT_ROOTS and not any(s in n for s in NON_OBJECT)
+
+
+def recorded_candidates(view: DemoView) -> list[Candidate]:
+    """Every visible, non-robot, non-scene instance of the recorded segmentation."""
+    if view.seg is None:
+        raise DemoFileError(f"{view.path}: data/{view.name}/obs has no 'agentview_seg'")
+    out = []
+    ids, counts = np.unique(view.seg, return_counts=True)
+    for i in ids:
+        name = view.instance_names.get(int(i))
+        if name is None or int(i) < 0 or not is_object_name(name):
+            continue
+        masks = view.seg == i
+        if masks.reshape(len(masks), -1).sum(1).max() < MIN_PIXELS:
+            continue
+        out.append(Candidate(int(i), name, masks, 1.0, "recorded"))
+    for c in out:
+        locate(view, c)
+    return out
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    u = (a | b).sum()
+    return float((a & b).sum() / u) if u else 0.0
+
+
+def sam3_candidates(view: DemoView, sam3: Any, phrase: str, threshold: float = 0.2,
+                    n_key: int = 8, start_id: int = 1000) -> list[Candidate]:
+    """SAM 3 masks for ``phrase`` (and its head noun) on ``n_key`` key frames, linked by IoU."""
+    head = phrase.split()[-1]
+    prompts = list(dict.fromkeys([phrase, head]))
+    F = len(view.frames)
+    keys = np.unique(np.linspace(0, F - 1, min(n_key, F)).round().astype(int))
+    tracks: list[dict] = []
+    for k in keys:
+        dets = sam3.segment(view.rgb[k], prompts, threshold)
+        for mask, score, prompt in dets:
+            mask = np.asarray(mask, bool)
+            best = max(tracks, key=lambda t: _iou(t["last"], mask), default=None)
+            if best is not None and _iou(best["last"], mask) > 0.3 and k not in best["masks"]:
+                best["masks"][k], best["last"] = mask, mask
+                best["scores"].append(float(score))
+            else:
+                tracks.append({"masks": {k: mask}, "last": mask, "scores": [float(score)], "prompt": prompt})
+    out = []
+    H, W = view.hw
+    for j, t in enumerate(tracks):
+        masks = np.zeros((F, H, W), bool)
+        ks = sorted(t["masks"])
+        for a in range(F):  # hold each key frame's mask until the next key frame
+            prev = [k for k in ks if k <= a]
+            masks[a] = t["masks"][prev[-1] if prev else ks[0]]
+        c = Candidate(start_id + j, f"{t['prompt']}#{j}", masks, float(np.mean(t["scores"])), "sam3")
+        locate(view, c)
+        out.append(c)
+    return out
+
+
+def locate(view: DemoView, c: Candidate) -> None:
+    """Fill ``c.position`` [F, 3]: recorded pose, else median world point, else pixel centroid (pixels/H)."""
+    F = len(view.frames)
+    pose = view.poses.get(c.name)
+    if pose is not None and len(pose) == view.T:
+        c.position = np.asarray(pose[view.frames, :3], float)
+        c.valid = np.ones(F, bool)
+        c.world = True
+        return
+    pos = np.zeros((F, 3))
+    valid = np.zeros(F, bool)
+    world = view.depth is not None and view.K is not None and view.T_world is not None
+    H = view.hw[0]
+    for k in range(F):
+        m = c.masks[k]
+        if m.sum() < MIN_PIXELS:
+            continue
+        if world:
+            pts = view.world_points(k, m)
+            if pts is None or len(pts) == 0:
+                continue
+            pos[k] = np.median(pts, 0)
+        else:
+            ys, xs = np.nonzero(m)
+            pos[k] = (xs.mean() / H, ys.mean() / H, 0.0)
+        valid[k] = True
+    c.position, c.valid, c.world = pos, valid, world
+
+
+def candidate_motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
+    """Motion cue per candidate in [0, 1] (``rank.motion_scores`` on the key frames)."""
+    from mindvla.supervision.rank import motion_scores
+
+    if not cands:
+        return np.zeros(0)
+    pos = np.stack([c.position for c in cands])
+    valid = np.stack([c.valid for c in cands])
+    world = all(c.world for c in cands)
+    ee = view.ee[view.frames] if (world and view.ee is not None) else None
+    closed = view.closed[view.frames]
+    return motion_scores(pos, valid, ee, closed)
+
+
+def crops(view: DemoView, cands: list[Candidate], size: int = 224) -> np.ndarray:
+    """[C, size, size, 3] uint8 crop of each candidate at its first visible key frame (for CLIP)."""
+    import cv2
+
+    out = np.zeros((len(cands), size, size, 3), np.uint8)
+    H, W = view.hw
+    for j, c in enumerate(cands):
+        k = c.first_visible()
+        ys, xs = np.nonzero(c.masks[k])
+        if len(xs) == 0:
+            continue
+        pad = 4
+        y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, H)
+        x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, W)
+        out[j] = cv2.resize(np.ascontiguousarray(view.rgb[k, y0:y1, x0:x1]), (size, size),
+                            interpolation=cv2.INTER_LINEAR)
+    return out

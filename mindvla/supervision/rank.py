@@ -1,0 +1,174 @@
+"""Rank candidate instances for each target phrase (fixed, documented weights).
+
+    score = 0.45 * semantic + 0.10 * segmentation + 0.45 * motion
+
+* **semantic** in [0, 1]: CLIP image-text similarity of the candidate's crop and the phrase when a CLIP
+  teacher is given (min-max normalised over the candidates of that phrase); otherwise a lexical match of
+  phrase and instance name (``lexical_similarity``: the head noun counts 0.6, the modifiers 0.4, a small
+  synonym table maps phrase words to simulator names, e.g. "drawer" → "cabinet", "puck" → "obj";
+  each unmatched descriptive word of the name costs 0.1).
+* **segmentation** in [0, 1]: 1 for the recorded instance segmentation, the SAM 3 score otherwise.
+* **motion** in [0, 1]: how far the instance travels while the end effector is near it, full weight
+  while the gripper is closed and half while it is open (pushes, drawers), divided by the largest value
+  among the candidates (``motion_scores``). Among identical distractors (two black bowls) semantic and
+  segmentation scores tie, so the manipulated one wins by motion.
+
+A phrase that appears twice (two distinct entities: "both moka pots") takes the best candidate not
+already chosen for an earlier entity of the same phrase.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+WEIGHTS = {"semantic": 0.45, "segmentation": 0.10, "motion": 0.45}
+NEAR_M = 0.15  # end effector within this distance (m) of the instance counts as "near"
+OPEN_WEIGHT = 0.5  # motion while the gripper is open counts half
+
+# phrase word -> words that may stand for it in simulator instance names
+SYNONYMS: dict[str, tuple[str, ...]] = {
+    "drawer": ("cabinet", "drawer"), "cupboard": ("cabinet",), "door": ("door", "cabinet", "microwave"),
+    "stove": ("stove", "burner", "knob"), "burner": ("stove",), "cooker": ("stove",), "oven": ("stove",),
+    "pot": ("pot", "moka"), "pan": ("frypan", "pan"), "frying": ("frypan",), "fry": ("frypan",),
+    "mug": ("mug", "cup"), "cup": ("cup", "mug"), "white": ("white", "porcelain"),
+    "cookie": ("cookies",), "cookies": ("cookies",), "soup": ("soup",), "sauce": ("sauce",),
+    "rack": ("rack",), "shelf": ("shelf", "cabinet"), "caddy": ("caddy",), "tray": ("tray",),
+    "puck": ("obj", "puck"), "block": ("obj", "block", "cube"), "cube": ("obj", "cube"), "object": ("obj",),
+    "ball": ("ball", "bsktball", "obj"), "peg": ("peg", "obj"), "nut": ("nut", "obj", "asmbly"),
+    "button": ("button", "btn", "box"), "handle": ("handle",), "lever": ("lever",), "faucet": ("faucet",),
+    "window": ("window",), "lid": ("lid", "cap"), "bin": ("bin",), "basket": ("basket",),
+    "bottle": ("bottle",), "dressing": ("dressing",), "juice": ("juice",), "bowl": ("bowl",),
+    "plate": ("plate",), "book": ("book",), "microwave": ("microwave",), "ketchup": ("ketchup",),
+}
+GENERIC_HEADS = {"box", "bottle", "can", "carton", "jar", "pack", "packet", "container", "package", "object",
+                 "thing", "item", "tin", "bag"}  # "cream cheese box": the modifier names the object
+NAME_STOP = {"obj", "link", "body", "main", "base", "new", "libero", "akita", "bigger", "glazed", "rim",
+             "chefmate", "flat", "geom", "g"}
+
+
+def name_tokens(name: str) -> list[str]:
+    """'akita_black_bowl_1' -> ['akita', 'black', 'bowl']."""
+    return [t for t in re.split(r"[^a-z]+", name.lower()) if t]
+
+
+def lexical_similarity(phrase: str, name: str) -> float:
+    """Match of a target phrase and an instance name in [0, 1] (see the module docstring)."""
+    words = [w for w in re.split(r"[^a-z]+", phrase.lower()) if w and w != "and"]
+    if not words:
+        return 0.0
+    toks = name_tokens(name)
+    if not toks:
+        return 0.0
+
+    def hit(w: str) -> str | None:
+        for cand in (w, w.rstrip("s"), *SYNONYMS.get(w, ())):
+            for t in toks:
+                if t == cand or (len(cand) >= 4 and (t.startswith(cand) or cand.startswith(t) and len(t) >= 4)):
+                    return t
+        return None
+
+    head, mods = words[-1], words[:-1]
+    used: set[str] = set()
+    score = 0.0
+    h = hit(head)
+    if h is not None:
+        score += 0.6 if h == head or h == head.rstrip("s") else 0.5
+        used.add(h)
+    elif head in GENERIC_HEADS and mods and hit(mods[-1]) is not None:
+        score += 0.48
+        used.add(hit(mods[-1]))  # type: ignore[arg-type]
+    if mods:
+        m_hits = [hit(m) for m in mods]
+        score += 0.4 * sum(x is not None for x in m_hits) / len(mods)
+        used.update(x for x in m_hits if x)
+    elif h is not None:
+        score += 0.4
+    extra = [t for t in toks if t not in used and t not in NAME_STOP]
+    score -= 0.1 * len(extra)
+    return float(np.clip(score, 0.0, 1.0))
+
+
+def motion_scores(positions: np.ndarray, valid: np.ndarray, ee: np.ndarray | None,
+                  closed: np.ndarray | None, near_m: float = NEAR_M) -> np.ndarray:
+    """Per-candidate motion cue in [0, 1].
+
+    positions [C, T, 3] candidate positions per frame (world metres, or any common unit when ``ee`` is None),
+    valid [C, T] where the position is known, ee [T, 3] end-effector positions (None: no proximity gate),
+    closed [T] bool gripper closed (None: all steps count fully).
+    """
+    C, T = positions.shape[:2]
+    raw = np.zeros(C)
+    if T < 2:
+        return raw
+    w = np.ones(T - 1) if closed is None else np.where(np.asarray(closed[1:], bool), 1.0, OPEN_WEIGHT)
+    for c in range(C):
+        ok = valid[c, 1:] & valid[c, :-1]
+        step = np.linalg.norm(positions[c, 1:] - positions[c, :-1], axis=-1)
+        gate = np.ones(T - 1, bool)
+        if ee is not None:
+            gate = np.linalg.norm(positions[c, 1:] - ee[1:], axis=-1) < near_m
+            gate |= np.linalg.norm(positions[c, :-1] - ee[:-1], axis=-1) < near_m
+        raw[c] = float((step * w * gate * ok).sum())
+    top = raw.max()
+    return raw / top if top > 1e-6 else np.zeros(C)
+
+
+@dataclass
+class Ranked:
+    """The ranking of one phrase: candidates best first, with their score parts."""
+
+    phrase: str
+    scores: list[dict] = field(default_factory=list)  # {instance, name, score, semantic, segmentation, motion}
+    chosen: int | None = None  # instance id
+    why: str = ""
+
+
+def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids: list[int],
+         seg_scores: np.ndarray, motion: np.ndarray, semantic: np.ndarray | None = None) -> list[Ranked]:
+    """Choose one candidate instance per target.
+
+    names / instance_ids / seg_scores [C] / motion [C] describe the candidates; ``semantic`` [P, C] replaces
+    the lexical match (e.g. CLIP similarities). A repeated entity keeps its first choice; a repeated
+    phrase with a new entity takes the best candidate not yet chosen for that phrase.
+    """
+    C = len(names)
+    if C == 0:
+        return [Ranked(p, why="no candidate instances") for p in phrases]
+    out: list[Ranked] = []
+    by_entity: dict[int, Ranked] = {}
+    taken: dict[str, set[int]] = {}
+    for p, (phrase, ent) in enumerate(zip(phrases, entities, strict=True)):
+        if ent in by_entity:
+            out.append(by_entity[ent])
+            continue
+        if semantic is not None:
+            sem = np.asarray(semantic[p], np.float64)
+            lo, hi = sem.min(), sem.max()
+            sem = (sem - lo) / (hi - lo) if hi - lo > 1e-9 else np.ones(C)
+        else:
+            sem = np.array([lexical_similarity(phrase, n) for n in names])
+        total = (WEIGHTS["semantic"] * sem + WEIGHTS["segmentation"] * np.asarray(seg_scores, float)
+                 + WEIGHTS["motion"] * np.asarray(motion, float))
+        order = np.argsort(-total, kind="stable")
+        r = Ranked(phrase, [{"instance": int(instance_ids[c]), "name": names[c], "score": round(float(total[c]), 4),
+                             "semantic": round(float(sem[c]), 4), "segmentation": round(float(seg_scores[c]), 4),
+                             "motion": round(float(motion[c]), 4)} for c in order])
+        excl = taken.setdefault(phrase, set())
+        for c in order:
+            if int(instance_ids[c]) not in excl:
+                r.chosen = int(instance_ids[c])
+                excl.add(r.chosen)
+                parts = r.scores[int(np.nonzero(order == c)[0][0])]
+                runner = [s for s in r.scores if s["instance"] != r.chosen]
+                margin = parts["score"] - runner[0]["score"] if runner else parts["score"]
+                key = max(("semantic", "motion"), key=lambda k: parts[k] - (runner[0][k] if runner else 0))
+                r.why = (f"{parts['name']}: score {parts['score']:.3f} (semantic {parts['semantic']:.2f}, "
+                         f"motion {parts['motion']:.2f}); margin {margin:.3f} over "
+                         f"{runner[0]['name'] if runner else 'none'}, decided by {key}")
+                break
+        by_entity[ent] = r
+        out.append(r)
+    return out

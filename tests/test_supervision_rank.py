@@ -1,0 +1,98 @@
+"""Ranking: lexical semantics, and the manipulated instance wins among identical distractors by motion."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mindvla.supervision.candidates import Candidate, DemoView, candidate_motion, recorded_candidates
+from mindvla.supervision.rank import WEIGHTS, lexical_similarity, motion_scores, rank
+
+
+def test_weights_fixed_and_sum_to_one() -> None:
+    assert abs(sum(WEIGHTS.values()) - 1.0) < 1e-9
+
+
+def test_lexical_prefers_the_named_instance() -> None:
+    names = ["akita_black_bowl_1", "white_bowl_1", "plate_1", "porcelain_mug_1", "white_yellow_mug_1",
+             "cream_cheese_1", "cookies_1", "wine_bottle_1", "wine_rack_1", "wooden_cabinet_1", "flat_stove_1"]
+    best = {p: names[int(np.argmax([lexical_similarity(p, n) for n in names]))] for p in
+            ["black bowl", "white mug", "yellow and white mug", "cream cheese box", "cookie box",
+             "wine bottle", "top drawer", "stove", "plate"]}
+    assert best == {"black bowl": "akita_black_bowl_1", "white mug": "porcelain_mug_1",
+                    "yellow and white mug": "white_yellow_mug_1", "cream cheese box": "cream_cheese_1",
+                    "cookie box": "cookies_1", "wine bottle": "wine_bottle_1", "top drawer": "wooden_cabinet_1",
+                    "stove": "flat_stove_1", "plate": "plate_1"}
+    assert lexical_similarity("puck", "obj") > 0.5 and lexical_similarity("ketchup", "plate_1") == 0.0
+
+
+def _two_bowls_demo(moved: int, T: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions [3, T, 3] of bowl_1, bowl_2, plate; the gripper closes on bowl `moved` and carries it."""
+    pos = np.zeros((3, T, 3))
+    pos[0, :] = (0.0, 0.0, 0.0)
+    pos[1, :] = (0.3, 0.0, 0.0)
+    pos[2, :] = (0.0, 0.4, 0.0)
+    ee = np.zeros((T, 3))
+    ee[:10] = np.linspace((0.2, 0.2, 0.3), pos[moved, 0] + (0, 0, 0.05), 10)
+    carry = np.linspace(pos[moved, 0], pos[2, 0] + (0, 0, 0.05), 20)
+    pos[moved, 10:30] = carry
+    pos[moved, 30:] = carry[-1]
+    ee[10:30] = carry + (0, 0, 0.05)
+    ee[30:] = carry[-1] + (0, 0, 0.15)
+    closed = np.zeros(T, bool)
+    closed[10:30] = True
+    # the gripper also passes over the other bowl (near it) with the gripper open, without moving it
+    return pos, ee, closed
+
+
+def test_moved_instance_wins_among_identical_distractors() -> None:
+    for moved in (0, 1):
+        pos, ee, closed = _two_bowls_demo(moved)
+        mot = motion_scores(pos, np.ones(pos.shape[:2], bool), ee, closed)
+        assert mot[moved] == 1.0 and mot[1 - moved] == 0.0 and mot[2] == 0.0
+        names = ["akita_black_bowl_1", "akita_black_bowl_2", "plate_1"]
+        r = rank(["black bowl"], [0], names, [11, 12, 13], np.ones(3), mot)[0]
+        assert r.chosen == [11, 12][moved]
+        assert "motion" in r.why
+        assert r.scores[0]["semantic"] == r.scores[1]["semantic"]
+
+
+def test_motion_needs_the_gripper_near() -> None:
+    pos, ee, closed = _two_bowls_demo(0)
+    pos[1, 20:] += (0.0, 0.2, 0.0)  # the distractor jumps while the gripper is far away (e.g. a knock)
+    mot = motion_scores(pos, np.ones(pos.shape[:2], bool), ee, closed)
+    assert mot[0] == 1.0 and mot[1] == 0.0
+
+
+def test_repeated_phrase_takes_distinct_instances() -> None:
+    names = ["moka_pot_1", "moka_pot_2", "flat_stove_1"]
+    mot = np.array([1.0, 0.8, 0.0])
+    rs = rank(["moka pot", "moka pot"], [0, 1], names, [1, 2, 3], np.ones(3), mot)
+    assert [r.chosen for r in rs] == [1, 2]
+    rs = rank(["bowl", "bowl"], [0, 0], ["bowl_1", "bowl_2"], [1, 2], np.ones(2), np.array([0.2, 1.0]))
+    assert rs[0].chosen == rs[1].chosen == 2
+
+
+def test_clip_semantic_overrides_lexical() -> None:
+    sem = np.array([[0.1, 0.9]])
+    r = rank(["thing"], [0], ["a_1", "b_1"], [1, 2], np.ones(2), np.zeros(2), semantic=sem)[0]
+    assert r.chosen == 2
+
+
+def test_recorded_candidates_and_motion_from_segmentation() -> None:
+    """Two identical instances in a synthetic segmentation; one moves in the image while the gripper is closed."""
+    F, H, W = 12, 32, 32
+    seg = np.zeros((F, H, W), np.int32)
+    for k in range(F):
+        seg[k, 4:8, 4:8] = 2  # static bowl
+        x = 20 - k  # moving bowl
+        seg[k, 20:24, x:x + 4] = 3
+        seg[k, 28:32, :] = 1  # table
+    names = {0: "background", 1: "table", 2: "akita_black_bowl_1", 3: "akita_black_bowl_2"}
+    view = DemoView(path=None, name="demo_0", T=F, frames=np.arange(F), rgb=np.zeros((F, H, W, 3), np.uint8),  # type: ignore[arg-type]
+                    depth=None, seg=seg, ee=None, closed=np.ones(F, bool), poses={}, K=None, T_world=None,
+                    instance_names=names)
+    cands = recorded_candidates(view)
+    assert [c.name for c in cands] == ["akita_black_bowl_1", "akita_black_bowl_2"]
+    assert isinstance(cands[0], Candidate)
+    mot = candidate_motion(view, cands)
+    assert mot[1] == 1.0 and mot[0] == 0.0
