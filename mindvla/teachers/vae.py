@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mindvla.teachers.vggt import TeacherLoadError
+from mindvla.teachers.vggt import TeacherLoadError, load_failure
 
 
 class SDVAE:
@@ -58,6 +58,5 @@ def load_vae(path: str | Path, latent_grid: int = 28, device: str = "cpu") -> SD
     try:
         vae = AutoencoderKL.from_pretrained(str(path), subfolder=sub, local_files_only=True)
     except Exception as e:  # noqa: BLE001 - whatever diffusers raises, it is the user's directory
-        msg = str(e).strip().split("\n")[0][:200]
-        raise TeacherLoadError(f"{path}: not a diffusers AutoencoderKL directory ({type(e).__name__}: {msg})") from None
+        raise load_failure(path, "diffusers AutoencoderKL directory", e) from None
     return SDVAE(vae, latent_grid, device, name=f"sd-vae:{path}")

@@ -35,6 +35,12 @@ class TeacherLoadError(UserError):
     """A teacher path that does not load; the message names the path and what failed."""
 
 
+def load_failure(path: str | Path, what: str, e: Exception) -> TeacherLoadError:
+    """One-line error for a teacher directory that ``from_pretrained`` could not load."""
+    msg = str(e).strip().split("\n")[0][:200]
+    return TeacherLoadError(f"{path}: not a {what} ({type(e).__name__}: {msg})")
+
+
 @dataclass
 class VGGTConfig:
     """Aggregator hyper-parameters; ``official()`` is facebook/VGGT-1B, ``tiny()`` is for tests."""
