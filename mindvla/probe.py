@@ -32,10 +32,13 @@ run's rows), ``<out>/layerwise_folds.csv`` (every fold), ``<out>/layerwise.png``
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -255,3 +258,330 @@ def mask_target_phrase(instruction: str, phrase: str, replacement: str = CONTROL
         return instruction
     pattern = r"\b(?:(?:the|a|an)\s+)?" + r"\s+".join(re.escape(w) for w in core.split()) + r"\b"
     return re.sub(pattern, replacement, instruction, count=1, flags=re.I)
+
+
+# ---------------------------------------------------------------- samples: demo frames and their targets
+
+
+@dataclass
+class ProbeEpisode:
+    task: str
+    demo: str
+    language: str
+    control_language: str  # the target phrase replaced by CONTROL_PHRASE
+    images: np.ndarray  # [n_cams, T, s, s, 3] uint8
+    raw_state: np.ndarray  # [T, S]
+    frames: np.ndarray  # [n] frame indices used as samples
+    labels: np.ndarray  # [n] object index of each sample
+
+
+@dataclass
+class ProbeSamples:
+    """The probe's frames: episodes, per-sample object labels, object names and descriptors."""
+
+    episodes: list[ProbeEpisode]
+    objects: list[str]  # K object names
+    descriptors: np.ndarray  # [K, J * D]
+
+    @property
+    def labels(self) -> np.ndarray:
+        return np.concatenate([ep.labels for ep in self.episodes])
+
+    @property
+    def n_frames(self) -> int:
+        return int(sum(len(ep.frames) for ep in self.episodes))
+
+
+def object_name(store: Any, target_id: str) -> str:
+    """The object a target is (targets of several tasks naming one instance are one object)."""
+    info = store.index["targets"].get(target_id, {})
+    for key in ("object", "name", "instance_name", "instance"):
+        if isinstance(info.get(key), str) and info[key]:
+            return info[key]
+    return target_id
+
+
+def target_phrase(store: Any, task: str, index: int, target_id: str) -> str | None:
+    """The instruction phrase naming target ``index`` of ``task`` (task ``phrases`` or target ``phrase``)."""
+    phrases = store.task(task).get("phrases")
+    if isinstance(phrases, list) and index < len(phrases) and isinstance(phrases[index], str):
+        return phrases[index]
+    info = store.index["targets"].get(target_id, {})
+    return info.get("phrase") if isinstance(info.get("phrase"), str) else None
+
+
+def collect_samples(demo_dir: str | Path, supervision: str | Path, cameras: Sequence[str], image_size: int,
+                    target: str = "first", stride: int = 2, demos_per_task: int | None = 10,
+                    max_frames_per_object: int | None = 400, seed: int = 0) -> ProbeSamples:
+    """The suite's demo frames whose active target is the task's first (``"active"``: any) target.
+
+    Demos that fail the phase-consistency check (or lack an assignment) are skipped. Frames are every
+    ``stride``-th step; an object with more than ``max_frames_per_object`` frames keeps an evenly
+    spaced subset. Each object's descriptor is the mean of its targets' ``descriptor(geo)``.
+    """
+    from mindvla.data.dataset import resize_images
+    from mindvla.data.hdf5 import STATE_KEYS, DemoFile, list_demo_files
+    from mindvla.supervision.store import SupervisionStore
+
+    if target not in ("first", "active"):
+        raise ProbeError(f"target must be 'first' or 'active', got {target!r}")
+    if stride < 1:
+        raise ProbeError(f"stride must be >= 1, got {stride}")
+    store = SupervisionStore(supervision)
+    objects: dict[str, list[str]] = {}  # object name -> target ids
+    raw: list[tuple[str, str, str, str, np.ndarray, np.ndarray, np.ndarray, list[str]]] = []
+    for path in list_demo_files(demo_dir):
+        task = path.stem
+        if not store.has(task) or not store.targets(task):
+            continue
+        tids = store.targets(task)
+        phrase = target_phrase(store, task, 0, tids[0])
+        with DemoFile(path) as f:
+            language = f.language
+            control = mask_target_phrase(language, phrase) if phrase else language
+            for name in f.demo_names()[:demos_per_task]:
+                if not store.phase_ok(task, name):
+                    continue
+                try:
+                    m = store.assignment(task, name)
+                except UserError:
+                    continue
+                steps = np.arange(0, len(m), stride)
+                keep = steps[m[steps] == 0] if target == "first" else steps[m[steps] >= 0]
+                if not len(keep):
+                    continue
+                g = f.data[name]
+                imgs = np.stack([resize_images(np.asarray(f.require(name, f"obs/{c}")), image_size) for c in cameras])
+                state = np.concatenate([np.asarray(g["obs"][k]).reshape(len(m), -1) for k in STATE_KEYS], -1)
+                idx = m[keep]
+                names = [object_name(store, tids[int(i)]) for i in idx]
+                for i in np.unique(idx):
+                    objects.setdefault(object_name(store, tids[int(i)]), [])
+                    if tids[int(i)] not in objects[object_name(store, tids[int(i)])]:
+                        objects[object_name(store, tids[int(i)])].append(tids[int(i)])
+                raw.append((task, name, language, control, imgs, state.astype(np.float32), keep, names))
+    if not raw:
+        raise ProbeError(f"{supervision}: no demo frame of {demo_dir} has an active target to probe")
+    order = sorted(objects)
+    if len(order) < 3:
+        raise ProbeError(f"{supervision}: the probe needs at least 3 distinct target objects, the demos have "
+                         f"{len(order)} ({', '.join(order)})")
+    index = {o: k for k, o in enumerate(order)}
+    Y = np.stack([np.mean([descriptor(store.geo_canonical(t)) for t in objects[o]], 0) for o in order])
+    episodes = [ProbeEpisode(task, name, lang, ctl, imgs, state, keep, np.array([index[n] for n in names]))
+                for task, name, lang, ctl, imgs, state, keep, names in raw]
+    if max_frames_per_object:
+        _cap_frames(episodes, len(order), max_frames_per_object)
+    return ProbeSamples([ep for ep in episodes if len(ep.frames)], order, Y)
+
+
+def _cap_frames(episodes: list[ProbeEpisode], K: int, cap: int) -> None:
+    """Keep an evenly spaced subset of at most ``cap`` frames per object (in episode order)."""
+    for k in range(K):
+        pos = [(e, i) for e, ep in enumerate(episodes) for i in np.flatnonzero(ep.labels == k)]
+        if len(pos) <= cap:
+            continue
+        keep = {pos[j] for j in np.linspace(0, len(pos) - 1, cap).round().astype(int)}
+        for e, ep in enumerate(episodes):
+            sel = np.array([ep.labels[i] != k or (e, i) in keep for i in range(len(ep.frames))], bool)
+            ep.frames, ep.labels = ep.frames[sel], ep.labels[sel]
+
+
+# ---------------------------------------------------------------- features: mean visual token per layer
+
+
+def visual_token_means(model: Any, batch: dict[str, Any]) -> Any:
+    """``[B, n_layer, E]``: per block output, the mean of the last window step's visual tokens.
+
+    Visual tokens are the camera latents and CLS tokens of ``step_layout``'s ``visual`` slice, the tokens
+    L_geo pools; block j's output is ``hidden_states[j + 1]``.
+    """
+    import torch
+
+    with torch.no_grad():
+        out = model(batch, heads=False)
+    B, T = batch["images"].shape[:2]
+    S, vis = model.tokens_per_step, model.slices["visual"]
+    return torch.stack([h.view(B, T, S, -1)[:, -1, vis].float().mean(1) for h in out.hidden_states[1:]], 1)
+
+
+def _windows(policy: Any, ep: ProbeEpisode, frames: np.ndarray, control: bool) -> dict[str, Any]:
+    """The model inputs for the windows ending at ``frames`` of ``ep`` (as in training and the policy)."""
+    import torch
+
+    T = policy.config.model.history
+    steps = frames[:, None] - T + 1 + np.arange(T)[None]  # [n, T]
+    valid = steps >= 0
+    steps = np.maximum(steps, 0)
+    imgs = torch.from_numpy(ep.images[:, steps]).permute(1, 2, 0, 5, 3, 4).float().div_(255.0)  # [n, T, C, 3, s, s]
+    state = torch.from_numpy(policy.stats.state.normalize(ep.raw_state)[steps]).float()
+    ids, mask = policy.tokenizer.encode([ep.control_language if control else ep.language],
+                                        policy.config.model.max_text_tokens)
+    n = len(frames)
+    batch = {"images": imgs, "state": state, "valid": torch.from_numpy(valid),
+             "text": ids.expand(n, -1), "text_mask": mask.expand(n, -1)}
+    return {k: v.to(policy.device) for k, v in batch.items()}
+
+
+def extract_features(policy: Any, samples: ProbeSamples, control: bool = False, batch_size: int = 32) -> np.ndarray:
+    """``[N, n_layer, E]`` float32 features of every sample (frozen model, eval mode, no gradients)."""
+    from tqdm import tqdm
+
+    model = policy.model.eval()
+    feats = []
+    total = samples.n_frames
+    with tqdm(total=total, desc="probe features" + (" (control)" if control else ""), unit="frame",
+              disable=None, leave=False) as bar:
+        for ep in samples.episodes:
+            for i in range(0, len(ep.frames), batch_size):
+                fr = ep.frames[i:i + batch_size]
+                feats.append(visual_token_means(model, _windows(policy, ep, fr, control)).cpu().numpy())
+                bar.update(len(fr))
+    return np.concatenate(feats, 0).astype(np.float32)
+
+
+# ---------------------------------------------------------------- the command
+
+
+ROW_FIELDS = ("run", "condition", "layer", "aligned", "decodability", "decodability_sem", "retrieval",
+              "retrieval_sem", "chance", "ceiling", "alpha", "n_objects", "n_frames")
+FOLD_FIELDS = ("run", "condition", "layer", "held_out", "decodability", "retrieval", "alpha", "ceiling")
+
+
+def run_labels(run_dirs: Sequence[str | Path]) -> list[str]:
+    """Short unique names: the run dir's name, with its parent's where two names collide."""
+    paths = [Path(r).resolve() for r in run_dirs]
+    names = [p.name for p in paths]
+    return [f"{p.parent.name}/{p.name}" if names.count(p.name) > 1 else p.name for p in paths]
+
+
+def probe_run(run_dir: str | Path, demos: str | Path, supervision: str | Path, *, label: str | None = None,
+              device: str = "cpu", samples: ProbeSamples | None = None, target: str = "first", stride: int = 2,
+              demos_per_task: int | None = 10, max_frames_per_object: int | None = 400, alpha: float | None = None,
+              batch_size: int = 32) -> tuple[list[dict[str, Any]], list[dict[str, Any]], ProbeSamples]:
+    """Probe one run's frozen model in both conditions: (rows per condition and layer, fold rows, samples)."""
+    from mindvla.policy import load_policy
+
+    policy = load_policy(run_dir, device=device)
+    m = policy.config.model
+    if samples is None:
+        samples = collect_samples(demos, supervision, m.cameras, m.image_size, target=target, stride=stride,
+                                  demos_per_task=demos_per_task, max_frames_per_object=max_frames_per_object)
+    label = label or Path(run_dir).name
+    aligned = set(m.align_layers) if policy.config.objective.use_geo else set()
+    labels = samples.labels
+    rows, folds = [], []
+    for condition in CONDITIONS:
+        feats = extract_features(policy, samples, control=condition == "control", batch_size=batch_size)
+        for r in probe_layers(feats, labels, samples.descriptors, alpha=alpha):
+            rows.append({"run": label, "condition": condition, "layer": r.layer, "aligned": int(r.layer in aligned),
+                         "decodability": r.decodability, "decodability_sem": r.decodability_sem,
+                         "retrieval": r.retrieval, "retrieval_sem": r.retrieval_sem, "chance": r.chance,
+                         "ceiling": r.ceiling, "alpha": r.alpha, "n_objects": r.n_objects, "n_frames": r.n_frames})
+            for f in r.folds:
+                folds.append({"run": label, "condition": condition, "layer": r.layer,
+                              "held_out": samples.objects[f["held_out"]], "decodability": f["decodability"],
+                              "retrieval": f["retrieval"], "alpha": f["alpha"], "ceiling": f["ceiling"]})
+    return rows, folds, samples
+
+
+def probe_layerwise(runs: Sequence[str | Path], suite: str, demos: str | Path, supervision: str | Path,
+                    out: str | Path | None = None, *, device: str = "cpu", target: str = "first", stride: int = 2,
+                    demos_per_task: int | None = 10, max_frames_per_object: int | None = 400,
+                    alpha: float | None = None, batch_size: int = 32) -> dict[str, Path]:
+    """``mindvla probe layerwise``: probe every run, write the CSVs and the figure; returns their paths.
+
+    ``out`` defaults to ``RUN/probe/<suite>`` for a single run.
+    """
+    from mindvla.runs import atomic_write_text
+
+    if not runs:
+        raise ProbeError("no runs to probe")
+    if out is None:
+        if len(runs) > 1:
+            raise ProbeError("probing several runs needs --out DIR")
+        out = Path(runs[0]) / "probe" / suite
+    out = Path(out)
+    labels = run_labels(runs)
+    rows: list[dict[str, Any]] = []
+    folds: list[dict[str, Any]] = []
+    cache: dict[tuple[Any, ...], ProbeSamples] = {}
+    paths: dict[str, Path] = {}
+    for run, label in zip(runs, labels):
+        from mindvla.config import load_config
+
+        m = load_config(Path(run) / "config.json").model
+        key = (tuple(m.cameras), m.image_size)
+        r_rows, r_folds, samples = probe_run(
+            run, demos, supervision, label=label, device=device, samples=cache.get(key), target=target,
+            stride=stride, demos_per_task=demos_per_task, max_frames_per_object=max_frames_per_object,
+            alpha=alpha, batch_size=batch_size)
+        cache[key] = samples
+        rows += r_rows
+        folds += r_folds
+        paths[label] = out / f"{label.replace('/', '_')}.csv"
+        atomic_write_text(paths[label], _csv(r_rows, ROW_FIELDS))
+    paths["csv"] = out / "layerwise.csv"
+    paths["folds"] = out / "layerwise_folds.csv"
+    paths["png"] = out / "layerwise.png"
+    atomic_write_text(paths["csv"], _csv(rows, ROW_FIELDS))
+    atomic_write_text(paths["folds"], _csv(folds, FOLD_FIELDS))
+    plot_layerwise(rows, paths["png"], title=f"{suite}: {len(samples.objects)} objects, leave-one-object-out")
+    return paths
+
+
+def _csv(rows: Sequence[dict[str, Any]], fields: Sequence[str]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fields, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items() if k in fields})
+    return buf.getvalue()
+
+
+def plot_layerwise(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -> Path:
+    """Two panels (decodability, retrieval by layer): one colour per run, dashed = control, bands = +-1 s.e.m.,
+    stars on the layers aligned by L_geo, a dotted line at retrieval chance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    from mindvla.runs import atomic_path
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    runs = list(dict.fromkeys(r["run"] for r in rows))
+    colours = plt.get_cmap("tab10")
+    panels = (("decodability", "geometry decodability (centred cosine)"),
+              ("retrieval", "target association (top-1 retrieval)"))
+    for ax, (metric, ylabel) in zip(axes, panels):
+        for i, run in enumerate(runs):
+            for condition, style in zip(CONDITIONS, ("-", "--")):
+                rs = sorted((r for r in rows if r["run"] == run and r["condition"] == condition),
+                            key=lambda r: r["layer"])
+                if not rs:
+                    continue
+                x = np.array([r["layer"] for r in rs])
+                y = np.array([r[metric] for r in rs])
+                e = np.nan_to_num(np.array([r[f"{metric}_sem"] for r in rs]))
+                name = run if condition == "instruction" else f"{run} (target masked)"
+                ax.plot(x, y, style, color=colours(i % 10), label=name)
+                ax.fill_between(x, y - e, y + e, color=colours(i % 10), alpha=0.15, linewidth=0)
+                star = np.array([bool(r["aligned"]) for r in rs])
+                if condition == "instruction" and star.any():
+                    ax.plot(x[star], y[star], "*", color=colours(i % 10), markersize=11)
+        if metric == "retrieval" and rows:
+            ax.axhline(rows[0]["chance"], color="grey", linestyle=":", linewidth=1, label="chance")
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+        ax.set_xlabel("layer (block index)")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title + "  (* = layer aligned by L_geo)")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return path

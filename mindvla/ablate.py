@@ -1,0 +1,580 @@
+"""The ablation grid (the seed's Table III): train every variant the same way, evaluate all on one plan.
+
+    mindvla ablate --suite libero_object --variants A0,A1,A2,A3,A4,A5,A6,TC --preset tiny \\
+        --demos demos/libero_object --supervision supervision/libero_object --out results/ablation
+
+Layout of ``OUT``::
+
+    grid.json                     what the grid is (suites, preset, --set overrides, init, eval plan);
+                                  a resumed call must agree (variants may be added)
+    plan_<suite>.jsonl            the evaluation plan every variant runs (identical episodes)
+    runs/<variant>/               one run dir per variant (one suite); runs/<suite>/<variant>/ (several)
+        eval/<suite>/episodes.jsonl
+    ablation.csv, ablation.md     the table: ID, configuration, L_tri, VGGT target, per suite, Avg
+    ablation_paired.csv           exact McNemar tests A3 vs A2, A5 vs A4, A6 vs A5 on identical episodes
+
+Every variant is ``make_config(preset, variant, overrides)``: same backbone, object queries, seed,
+base objective (L_act, L_pred, L_dyn) and optimiser; only the switches in ``config.VARIANTS`` differ.
+With the same ``train.seed`` and one architecture the variants also start from identical weights;
+``--init CKPT`` starts every one from a given checkpoint instead. Resuming skips trained variants
+(last checkpoint at ``train.steps``) and finished episodes (``episodes.jsonl``); an interrupted run
+continues from its last checkpoint. ``--jobs N`` trains/evaluates N variants at once in spawned
+processes, fewer where the free memory does not hold N.
+
+Success rates carry 95% Wilson intervals; ``Avg`` pools the episodes of the success-rate suites (the
+mean of the suite rates when every suite has the same n). CALVIN-style chains report the average
+number of completed subtasks (95% normal interval) and stay out of ``Avg``; their paired test uses
+"completed the whole chain".
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import io
+import json
+import math
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mindvla import config as C
+from mindvla.errors import UsageError, UserError
+from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint, read_json
+
+# The paired comparisons of the seed's §IV-C: (variant, reference).
+PAIRS: tuple[tuple[str, str], ...] = (("A3", "A2"), ("A5", "A4"), ("A6", "A5"))
+GEO_TARGET_LABELS = {"canonical": "canonical views", "scene": "scene frame", "crop": "target crop"}
+GRID_FILE = "grid.json"
+
+
+class AblateError(UserError):
+    """A grid directory or request that cannot be used; one line for the user."""
+
+
+@dataclass
+class GridSpec:
+    """Everything that decides a grid's runs and plans (saved as ``grid.json``)."""
+
+    suites: list[str]
+    variants: list[str]
+    preset: str = "tiny"
+    overrides: list[str] = field(default_factory=list)  # --set key=value, applied to every variant
+    init: str | None = None  # checkpoint every variant starts from (None: identical seeded init)
+    tasks: list[str] | None = None  # evaluate only these tasks (None: the suite's tasks)
+    protocol: str = "dreamvla"
+    rollouts_per_task: int | None = None
+    chains: int | None = None
+    seed: int = 0  # evaluation plan seed
+
+    def same_grid(self) -> dict[str, Any]:
+        """The fields a resumed grid must share (everything but the variant list)."""
+        d = asdict(self)
+        d.pop("variants")
+        return d
+
+
+# ---------------------------------------------------------------- variants
+
+
+def variant_config(variant: str, preset: str = "tiny", overrides: Sequence[str] = ()) -> C.Config:
+    """The config of one grid cell: ``make_config(preset, variant, overrides)``."""
+    if variant not in C.VARIANTS:
+        raise UsageError(f"unknown variant {variant!r}; valid: {', '.join(C.VARIANTS)}")
+    return C.make_config(preset, variant, list(overrides))
+
+
+def parse_variants(text: str) -> list[str]:
+    """``"A0,A6"`` -> ``["A0", "A6"]`` (order kept, duplicates an error, unknown names an error)."""
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    if not names:
+        raise UsageError("--variants is empty")
+    unknown = [v for v in names if v not in C.VARIANTS]
+    if unknown:
+        raise UsageError(f"unknown variant(s) {', '.join(unknown)}; valid: {', '.join(C.VARIANTS)}")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--variants lists a variant twice: {text}")
+    return names
+
+
+def vggt_target_label(cfg: C.Config) -> str:
+    """The table's "VGGT target" cell: what L_geo aligns to ("—" without L_geo)."""
+    o = cfg.objective
+    if not o.use_geo:
+        return "—"
+    label = GEO_TARGET_LABELS[o.geo_target]
+    return label if o.temporal_assignment else f"{label}, first target"
+
+
+def run_dir_for(out: str | Path, suite: str, variant: str, n_suites: int) -> Path:
+    """``OUT/runs/<variant>`` for a one-suite grid, ``OUT/runs/<suite>/<variant>`` for several."""
+    base = Path(out) / "runs"
+    return base / variant if n_suites == 1 else base / suite / variant
+
+
+def eval_dir_for(run_dir: Path, suite: str) -> Path:
+    return run_dir / "eval" / suite
+
+
+def _suite_dir(root: str | Path, suite: str, n_suites: int, what: str) -> Path:
+    """``root/<suite>`` when it exists, else ``root`` itself (one-suite grids only)."""
+    root = Path(root)
+    if (root / suite).is_dir():
+        return root / suite
+    if n_suites == 1:
+        if not root.is_dir():
+            raise AblateError(f"{root}: no such {what} directory")
+        return root
+    raise AblateError(f"{root}: no {suite}/ {what} directory (a grid over several suites reads "
+                      f"{what} from <dir>/<suite>/)")
+
+
+# ---------------------------------------------------------------- grid.json
+
+
+def _load_or_write_grid(out: Path, spec: GridSpec) -> GridSpec:
+    path = out / GRID_FILE
+    if path.exists():
+        old = read_json(path, "grid file")
+        try:
+            prev = GridSpec(**old)
+        except TypeError as e:
+            raise AblateError(f"{path}: not a grid file ({e})") from None
+        a, b = prev.same_grid(), spec.same_grid()
+        bad = [k for k in a if a[k] != b[k]]
+        if bad:
+            items = "; ".join(f"{k}: grid has {a[k]!r}, given {b[k]!r}" for k in bad)
+            raise AblateError(f"{path}: this --out holds another grid ({items}); use another --out")
+        spec.variants = prev.variants + [v for v in spec.variants if v not in prev.variants]
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, asdict(spec))
+    return spec
+
+
+# ---------------------------------------------------------------- one cell: train + evaluate
+
+
+def _trained(run_dir: Path, steps: int) -> bool:
+    ckpt = latest_checkpoint(run_dir) if (run_dir / "last").exists() else None
+    if ckpt is None:
+        return False
+    state = read_json(ckpt / "state.json", "checkpoint state")
+    return int(state.get("step", 0)) >= steps
+
+
+def train_cell(cfg: C.Config, demos: Path, supervision: Path | None, run_dir: Path, init: str | None = None) -> Path:
+    """Train one variant into ``run_dir`` unless it is already trained; resumes an interrupted run."""
+    from mindvla.train import train
+
+    if _trained(run_dir, cfg.train.steps):
+        saved = C.load_config(run_dir / "config.json")
+        d = C.diff(saved, cfg)
+        if d:
+            raise AblateError(f"{run_dir / 'config.json'}: trained with another config ({', '.join(d)}); "
+                              "use another --out")
+        return latest_checkpoint(run_dir)
+    resume = (run_dir / "config.json").exists()
+    kwargs: dict[str, Any] = {}
+    if init is not None:
+        if "init" not in inspect.signature(train).parameters:
+            raise AblateError("--init: this build's mindvla.train.train has no init checkpoint support")
+        kwargs["init"] = init
+    return train(cfg, demos, run_dir, supervision=supervision, resume=resume, **kwargs)
+
+
+def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
+    from mindvla.evaluation.protocols import build_plan
+
+    return build_plan(suite, tasks=spec.tasks, protocol=spec.protocol, rollouts_per_task=spec.rollouts_per_task,
+                      chains=spec.chains if suite == "chains" else None, seed=spec.seed)
+
+
+def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
+                  device: str | None = None) -> Path:
+    """Run ``plan`` for the run's last checkpoint into ``run_dir/eval/<suite>`` (finished episodes kept)."""
+    from mindvla.evaluation import protocols
+    from mindvla.evaluation.rollout import make_policy, run_plan
+
+    out_dir = eval_dir_for(run_dir, suite)
+    policy = make_policy(run=str(run_dir), device=device or ("cuda" if _cuda() else "cpu"))
+    run_plan(policy, suite, plan, out_dir, plan_hash=protocols.plan_hash(plan), full_plan=plan, workers=workers)
+    _write_eval_tables(out_dir, suite)
+    return out_dir
+
+
+def _write_eval_tables(out_dir: Path, suite: str) -> None:
+    """The evaluation folder's own ``summary.json`` / ``table.csv`` / ``table.md`` (eval's writer)."""
+    from mindvla.evaluation.rollout import read_episodes
+    from mindvla.evaluation.tables import write_tables as write_eval_tables
+
+    write_eval_tables(out_dir, read_episodes(out_dir))
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def run_cell(spec_d: dict[str, Any], suite: str, variant: str, demos: str, supervision: str | None, out: str,
+             workers: int, threads: int = 0) -> dict[str, Any]:
+    """Train and evaluate one (suite, variant); the unit a ``--jobs`` process runs."""
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    spec = GridSpec(**spec_d)
+    cfg = variant_config(variant, spec.preset, spec.overrides)
+    run_dir = run_dir_for(out, suite, variant, len(spec.suites))
+    train_cell(cfg, Path(demos), Path(supervision) if supervision else None, run_dir, spec.init)
+    plan = plan_for(spec, suite)
+    eval_dir = evaluate_cell(run_dir, suite, plan, workers=workers)
+    return {"suite": suite, "variant": variant, "run_dir": str(run_dir), "eval_dir": str(eval_dir)}
+
+
+# ---------------------------------------------------------------- memory and parallel jobs
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory free for new jobs (GPU when training on one, else MemAvailable), or None."""
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            return int(torch.cuda.mem_get_info()[0])
+    except Exception:  # noqa: BLE001 - no usable GPU: fall back to host memory
+        pass
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def job_memory(cfg: C.Config, demos: Path) -> int:
+    """A rough per-job memory need in bytes: AdamW training state, activations and the demo images."""
+    m = cfg.model
+    E, L = m.n_embd, m.n_layer
+    params = 12 * L * E * E + 4 * m.dit_layers * m.dit_width ** 2 * 3 + 2_000_000
+    tokens = cfg.train.batch_size * m.history * (2 + len(m.cameras) * (m.n_resampler_latents + 1) +
+                                                 m.n_dream_queries + m.n_object_queries + m.n_action_queries)
+    activations = tokens * E * L * 16 * 4
+    images = 0
+    try:
+        import h5py
+
+        from mindvla.data.hdf5 import list_demo_files
+
+        for p in list_demo_files(demos):
+            with h5py.File(p, "r") as f:
+                for g in f["data"].values():
+                    images += int(g["actions"].shape[0]) * len(m.cameras) * m.image_size ** 2 * 3
+    except (UserError, OSError, KeyError):
+        pass
+    return int(16 * params + activations + 2 * images + (1 << 30))
+
+
+def plan_jobs(requested: int, n_cells: int, per_job: int, available: int | None) -> int:
+    """How many cells run at once: ``requested``, capped by the cells left and by free memory."""
+    n = max(1, min(requested, n_cells))
+    if available is not None and per_job > 0:
+        n = max(1, min(n, available // per_job))
+    return n
+
+
+# ---------------------------------------------------------------- the grid
+
+
+def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Path, out: str | Path, *,
+                 supervision: str | Path | None = None, preset: str = "tiny", overrides: Sequence[str] = (),
+                 init: str | Path | None = None, tasks: Sequence[str] | None = None, protocol: str = "dreamvla",
+                 rollouts_per_task: int | None = None, chains: int | None = None, seed: int = 0,
+                 jobs: int = 1, workers: int = 1, table_only: bool = False) -> dict[str, Path]:
+    """Train and evaluate every (suite, variant) not yet done, then write the ablation tables.
+
+    Returns ``{"csv": ..., "md": ..., "paired": ...}``.
+    """
+    from mindvla.evaluation.protocols import check_suite
+
+    out = Path(out)
+    suites = list(suites)
+    if not suites:
+        raise UsageError("--suite is empty")
+    for s in suites:
+        check_suite(s)
+    if init is not None and not Path(init).exists():
+        raise AblateError(f"{init}: no such checkpoint (--init)")
+    spec = GridSpec(suites=suites, variants=list(variants), preset=preset, overrides=list(overrides),
+                    init=None if init is None else str(Path(init).resolve()),
+                    tasks=list(tasks) if tasks else None, protocol=protocol,
+                    rollouts_per_task=rollouts_per_task, chains=chains, seed=seed)
+    for v in spec.variants:  # every config must build before anything runs
+        variant_config(v, spec.preset, spec.overrides)
+    if table_only:
+        if not (out / GRID_FILE).exists():
+            raise AblateError(f"{out / GRID_FILE}: missing (nothing to tabulate)")
+        spec = GridSpec(**read_json(out / GRID_FILE, "grid file"))
+        return write_tables(out, spec)
+    spec = _load_or_write_grid(out, spec)
+
+    cells = []
+    for s in suites:
+        d = _suite_dir(demos, s, len(suites), "demo")
+        sup = _suite_dir(supervision, s, len(suites), "supervision") if supervision is not None else None
+        plan = plan_for(spec, s)
+        _write_plan(out / f"plan_{s}.jsonl", plan)
+        for v in variants:
+            cells.append((s, v, str(d), None if sup is None else str(sup)))
+
+    if jobs > 1 and len(cells) > 1:
+        cfg0 = variant_config(cells[0][1], spec.preset, spec.overrides)
+        n = plan_jobs(jobs, len(cells), job_memory(cfg0, Path(cells[0][2])), _available_memory())
+    else:
+        n = 1
+    if n == 1:
+        for s, v, d, sup in cells:
+            run_cell(asdict(spec), s, v, d, sup, str(out), workers)
+    else:
+        import multiprocessing as mp
+
+        threads = max(1, (os.cpu_count() or 1) // n)
+        with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
+            futs = {pool.submit(run_cell, asdict(spec), s, v, d, sup, str(out), workers, threads): (s, v)
+                    for s, v, d, sup in cells}
+            errors = []
+            for fut in as_completed(futs):
+                try:
+                    fut.result()
+                except UserError as e:
+                    s, v = futs[fut]
+                    errors.append(f"{v} on {s}: {e}")
+            if errors:
+                raise AblateError("; ".join(errors))
+    return write_tables(out, spec)
+
+
+def _write_plan(path: Path, plan: list[dict[str, Any]]) -> None:
+    text = "".join(json.dumps(e, sort_keys=True) + "\n" for e in plan)
+    if path.exists() and path.read_text() != text:
+        raise AblateError(f"{path}: the evaluation plan changed since this grid started; use another --out")
+    atomic_write_text(path, text)
+
+
+# ---------------------------------------------------------------- statistics (reused from the eval tables)
+
+
+def _wilson(k: int, n: int) -> tuple[float, float]:
+    from mindvla.evaluation import tables
+
+    lo, hi = tables.wilson(k, n)
+    return float(lo), float(hi)
+
+
+def _mcnemar(b: int, c: int) -> float:
+    from mindvla.evaluation import tables
+
+    return float(tables.mcnemar_exact(b, c))
+
+
+def _episode_success(rec: dict[str, Any]) -> bool:
+    if rec.get("suite") == "chains":
+        n = len(rec.get("subtasks") or []) or 5
+        return int(rec.get("completed", 0)) >= n
+    return bool(rec["success"])
+
+
+def _episode_key(rec: dict[str, Any]) -> str:
+    from mindvla.evaluation.protocols import entry_key
+
+    return rec.get("key") or entry_key(rec)
+
+
+def load_cell_episodes(out: Path, spec: GridSpec, suite: str, variant: str) -> dict[str, dict[str, Any]]:
+    """The finished episodes of one cell that belong to the grid's plan, by episode key."""
+    from mindvla.evaluation.protocols import entry_key, entry_signature
+    from mindvla.evaluation.rollout import read_episodes
+
+    d = eval_dir_for(run_dir_for(out, suite, variant, len(spec.suites)), suite)
+    if not d.exists():
+        return {}
+    plan_path = out / f"plan_{suite}.jsonl"
+    plan = {}
+    if plan_path.exists():
+        for line in plan_path.read_text().splitlines():
+            if line.strip():
+                e = json.loads(line)
+                plan[entry_key(e)] = entry_signature(e)
+    out_recs = {}
+    for rec in read_episodes(d):
+        key = _episode_key(rec)
+        if plan and (key not in plan or entry_signature(rec) != plan[key]):
+            continue
+        out_recs[key] = rec
+    return out_recs
+
+
+@dataclass
+class Cell:
+    n: int
+    k: int  # successes (chains: whole chains)
+    rate: float  # success rate (chains: average completed subtasks)
+    lo: float
+    hi: float
+
+
+def cell_stats(recs: Sequence[dict[str, Any]], suite: str) -> Cell | None:
+    """Success rate + 95% Wilson interval (chains: mean completed subtasks + 95% normal interval)."""
+    n = len(recs)
+    if not n:
+        return None
+    k = sum(_episode_success(r) for r in recs)
+    if suite == "chains":
+        comp = [int(r.get("completed", 0)) for r in recs]
+        mean = sum(comp) / n
+        sd = math.sqrt(sum((c - mean) ** 2 for c in comp) / (n - 1)) if n > 1 else 0.0
+        h = 1.96 * sd / math.sqrt(n)
+        return Cell(n, k, mean, mean - h, mean + h)
+    lo, hi = _wilson(k, n)
+    return Cell(n, k, k / n, lo, hi)
+
+
+def ablation_rows(out: Path, spec: GridSpec) -> list[dict[str, Any]]:
+    """One dict per variant: id, configuration, l_tri, vggt_target, per-suite cells, avg cell."""
+    rows = []
+    for v in spec.variants:
+        cfg = variant_config(v, spec.preset, spec.overrides)
+        row: dict[str, Any] = {"id": v, "configuration": C.VARIANT_DESCRIPTIONS.get(v, v),
+                               "l_tri": cfg.objective.use_tri, "vggt_target": vggt_target_label(cfg),
+                               "suites": {}}
+        pooled: list[dict[str, Any]] = []
+        for s in spec.suites:
+            recs = list(load_cell_episodes(out, spec, s, v).values())
+            row["suites"][s] = cell_stats(recs, s)
+            if s != "chains":
+                pooled.extend(recs)
+        row["avg"] = cell_stats(pooled, "pooled")
+        rows.append(row)
+    return rows
+
+
+def paired_tests(out: Path, spec: GridSpec, pairs: Sequence[tuple[str, str]] = PAIRS) -> list[dict[str, Any]]:
+    """Exact McNemar per pair (both variants in the grid) and suite, plus all suites pooled."""
+    results = []
+    for a, b in pairs:
+        if a not in spec.variants or b not in spec.variants:
+            continue
+        pooled = [0, 0, 0, 0]
+        for s in [*spec.suites, "all"]:
+            if s == "all":
+                if len(spec.suites) == 1:
+                    continue
+                both, only_a, only_b, neither = pooled
+            else:
+                ea, eb = load_cell_episodes(out, spec, s, a), load_cell_episodes(out, spec, s, b)
+                keys = sorted(set(ea) & set(eb))
+                sa = [_episode_success(ea[k]) for k in keys]
+                sb = [_episode_success(eb[k]) for k in keys]
+                both = sum(x and y for x, y in zip(sa, sb))
+                only_a = sum(x and not y for x, y in zip(sa, sb))
+                only_b = sum(y and not x for x, y in zip(sa, sb))
+                neither = len(keys) - both - only_a - only_b
+                for i, val in enumerate((both, only_a, only_b, neither)):
+                    pooled[i] += val
+            n = both + only_a + only_b + neither
+            results.append({
+                "variant": a, "reference": b, "suite": s, "n_paired": n, "both": both, "only_a": only_a,
+                "only_b": only_b, "neither": neither,
+                "rate_a": (both + only_a) / n if n else float("nan"),
+                "rate_b": (both + only_b) / n if n else float("nan"),
+                "p_mcnemar": _mcnemar(only_a, only_b) if n else float("nan"),
+            })
+    return results
+
+
+def _fmt_cell(c: Cell | None, suite: str, show_n: bool) -> str:
+    if c is None:
+        return "—"
+    if suite == "chains":
+        text = f"{c.rate:.2f} [{c.lo:.2f}, {c.hi:.2f}]"
+    else:
+        text = f"{100 * c.rate:.1f} [{100 * c.lo:.1f}, {100 * c.hi:.1f}]"
+    return f"{text} (n={c.n})" if show_n else text
+
+
+def _label(suite: str) -> str:
+    from mindvla.evaluation.protocols import SUITE_LABELS
+
+    return SUITE_LABELS.get(suite, suite)
+
+
+def write_tables(out: Path, spec: GridSpec) -> dict[str, Path]:
+    """``ablation.csv``, ``ablation.md`` and ``ablation_paired.csv`` from the cells' episodes."""
+    rows = ablation_rows(out, spec)
+    tests = paired_tests(out, spec)
+    cols = [*spec.suites, "avg"]
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    head = ["id", "configuration", "l_tri", "vggt_target"]
+    for s in cols:
+        head += [f"{s}_rate", f"{s}_lo", f"{s}_hi", f"{s}_k", f"{s}_n"]
+    w.writerow(head)
+    for r in rows:
+        line = [r["id"], r["configuration"], int(r["l_tri"]), r["vggt_target"]]
+        for s in cols:
+            c = r["avg"] if s == "avg" else r["suites"][s]
+            line += ["", "", "", "", 0] if c is None else [f"{c.rate:.4f}", f"{c.lo:.4f}", f"{c.hi:.4f}", c.k, c.n]
+        w.writerow(line)
+    atomic_write_text(out / "ablation.csv", buf.getvalue())
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["variant", "reference", "suite", "n_paired", "both", "only_variant", "only_reference", "neither",
+                "rate_variant", "rate_reference", "p_mcnemar_exact"])
+    for t in tests:
+        w.writerow([t["variant"], t["reference"], t["suite"], t["n_paired"], t["both"], t["only_a"], t["only_b"],
+                    t["neither"], f"{t['rate_a']:.4f}", f"{t['rate_b']:.4f}", f"{t['p_mcnemar']:.4g}"])
+    atomic_write_text(out / "ablation_paired.csv", buf.getvalue())
+
+    atomic_write_text(out / "ablation.md", _markdown(rows, tests, spec, cols))
+    return {"csv": out / "ablation.csv", "md": out / "ablation.md", "paired": out / "ablation_paired.csv"}
+
+
+def _markdown(rows: list[dict[str, Any]], tests: list[dict[str, Any]], spec: GridSpec, cols: list[str]) -> str:
+    ns: dict[str, set[int]] = {s: set() for s in cols}
+    for r in rows:
+        for s in cols:
+            c = r["avg"] if s == "avg" else r["suites"][s]
+            if c is not None:
+                ns[s].add(c.n)
+    heads = []
+    for s in cols:
+        name = "Avg" if s == "avg" else _label(s)
+        heads.append(f"{name} (n={next(iter(ns[s]))})" if len(ns[s]) == 1 else name)
+    lines = [f"# Ablation ({spec.preset} preset{', ' + ' '.join(spec.overrides) if spec.overrides else ''})", "",
+             "Success rate % [95% Wilson interval]" + (" (chains: mean completed subtasks [95% CI])"
+                                                       if "chains" in spec.suites else "") + ".", "",
+             "| ID | Configuration | L_tri | VGGT target | " + " | ".join(heads) + " |",
+             "|" + "---|" * (4 + len(cols))]
+    for r in rows:
+        cells = [_fmt_cell(r["avg"] if s == "avg" else r["suites"][s], "chains" if s == "chains" else s,
+                           len(ns[s]) > 1) for s in cols]
+        lines.append(f"| {r['id']} | {r['configuration']} | {'✓' if r['l_tri'] else '✗'} | {r['vggt_target']} | "
+                     + " | ".join(cells) + " |")
+    lines += ["", "## Paired tests (identical episodes, exact McNemar)", ""]
+    if not tests:
+        lines.append("No pair of the grid's variants is one of " + ", ".join(f"{a} vs {b}" for a, b in PAIRS) + ".")
+    else:
+        lines += ["| Pair | Suite | n | both | only variant | only reference | neither | Δ (pp) | p |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for t in tests:
+            delta = 100 * (t["rate_a"] - t["rate_b"]) if t["n_paired"] else float("nan")
+            suite = "all" if t["suite"] == "all" else _label(t["suite"])
+            lines.append(f"| {t['variant']} vs {t['reference']} | {suite} | {t['n_paired']} | {t['both']} | "
+                         f"{t['only_a']} | {t['only_b']} | {t['neither']} | {delta:+.1f} | {t['p_mcnemar']:.3g} |")
+    return "\n".join(lines) + "\n"
