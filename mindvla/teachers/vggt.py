@@ -66,8 +66,9 @@ class VGGTConfig:
 
     @classmethod
     def tiny(cls) -> VGGTConfig:
-        return cls(img_size=56, patch_size=14, embed_dim=32, depth=4, num_heads=2, dino_dim=32,
-                   dino_depth=2, dino_heads=2)
+        # DINOv2 heads are 64 wide in every released size, which is how a checkpoint's shapes give them back
+        return cls(img_size=56, patch_size=14, embed_dim=64, depth=4, num_heads=2, dino_dim=64,
+                   dino_depth=2, dino_heads=1)
 
     @property
     def patch_start_idx(self) -> int:
@@ -336,7 +337,7 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
 def config_from_state_dict(sd: dict[str, torch.Tensor]) -> VGGTConfig:
     """Infer the architecture from tensor shapes (heads from the q-norm width; DINOv2 heads = width / 64)."""
     C = sd["camera_token"].shape[-1]
-    count = lambda prefix: len({k.split(".")[len(prefix.split("."))] for k in sd if k.startswith(prefix)})  # noqa: E731
+    count = lambda prefix: len({k.split(".")[prefix.count(".")] for k in sd if k.startswith(prefix)})  # noqa: E731
     patch = sd["patch_embed.patch_embed.proj.weight"].shape[-1]
     n_pos = sd["patch_embed.pos_embed"].shape[1] - 1
     qn = sd.get("frame_blocks.0.attn.q_norm.weight")
