@@ -116,12 +116,14 @@ def make_env(suite: str, task: int | str, *, image_size: int = 128, cameras: boo
                      occlusion=occlusion, seed=seed)
 
 
-def make_expert(env: SimEnv, noise: float = 0.0, seed: int = 0) -> Expert:
-    """The suite's scripted expert for ``env`` (``noise``: action noise std, seeded by ``seed``)."""
+def make_expert(env: SimEnv, noise: float | None = None, seed: int = 0) -> Expert:
+    """The suite's scripted expert for ``env``; ``noise``: action noise std (None: the suite's default),
+    seeded by ``seed`` (``expert.reset(obs, seed=...)`` reseeds per episode)."""
     if env.suite in METAWORLD_SUITES:
         from mindvla.sims.metaworld import MetaworldExpert
 
-        return MetaworldExpert(env, noise=noise, seed=seed)  # type: ignore[arg-type]
-    from mindvla.sims.libero import LiberoExpert
+        return MetaworldExpert(env, noise=0.0 if noise is None else noise, seed=seed)  # type: ignore[arg-type]
+    from mindvla.sims.experts import ExpertConfig, LiberoExpert
 
-    return LiberoExpert(env, noise=noise, seed=seed)
+    config = ExpertConfig() if noise is None else ExpertConfig(act_noise=noise)
+    return LiberoExpert(env, seed=seed, config=config)

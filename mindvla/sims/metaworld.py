@@ -235,7 +235,7 @@ class MetaworldEnv(SimEnv):
         return self._success
 
     # -- observations ----------------------------------------------------------------------------
-    def flat_state(self) -> np.ndarray:
+    def get_state(self) -> np.ndarray:
         """[time, qpos, qvel, mocap_pos, mocap_quat] (the HDF5 ``states`` row)."""
         d = self.data
         return np.concatenate([[d.time], d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()])

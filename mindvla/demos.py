@@ -1,0 +1,349 @@
+"""Record scripted-expert demonstrations of any suite as LIBERO-layout HDF5 (``mindvla demos``).
+
+    from mindvla.demos import record_demos
+    report = record_demos("metaworld_mt10", "all", per_task=50, out_dir="demos/metaworld_mt10", workers=2)
+
+Per task: the env is built once; attempt ``a`` starts from init state ``a`` with episode seed
+``seed * 1_000_003 + a`` (the expert's action noise is seeded with it too, so demos differ and a rerun
+reproduces them); only successful episodes are kept (with ``occlusion``: successful and without
+arm-occluder contact), until ``per_task`` are kept or ``max_attempts`` are spent. Each task's file
+``DIR/<task>.hdf5`` is written under a temporary name and renamed when complete, so a rerun skips
+finished tasks (their report row is read back from the file's attributes) and never sees a half file.
+
+``cameras=False`` (table mode) renders nothing, writes no HDF5 and runs exactly ``per_task`` attempts
+per task: the expert table with an unbiased success rate. The report goes to ``DIR/experts.md`` and
+``DIR/experts.csv``.
+
+HDF5 content: ``data/demo_i/{actions, states, rewards (1 at success), dones, obs/{agentview_rgb,
+eye_in_hand_rgb, ee_states, gripper_states, joint_states}}``; with ``with_depth_seg`` also
+``obs/agentview_depth``, ``obs/agentview_seg`` and ``object_poses/<name>``; demo attrs ``init_state``,
+``seed`` (and ``occluded_fraction``); data attrs ``problem_info`` (language), ``env_args`` (JSON: suite,
+task, image_size, cameras, instance names, camera_K / camera_T_world, occlusion), ``bddl_file_content``
+(LIBERO), ``mindvla_attempts`` / ``mindvla_successes`` / ``mindvla_seed``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from mindvla.data.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
+from mindvla.errors import UsageError
+from mindvla.runs import atomic_write_text
+
+OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
+DEPTH_SEG_KEYS = ("agentview_depth", "agentview_seg")
+DEFAULT_NOISE = {"metaworld": 0.1}  # suite prefix -> action noise std; others: the expert's own default
+
+
+@dataclass
+class TaskReport:
+    suite: str
+    task: str
+    attempts: int = 0
+    successes: int = 0  # successful episodes (kept ones, unless table mode)
+    kept: int = 0  # demos written
+    mean_length: float = float("nan")  # mean steps of the successful episodes
+    contacts: int = 0  # episodes with arm-occluder contact (occlusion only)
+    mean_occluded: float = float("nan")  # mean measured hidden fraction (occlusion only)
+    seconds: float = 0.0
+    skipped: bool = False  # finished earlier; row read back from the file
+    file: str = ""
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.attempts if self.attempts else float("nan")
+
+
+@dataclass
+class DemoReport:
+    suite: str
+    out_dir: str
+    rows: list[TaskReport] = field(default_factory=list)
+    table_path: str = ""
+
+    def to_markdown(self, command: str = "") -> str:
+        return report_markdown(self.suite, self.rows, command)
+
+
+def _episode_seed(seed: int, attempt: int) -> int:
+    return seed * 1_000_003 + attempt
+
+
+def _default_noise(suite: str, noise: float | None) -> float | None:
+    if noise is not None:
+        return noise
+    return next((v for k, v in DEFAULT_NOISE.items() if suite.startswith(k)), None)
+
+
+def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
+                max_steps: int | None = None) -> tuple[bool, int, dict[str, Any] | None, dict[str, Any]]:
+    """One expert episode; returns (success, steps, recorded arrays or None, episode info)."""
+    obs = env.reset(init_state=init_state, seed=seed)
+    first = {k: obs[k] for k in ("camera_K", "camera_T_world") if k in obs}
+    expert.reset(obs, seed=seed)
+    cap = min(max_steps or env.max_steps, env.max_steps)
+    frames: dict[str, list] = {}
+    poses: dict[str, list] = {}
+    actions, states, successes = [], [], []
+    contact = False
+    success = False
+    get_state = getattr(env, "get_state", None)
+    for _ in range(cap):
+        action = np.asarray(expert.act(obs), np.float32)
+        if record:
+            for k in OBS_KEYS + DEPTH_SEG_KEYS:
+                if k in obs:
+                    frames.setdefault(k, []).append(obs[k])
+            for name, pose in obs.get("object_poses", {}).items():
+                poses.setdefault(name, []).append(pose)
+            if get_state is not None:
+                states.append(get_state())
+        actions.append(action)
+        obs, _, success, info = env.step(action)
+        successes.append(float(success))
+        contact = contact or bool(info.get("occluder_contact", False))
+        if success:
+            break
+    ep_info = {"contact": contact, "occluded_fraction": obs.get("occluded_fraction"), "first_obs": first}
+    if not record:
+        return success, len(actions), None, ep_info
+    arrays = {"actions": np.stack(actions), "obs": {k: np.stack(v) for k, v in frames.items()},
+              "states": np.stack(states) if states else None, "rewards": np.asarray(successes),
+              "poses": {k: np.stack(v) for k, v in poses.items()}}
+    return success, len(actions), arrays, ep_info
+
+
+def _env_args(env: Any, suite: str, task: str, image_size: int, obs: dict[str, Any],
+              occlusion: float | None) -> dict[str, Any]:
+    args: dict[str, Any] = {
+        "type": "mindvla", "suite": suite, "task": task, "env_name": task, "image_size": image_size,
+        "camera_names": getattr(env, "camera_names", {}), "action_dim": int(env.action_dim),
+        "max_steps": int(env.max_steps), "instance_names": {str(k): v for k, v in env.instance_names.items()},
+        "occlusion": occlusion,
+    }
+    if "camera_K" in obs:
+        args["camera_K"] = np.asarray(obs["camera_K"]).tolist()
+        args["camera_T_world"] = np.asarray(obs["camera_T_world"]).tolist()
+    elif hasattr(env, "camera_matrices"):
+        mats = env.camera_matrices()
+        if mats:
+            cam = next(iter(mats.values()))
+            args["camera_K"], args["camera_T_world"] = cam["K"], cam["T_world"]
+    return args
+
+
+def task_path(out_dir: str | Path, task: str) -> Path:
+    return Path(out_dir) / f"{task}.hdf5"
+
+
+def _finished(path: Path, per_task: int) -> TaskReport | None:
+    """The report row of a finished task file, or None when it must be (re)recorded."""
+    if not path.exists():
+        return None
+    try:
+        with DemoFile(path) as f:
+            attrs, n = f.attrs, len(f.demo_names())
+            env_args = f.env_args
+            lengths = [f.length(d) for d in f.demo_names()]
+    except DemoFileError:
+        return None
+    attempts = int(attrs.get("mindvla_attempts", n))
+    done = n >= per_task or attempts >= int(attrs.get("mindvla_max_attempts", attempts + 1))
+    if not done:
+        return None
+    return TaskReport(suite=env_args.get("suite", ""), task=env_args.get("task", path.stem), attempts=attempts,
+                      successes=int(attrs.get("mindvla_successes", n)), kept=n,
+                      mean_length=float(np.mean(lengths)) if lengths else float("nan"),
+                      contacts=int(attrs.get("mindvla_contacts", 0)), skipped=True, file=str(path))
+
+
+def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None, seed: int = 0,
+                with_depth_seg: bool = False, image_size: int = 128, cameras: bool = True,
+                noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
+                max_steps: int | None = None, progress: bool | None = None, queue: Any = None) -> TaskReport:
+    """Record one task (see the module docstring); ``queue`` receives one item per finished attempt."""
+    from mindvla.sims import make_env, make_expert
+
+    t0 = time.perf_counter()
+    table_mode = not cameras
+    path = task_path(out_dir, task) if out_dir is not None and not table_mode else None
+    if path is not None:
+        row = _finished(path, per_task)
+        if row is not None:
+            if queue is not None:
+                queue.put(("skip", task))
+            return row
+    cap = per_task if table_mode else (max_attempts or 3 * per_task + 5)
+    env = make_env(suite, task, image_size=image_size, cameras=cameras, depth_seg=with_depth_seg and cameras,
+                   occlusion=occlusion, seed=seed)
+    expert = make_expert(env, noise=_default_noise(suite, noise), seed=seed)
+    row = TaskReport(suite=suite, task=env.task)
+    lengths, fractions = [], []
+    writer = None
+    bar = tqdm(total=cap, desc=env.task, unit="ep", leave=False,
+               disable=None if progress is None else not progress) if queue is None else None
+    try:
+        for attempt in range(cap):
+            ep_seed = _episode_seed(seed, attempt)
+            ok, steps, arrays, info = run_episode(env, expert, attempt, ep_seed, record=path is not None,
+                                                  max_steps=max_steps)
+            row.attempts += 1
+            row.contacts += int(info["contact"])
+            if info["occluded_fraction"] is not None:
+                fractions.append(float(info["occluded_fraction"]))
+            keep = ok and not info["contact"]
+            if ok:
+                row.successes += 1
+                lengths.append(steps)
+            if keep and path is not None:
+                if writer is None:
+                    writer = DemoWriter(path, language=env.language, problem_name=env.task,
+                                        env_args=_env_args(env, suite, env.task, image_size, info["first_obs"],
+                                                           occlusion),
+                                        bddl=_bddl(env))
+                demo_attrs: dict[str, Any] = {"init_state": attempt, "seed": ep_seed}
+                if info["occluded_fraction"] is not None:
+                    demo_attrs["occluded_fraction"] = float(info["occluded_fraction"])
+                writer.add(Demo(name="", actions=arrays["actions"], obs=arrays["obs"], states=arrays["states"],
+                                rewards=arrays["rewards"], extra={f"object_poses/{k}": v
+                                                                  for k, v in arrays["poses"].items()},
+                                attrs=demo_attrs))
+            if keep:
+                row.kept += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(ok=row.successes)
+            if queue is not None:
+                queue.put(("attempt", task))
+            if not table_mode and row.kept >= per_task:
+                break
+        if writer is not None:
+            for k, v in {"mindvla_attempts": row.attempts, "mindvla_successes": row.successes,
+                         "mindvla_contacts": row.contacts, "mindvla_seed": seed,
+                         "mindvla_max_attempts": cap, "mindvla_per_task": per_task}.items():
+                writer.data.attrs[k] = v
+            row.file = str(writer.close())
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        env.close()
+    row.mean_length = float(np.mean(lengths)) if lengths else float("nan")
+    row.mean_occluded = float(np.mean(fractions)) if fractions else float("nan")
+    row.seconds = time.perf_counter() - t0
+    return row
+
+
+def _bddl(env: Any) -> str | None:
+    path = getattr(env, "bddl_file", None)
+    return Path(path).read_text() if path else None
+
+
+def _record_task_worker(kwargs: dict[str, Any]) -> TaskReport:
+    return record_task(**kwargs)
+
+
+def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_dir: str | Path, seed: int = 0,
+                 workers: int = 1, with_depth_seg: bool = False, image_size: int = 128, cameras: bool = True,
+                 noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
+                 max_steps: int | None = None, progress: bool | None = None, command: str = "") -> DemoReport:
+    """Record ``per_task`` successful demos of each task (see the module docstring); writes the report."""
+    from mindvla.sims import resolve_tasks
+
+    if per_task < 1:
+        raise UsageError(f"--per-task must be at least 1, got {per_task}")
+    if workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {workers}")
+    names = resolve_tasks(suite, tasks)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    common = dict(suite=suite, per_task=per_task, out_dir=str(out_dir), seed=seed, with_depth_seg=with_depth_seg,
+                  image_size=image_size, cameras=cameras, noise=noise, occlusion=occlusion,
+                  max_attempts=max_attempts, max_steps=max_steps)
+    rows: dict[str, TaskReport] = {}
+    if workers == 1 or len(names) == 1:
+        for name in tqdm(names, desc=suite, unit="task", disable=None if progress is None else not progress):
+            rows[name] = record_task(task=name, progress=progress, **common)
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            total = sum(per_task if not cameras else (max_attempts or 3 * per_task + 5) for _ in names)
+            bar = tqdm(total=total, desc=suite, unit="ep", disable=None if progress is None else not progress)
+            with ProcessPoolExecutor(max_workers=min(workers, len(names)), mp_context=ctx) as pool:
+                futs = {pool.submit(_record_task_worker, dict(common, task=n, queue=queue)): n for n in names}
+                pending = set(futs)
+                while pending:
+                    while not queue.empty():
+                        kind, _ = queue.get()
+                        bar.update(1 if kind == "attempt" else 0)
+                    done = {f for f in pending if f.done()}
+                    for f in done:
+                        rows[futs[f]] = f.result()
+                    pending -= done
+                    if pending:
+                        time.sleep(0.2)
+            bar.close()
+    report = DemoReport(suite=suite, out_dir=str(out_dir), rows=[rows[n] for n in names])
+    write_report(report, out_dir, command)
+    return report
+
+
+def report_markdown(suite: str, rows: list[TaskReport], command: str = "") -> str:
+    """The per-task expert table as Markdown."""
+    occl = any(not np.isnan(r.mean_occluded) for r in rows)
+    head = "| task | attempts | successes | success rate | mean length |"
+    sep = "|---|---:|---:|---:|---:|"
+    if occl:
+        head += " occluded fraction | arm-occluder contacts |"
+        sep += "---:|---:|"
+    lines = [f"# Scripted experts: {suite}", ""]
+    if command:
+        lines += ["Produced by:", "", "```bash", command, "```", ""]
+    lines += [head, sep]
+    tot_a = tot_s = 0
+    for r in rows:
+        ml = "-" if np.isnan(r.mean_length) else f"{r.mean_length:.1f}"
+        line = f"| {r.task} | {r.attempts} | {r.successes} | {100 * r.success_rate:.0f}% | {ml} |"
+        if occl:
+            of = "-" if np.isnan(r.mean_occluded) else f"{r.mean_occluded:.3f}"
+            line += f" {of} | {r.contacts} |"
+        lines.append(line)
+        tot_a += r.attempts
+        tot_s += r.successes
+    if rows:
+        rate = 100 * tot_s / tot_a if tot_a else float("nan")
+        lines.append(f"| **all ({len(rows)} tasks)** | {tot_a} | {tot_s} | {rate:.1f}% | |" + (" | |" if occl else ""))
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: DemoReport, out_dir: str | Path, command: str = "") -> Path:
+    """``DIR/experts.md`` and ``DIR/experts.csv`` (written atomically)."""
+    out_dir = Path(out_dir)
+    md = out_dir / "experts.md"
+    atomic_write_text(md, report.to_markdown(command))
+    buf = io.StringIO()
+    cols = ["suite", "task", "attempts", "successes", "success_rate", "kept", "mean_length", "contacts",
+            "mean_occluded", "seconds", "skipped", "file"]
+    w = csv.DictWriter(buf, fieldnames=cols)
+    w.writeheader()
+    for r in report.rows:
+        d = asdict(r)
+        d["success_rate"] = r.success_rate
+        w.writerow({k: d[k] for k in cols})
+    atomic_write_text(out_dir / "experts.csv", buf.getvalue())
+    report.table_path = str(md)
+    return md
