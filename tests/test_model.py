@@ -1,0 +1,313 @@
+"""MindVLA: attention-mask semantics by perturbation, base model, sampling, weights, HF inits, overfitting."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from mindvla.config import ModelConfig, ObjectiveConfig
+from mindvla.model.gpt import GPT2LoadError
+from mindvla.model.text import WordTokenizer
+from mindvla.model.vla import ACTION, DREAM, OBJECT, OBS, MindVLA, attention_mask, step_layout
+from mindvla.objectives import compute_losses
+
+A, S_DIM, VOCAB = 4, 5, 20
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # the CI box is shared; more threads only oversubscribe it
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_cfg(**kw) -> ModelConfig:
+    base = dict(n_layer=4, n_head=2, n_embd=32, image_size=32, vision_width=16, n_resampler_latents=2,
+                max_text_tokens=8, history=3, n_dream_queries=2, n_object_queries=3, align_layers=(1, 3),
+                teacher_layers=(4, 11), teacher_dim=16, latent_shape=(3, 2, 4, 4), dit_layers=1, dit_width=32,
+                dit_heads=2, dream_dec_width=32, diffusion_infer_steps=3, resampler_depth=1)
+    base.update(kw)
+    return ModelConfig(**base)
+
+
+def make_batch(cfg: ModelConfig, B: int = 2, seed: int = 0, targets: bool = True) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    T, C, H = cfg.history, len(cfg.cameras), cfg.image_size
+    b = dict(images=torch.rand(B, T, C, 3, H, H, generator=g), state=torch.randn(B, T, S_DIM, generator=g),
+             text=torch.randint(2, VOCAB, (B, cfg.max_text_tokens), generator=g),
+             text_mask=torch.ones(B, cfg.max_text_tokens, dtype=torch.bool), valid=torch.ones(B, T, dtype=torch.bool))
+    b["text_mask"][:, 5:] = False
+    if targets:
+        b.update(actions=torch.randn(B, T, cfg.chunk, A, generator=g).clamp(-1, 1),
+                 action_mask=torch.ones(B, T, cfg.chunk, dtype=torch.bool),
+                 future_images=torch.rand(B, T, C, 3, H, H, generator=g),
+                 tri_target=torch.randn(B, T, *cfg.latent_shape, generator=g),
+                 tri_valid=torch.ones(B, T, dtype=torch.bool),
+                 geo_target=torch.randn(B, T, len(cfg.align_layers), cfg.teacher_dim, generator=g),
+                 geo_valid=torch.ones(B, T, dtype=torch.bool))
+    return b
+
+
+def build(cfg: ModelConfig | None = None, seed: int = 0) -> MindVLA:
+    torch.manual_seed(seed)
+    return MindVLA(cfg or tiny_cfg(), A, S_DIM, VOCAB).eval()
+
+
+@pytest.fixture(scope="module")
+def model() -> MindVLA:
+    return build()
+
+
+def run(model: MindVLA, batch: dict) -> torch.Tensor:
+    with torch.no_grad():
+        return model(batch).tokens  # [B, T, S, E]
+
+
+def perturbed(model: MindVLA, name: str) -> MindVLA:
+    clone = build()
+    clone.load_state_dict(model.state_dict())
+    getattr(clone, name).data += torch.randn_like(getattr(clone, name)) * 2.0
+    return clone.eval()
+
+
+def close(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return torch.allclose(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_dream_queries_do_not_reach_object_or_observation_tokens(model):
+    batch, sl = make_batch(model.cfg), model.slices
+    ref, new = run(model, batch), run(perturbed(model, "dream_queries"), batch)
+    assert close(ref[:, :, sl["object"]], new[:, :, sl["object"]])
+    assert close(ref[:, :, sl["obs"]], new[:, :, sl["obs"]])
+    assert not close(ref[:, :, sl["dream"]], new[:, :, sl["dream"]])
+    assert not close(ref[:, :, sl["action"]], new[:, :, sl["action"]])  # action queries read dream queries
+
+
+def test_object_queries_do_not_reach_dream_or_observation_tokens(model):
+    batch, sl = make_batch(model.cfg), model.slices
+    ref, new = run(model, batch), run(perturbed(model, "object_queries"), batch)
+    assert close(ref[:, :, sl["dream"]], new[:, :, sl["dream"]])
+    assert close(ref[:, :, sl["obs"]], new[:, :, sl["obs"]])
+    assert not close(ref[:, :, sl["action"]], new[:, :, sl["action"]])  # ... and object queries
+
+
+def test_action_queries_change_nothing_else_in_any_layer(model):
+    batch, sl = make_batch(model.cfg), model.slices
+    with torch.no_grad():
+        ref = model(batch).hidden_states
+        new = perturbed(model, "action_queries")(batch).hidden_states
+    S = model.tokens_per_step
+    for h0, h1 in zip(ref[1:], new[1:]):
+        h0, h1 = h0.unflatten(1, (-1, S)), h1.unflatten(1, (-1, S))
+        assert close(h0[:, :, : sl["action"].start], h1[:, :, : sl["action"].start])
+
+
+def test_future_observation_does_not_change_the_past(model):
+    batch = make_batch(model.cfg)
+    later = {k: v.clone() for k, v in batch.items()}
+    later["images"][:, -1] = torch.rand_like(later["images"][:, -1])
+    later["state"][:, -1] += 1.0
+    ref, new = run(model, batch), run(model, later)
+    assert close(ref[:, :-1], new[:, :-1])
+    assert not close(ref[:, -1], new[:, -1])
+
+
+def test_padded_steps_do_not_change_valid_steps(model):
+    batch = make_batch(model.cfg)
+    batch["valid"][:, 0] = False  # the episode starts at step 1
+    other = {k: v.clone() for k, v in batch.items()}
+    other["images"][:, 0] = torch.rand_like(other["images"][:, 0])
+    other["state"][:, 0] = 100.0
+    ref, new = run(model, batch), run(model, other)
+    assert close(ref[:, 1:], new[:, 1:])
+
+
+def test_mask_matrix_queries_read_no_past_queries():
+    cfg = tiny_cfg()
+    groups, _ = step_layout(cfg)
+    S, T = len(groups), 2
+    m = attention_mask(cfg, T)[0, 0]
+    g = torch.tensor(groups)
+    query = g != OBS
+    past_q, cur = m[S:, :S][:, query], m[S:, S:]  # step 1 reading step 0 queries; step 1 reading step 1
+    assert not past_q.any()
+    assert m[S:, :S][:, ~query].all()  # every token of step 1 reads step 0's observations
+    assert not m[:S, S:].any()  # step 0 reads nothing of step 1
+    act, dream, obj = g == ACTION, g == DREAM, g == OBJECT
+    assert cur[act][:, dream | obj | act].all()
+    assert not cur[dream][:, obj].any() and not cur[obj][:, dream].any()
+    assert not cur[~query][:, query].any()
+
+
+def test_output_shapes(model):
+    cfg, batch = model.cfg, make_batch(model.cfg)
+    with torch.no_grad():
+        out = model(batch)
+    B, T = 2, cfg.history
+    assert out.action_cond.shape == (B, T, cfg.n_action_queries, cfg.n_embd)
+    assert out.latent_pred.shape == (B, T, *cfg.latent_shape)
+    assert [tuple(p.shape) for p in out.geo_proj] == [(B, T, cfg.teacher_dim)] * 2
+    assert out.future_pred.shape == (B, T, 2, 3, cfg.image_size, cfg.image_size)
+    assert len(out.hidden_states) == cfg.n_layer + 1
+
+
+def test_base_model_has_no_object_queries():
+    base = build(tiny_cfg(object_queries=False))
+    assert base.object_queries is None and base.latent_head is None
+    assert not any("object" in k or "latent_head" in k for k in base.state_dict())
+    with torch.no_grad():
+        out = base(make_batch(base.cfg))
+    assert out.latent_pred is None
+    assert base.tokens_per_step == build().tokens_per_step - 3
+    with pytest.raises(Exception, match="object_queries"):
+        compute_losses(base, make_batch(base.cfg), ObjectiveConfig())
+
+
+def test_sampling_is_deterministic_given_a_generator(model):
+    batch = make_batch(model.cfg, targets=False)
+    a = model.sample_actions(batch, generator=torch.Generator().manual_seed(3))
+    b = model.sample_actions(batch, generator=torch.Generator().manual_seed(3))
+    c = model.sample_actions(batch, generator=torch.Generator().manual_seed(4))
+    assert a.shape == (2, model.cfg.chunk, A)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert torch.isfinite(a).all()
+
+
+def test_sampling_reads_the_last_valid_step(model):
+    batch = make_batch(model.cfg, targets=False)
+    with torch.no_grad():
+        cond = model(batch, heads=False).action_cond[:, -1]
+    want = model.action_head.sample(cond, generator=torch.Generator().manual_seed(0))
+    got = model.sample_actions(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(want, got, atol=1e-6)
+
+
+def test_trainable_state_dict_round_trip(model):
+    other = build(seed=1)
+    batch = make_batch(model.cfg)
+    assert not close(run(model, batch), run(other, batch))
+    other.load_trainable_state_dict(model.trainable_state_dict())
+    assert close(run(model, batch), run(other, batch))
+    with pytest.raises(Exception, match="missing"):
+        other.load_trainable_state_dict({k: v for k, v in model.trainable_state_dict().items() if "dit" not in k
+                                         and "action_head" not in k})
+
+
+def test_word_tokenizer_json_round_trip(tmp_path):
+    tok = WordTokenizer.build(["Put the bowl on the plate", "open the drawer"])
+    ids, mask = tok.encode(["put the cup on the plate"], 8)
+    assert ids.shape == (1, 8) and mask.sum() == 6
+    assert ids[0, 2] == WordTokenizer.UNK  # "cup" is unknown
+    tok.save(tmp_path / "tok.json")
+    again = WordTokenizer.load(tmp_path / "tok.json")
+    assert again.words == tok.words and torch.equal(again.encode(["open the drawer"], 8)[0],
+                                                     tok.encode(["open the drawer"], 8)[0])
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    with pytest.raises(Exception, match="bad.json"):
+        WordTokenizer.load(tmp_path / "bad.json")
+
+
+def test_gpt2_local_weights_init(tmp_path):
+    from transformers import GPT2Config, GPT2Model
+
+    torch.manual_seed(0)
+    hf = GPT2Model(GPT2Config(n_layer=4, n_embd=32, n_head=2, n_positions=64, vocab_size=11)).eval()
+    hf.save_pretrained(tmp_path / "gpt2")
+    model = build(tiny_cfg(gpt2_path=str(tmp_path / "gpt2")))
+    x = torch.randn(2, 10, 32)
+    pos = hf.wpe(torch.arange(10))
+    causal = torch.tril(torch.ones(10, 10, dtype=torch.bool))[None, None]
+    with torch.no_grad():
+        want = hf(inputs_embeds=x).last_hidden_state
+        got, _ = model.backbone(x + pos, causal)
+    assert torch.allclose(want, got, atol=1e-5)
+    with pytest.raises(GPT2LoadError, match="layers"):
+        build(tiny_cfg(gpt2_path=str(tmp_path / "gpt2"), n_layer=5, align_layers=(1, 3)))
+
+
+def _tiny_clip_and_mae(root):
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer, ViTMAEConfig, ViTMAEModel
+
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for ch in "abcdefghijklmnopqrstuvwxyz":
+        vocab[ch] = len(vocab)
+        vocab[ch + "</w>"] = len(vocab)
+    CLIPTokenizer(vocab=vocab, merges=[]).save_pretrained(root / "clip")
+    torch.manual_seed(0)
+    CLIPTextModel(CLIPTextConfig(vocab_size=len(vocab), hidden_size=24, intermediate_size=48, num_hidden_layers=1,
+                                 num_attention_heads=2, max_position_embeddings=16, bos_token_id=0,
+                                 eos_token_id=1, pad_token_id=1)).save_pretrained(root / "clip")
+    ViTMAEModel(ViTMAEConfig(hidden_size=24, num_hidden_layers=1, num_attention_heads=2, intermediate_size=48,
+                             image_size=32, patch_size=8, mask_ratio=0.75)).save_pretrained(root / "mae")
+
+
+def test_frozen_clip_text_and_mae_vision(tmp_path):
+    from mindvla.data.dataset import make_tokenizer  # the data side's entry point into model/text.py
+    from mindvla.config import Config
+
+    _tiny_clip_and_mae(tmp_path)
+    cfg = tiny_cfg(text="clip", text_path=str(tmp_path / "clip"), vision="mae", vision_path=str(tmp_path / "mae"),
+                   max_text_tokens=16)
+    tok = make_tokenizer(Config(model=cfg), ["pick up the cup"])
+    torch.manual_seed(0)
+    model = MindVLA(cfg, A, S_DIM, None)
+    batch = make_batch(cfg)
+    batch["text"], batch["text_mask"] = tok.encode(["pick up the cup", "open it"], cfg.max_text_tokens)
+    frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
+    assert frozen and all(n.startswith(("text_encoder.clip.", "vision.encoder.mae.")) for n in frozen)
+    assert not any(k.startswith(model.frozen_prefixes()) for k in model.trainable_state_dict())
+    model.train()
+    assert not model.text_encoder.clip.training and not model.vision.encoder.mae.training
+    losses = compute_losses(model, batch, ObjectiveConfig())
+    losses["loss"].backward()
+    assert all(p.grad is None for p in model.parameters() if not p.requires_grad)
+    assert model.vision.proj.weight.grad is not None and model.text_encoder.proj.weight.grad is not None
+    model.eval()
+    with torch.no_grad():  # MAE runs unmasked with a fixed patch order: repeatable
+        assert torch.equal(model(batch).tokens, model(batch).tokens)
+        patches, _ = model.vision.encoder(batch["images"][0, 0])
+    assert patches.shape == (2, 16, 24)  # all (32/8)^2 patches kept
+
+
+def test_tiny_model_overfits_a_small_batch():
+    cfg = tiny_cfg(history=2, cond_dropout=0.0)
+    model = build(cfg).train()
+    batch = make_batch(cfg, B=4, seed=1)
+    obj = ObjectiveConfig()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+
+    def fixed_loss() -> dict:
+        torch.manual_seed(123)  # same noise and timesteps each time
+        return compute_losses(model, batch, obj)
+
+    with torch.no_grad():
+        start = fixed_loss()
+    for step in range(80):
+        torch.manual_seed(step)
+        loss = compute_losses(model, batch, obj)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        end = fixed_loss()
+    ratio = {k: float(end[k]) / float(start[k]) for k in start}
+    assert ratio["loss"] < 0.6, ratio
+    assert ratio["loss_act"] < 0.75 and ratio["loss_tri"] < 0.9, ratio
+    assert ratio["loss_pred"] < 0.5 and ratio["loss_dyn"] < 0.5 and ratio["loss_geo"] < 0.5, ratio
+
+
+def test_bad_batch_is_a_clear_error(model):
+    batch = make_batch(model.cfg)
+    batch["images"] = batch["images"][..., :16, :16]
+    with pytest.raises(Exception, match="images have shape"):
+        model(batch)
+
+
+def test_config_presets_build_the_documented_layout():
+    cfg = dataclasses.replace(ModelConfig())
+    groups, sl = step_layout(cfg)
+    assert len(groups) == 2 + 2 * (4 + 1) + 4 + 9 + 3
+    assert sl["visual"] == slice(2, 12)
