@@ -245,8 +245,8 @@ def _tiny_clip_and_mae(root):
 
 
 def test_frozen_clip_text_and_mae_vision(tmp_path):
-    from mindvla.data.dataset import make_tokenizer  # the data side's entry point into model/text.py
     from mindvla.config import Config
+    from mindvla.data.dataset import make_tokenizer  # the data side's entry point into model/text.py
 
     _tiny_clip_and_mae(tmp_path)
     cfg = tiny_cfg(text="clip", text_path=str(tmp_path / "clip"), vision="mae", vision_path=str(tmp_path / "mae"),
