@@ -69,6 +69,7 @@ class GridSpec:
     rollouts_per_task: int | None = None
     chains: int | None = None
     seed: int = 0  # evaluation plan seed
+    image_size: int = 128  # rendered camera size in evaluation (the policy resizes to model.image_size)
 
     def same_grid(self) -> dict[str, Any]:
         """The fields a resumed grid must share (everything but the variant list)."""
@@ -193,14 +194,16 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
 
 
 def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
-                  device: str | None = None) -> Path:
+                  device: str | None = None, image_size: int = 128, protocol: str = "dreamvla") -> Path:
     """Run ``plan`` for the run's last checkpoint into ``run_dir/eval/<suite>`` (finished episodes kept)."""
     from mindvla.evaluation import protocols
     from mindvla.evaluation.rollout import make_policy, run_plan
 
     out_dir = eval_dir_for(run_dir, suite)
     policy = make_policy(run=str(run_dir), device=device or ("cuda" if _cuda() else "cpu"))
-    run_plan(policy, suite, plan, out_dir, plan_hash=protocols.plan_hash(plan), full_plan=plan, workers=workers)
+    run_plan(policy, suite, plan, out_dir, plan_hash=protocols.plan_hash(plan), full_plan=plan, workers=workers,
+             image_size=image_size,
+             extra={"policy": "run", "protocol": protocols.protocol_for(suite, protocol).name})
     _write_eval_tables(out_dir, suite)
     return out_dir
 
@@ -231,7 +234,8 @@ def run_cell(spec_d: dict[str, Any], suite: str, variant: str, demos: str, super
     run_dir = run_dir_for(out, suite, variant, len(spec.suites))
     train_cell(cfg, Path(demos), Path(supervision) if supervision else None, run_dir, spec.init)
     plan = plan_for(spec, suite)
-    eval_dir = evaluate_cell(run_dir, suite, plan, workers=workers)
+    eval_dir = evaluate_cell(run_dir, suite, plan, workers=workers, image_size=spec.image_size,
+                             protocol=spec.protocol)
     return {"suite": suite, "variant": variant, "run_dir": str(run_dir), "eval_dir": str(eval_dir)}
 
 
@@ -294,7 +298,7 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
                  supervision: str | Path | None = None, preset: str = "tiny", overrides: Sequence[str] = (),
                  init: str | Path | None = None, tasks: Sequence[str] | None = None, protocol: str = "dreamvla",
                  rollouts_per_task: int | None = None, chains: int | None = None, seed: int = 0,
-                 jobs: int = 1, workers: int = 1, table_only: bool = False) -> dict[str, Path]:
+                 jobs: int = 1, workers: int = 1, image_size: int = 128) -> dict[str, Path]:
     """Train and evaluate every (suite, variant) not yet done, then write the ablation tables.
 
     Returns ``{"csv": ..., "md": ..., "paired": ...}``.
@@ -312,14 +316,9 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
     spec = GridSpec(suites=suites, variants=list(variants), preset=preset, overrides=list(overrides),
                     init=None if init is None else str(Path(init).resolve()),
                     tasks=list(tasks) if tasks else None, protocol=protocol,
-                    rollouts_per_task=rollouts_per_task, chains=chains, seed=seed)
+                    rollouts_per_task=rollouts_per_task, chains=chains, seed=seed, image_size=image_size)
     for v in spec.variants:  # every config must build before anything runs
         variant_config(v, spec.preset, spec.overrides)
-    if table_only:
-        if not (out / GRID_FILE).exists():
-            raise AblateError(f"{out / GRID_FILE}: missing (nothing to tabulate)")
-        spec = GridSpec(**read_json(out / GRID_FILE, "grid file"))
-        return write_tables(out, spec)
     spec = _load_or_write_grid(out, spec)
 
     cells = []
@@ -355,6 +354,18 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
                     errors.append(f"{v} on {s}: {e}")
             if errors:
                 raise AblateError("; ".join(errors))
+    return write_tables(out, spec)
+
+
+def tables_only(out: str | Path) -> dict[str, Path]:
+    """Rebuild the ablation tables of an existing grid from its finished episodes (no training, no sim)."""
+    out = Path(out)
+    if not (out / GRID_FILE).exists():
+        raise AblateError(f"{out / GRID_FILE}: missing (not an ablation grid; nothing to tabulate)")
+    try:
+        spec = GridSpec(**read_json(out / GRID_FILE, "grid file"))
+    except TypeError as e:
+        raise AblateError(f"{out / GRID_FILE}: not a grid file ({e})") from None
     return write_tables(out, spec)
 
 
