@@ -88,6 +88,9 @@ def test_geometry_default_frame_mode(geo):
     fd = geo.frames(frames, depth=depth, mask=mask)
     assert fd.shape == (3, 4, 2048) and not np.allclose(fd, f)
     assert geo.frames(frames[:0]).shape == (0, 4, 2048)
+    crops = geo.frames([frames[0, :20, :30], frames[2]])  # crops of different sizes
+    assert crops.shape == (2, 4, 2048)
+    np.testing.assert_array_equal(crops[1], f[2])
 
 
 def test_area_pool_latents():

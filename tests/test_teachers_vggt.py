@@ -100,6 +100,10 @@ def test_teacher_canonical_and_frames(tiny):
     assert f.shape == (5, 2, 128) and f.dtype == np.float32
     # scene mode: each frame alone, so a frame's feature does not depend on its neighbours
     np.testing.assert_allclose(f[3], t.frames(frames[3:4])[0], atol=1e-5)
+    crops = [frames[0, :20, :30], frames[1]]  # target-crop mode: crops of different sizes
+    fc = t.frames(crops)
+    assert fc.shape == (2, 2, 128)
+    np.testing.assert_allclose(fc[1], f[1], atol=1e-5)
     with pytest.raises(UserError, match="layers"):
         VGGTTeacher(tiny, layers=(4,))
 

@@ -124,12 +124,13 @@ class GeometryDescriptors:
         stats = np.stack([np.concatenate([[mask[v].mean()], _hist(d[v][mask[v]])]) for v in range(len(mask))])
         return self._levels(maps, stats, mode=0)
 
-    def frames(self, frames: np.ndarray, depth: np.ndarray | None = None,
+    def frames(self, frames: np.ndarray | list[np.ndarray], depth: np.ndarray | None = None,
                mask: np.ndarray | None = None) -> np.ndarray:
-        """[N, H, W, 3] uint8 (+ depth [N, H, W], mask [N, H, W]) -> [N, J, dim] float32, each frame alone."""
+        """[N, H, W, 3] uint8 or a list of crops (+ depth [N, H, W], mask [N, H, W]) -> [N, J, dim] float32,
+        each frame alone."""
         out = []
-        for i, img in enumerate(np.asarray(frames)):
-            x = img.astype(np.float32) / 255.0
+        for i, img in enumerate(frames):
+            x = np.asarray(img).astype(np.float32) / 255.0
             gray = x.mean(axis=-1)
             gy, gx = np.gradient(gray)
             chans = [2 * x.transpose(2, 0, 1) - 1, (np.hypot(gx, gy) * 4)[None]]
