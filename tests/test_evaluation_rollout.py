@@ -1,0 +1,163 @@
+"""The evaluation harness on real metaworld episodes: expert through the policy API, workers, resume
+(truncated file; a killed process resumed with spawned workers), torchrun merge, replay baseline,
+dimension check."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mindvla.evaluation import protocols as P
+from mindvla.evaluation.rollout import EvalError, ExpertPolicy, ReplayPolicy, read_episodes, run_plan
+from mindvla.evaluation.tables import summarize
+
+pytestmark = pytest.mark.sim
+
+SUITE = "metaworld_mt10"
+TASKS = ["drawer-close-v3", "button-press-topdown-v3"]  # short expert episodes (~50-90 steps)
+CLI = [sys.executable, "-m", "mindvla_cli", "eval", "--policy", "expert", "--suite", SUITE, "--tasks", *TASKS,
+       "--rollouts-per-task", "2", "--workers", "0", "--no-progress"]
+
+
+def _plan(n: int = 2) -> list[dict]:
+    return P.build_plan(SUITE, tasks=TASKS, rollouts_per_task=n)
+
+
+def _outcome(records: list[dict]) -> list[tuple]:
+    return sorted((r["key"], r["success"], r["steps"], r["seed"]) for r in records)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four expert episodes run through the harness in this process."""
+    out = tmp_path_factory.mktemp("ref") / SUITE
+    plan = _plan()
+    run_plan(ExpertPolicy(), SUITE, plan, out, plan_hash=P.plan_hash(plan), workers=0, progress=False)
+    return out
+
+
+def test_expert_through_policy_api_succeeds(reference: Path) -> None:
+    recs = read_episodes(reference)
+    assert len(recs) == 4 and all(r["success"] for r in recs)
+    assert all(0 < r["steps"] < 500 and r["checkpoint_hash"] == "expert" for r in recs)
+    assert [r["key"] for r in recs] == [P.entry_key(e) for e in _plan()]  # plan order
+    assert {r["plan_hash"] for r in recs} == {P.plan_hash(_plan())}
+
+
+class _Counting(ExpertPolicy):
+    def __init__(self) -> None:
+        self.resets = 0
+
+    def reset_env(self, i: int) -> None:
+        self.resets += 1
+
+
+def test_resume_after_truncated_file(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / SUITE
+    shutil.copytree(reference, out)
+    lines = (reference / "episodes.jsonl").read_text().splitlines(keepends=True)
+    (out / "episodes.jsonl").write_text(lines[0] + lines[1][:40])  # one done, one half-written
+    policy, plan = _Counting(), _plan()
+    run_plan(policy, SUITE, plan, out, plan_hash=P.plan_hash(plan), workers=0, progress=False)
+    assert policy.resets == 3  # only the three unfinished episodes ran
+    assert (out / "episodes.jsonl").read_bytes() == (reference / "episodes.jsonl").read_bytes()
+    # nothing left to do: a third run starts no episode
+    again = _Counting()
+    run_plan(again, SUITE, plan, out, plan_hash=P.plan_hash(plan), workers=0, progress=False)
+    assert again.resets == 0
+
+
+def test_resume_refuses_other_checkpoint(reference: Path, tmp_path: Path) -> None:
+    shutil.copytree(reference, tmp_path / "e")
+    other = ExpertPolicy()
+    other.checkpoint_hash = "something-else"
+    with pytest.raises(EvalError, match="different plan entry or checkpoint"):
+        run_plan(other, SUITE, _plan(), tmp_path / "e", plan_hash="x", workers=0, progress=False)
+
+
+def test_killed_cli_run_resumes_to_same_table(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / SUITE
+    cmd = [*CLI, "--out", str(out)]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = out / "episodes.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if log.exists() and log.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.05)
+    killed = proc.poll() is None
+    if killed:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(read_episodes(out))
+    assert 1 <= n_before <= 4
+    # resume with two spawned simulator workers: same episodes, same table
+    done = subprocess.run([*cmd, "--workers", "2"], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    recs = read_episodes(out)
+    assert _outcome(recs) == _outcome(read_episodes(reference))
+    assert len(recs) == 4 and len((out / "episodes.jsonl").read_text().splitlines()) == 4
+    assert summarize(recs)["suites"] == summarize(read_episodes(reference))["suites"]
+    assert (out / "table.md").exists() and (out / "summary.json").exists()
+
+
+def test_torchrun_two_ranks_merge_equals_one_process(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / SUITE
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "mindvla_cli", *CLI[3:], "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert sorted(p.name for p in out.glob("episodes*.jsonl")) == ["episodes.jsonl"]  # rank parts merged
+    recs = read_episodes(out)
+    assert [r["key"] for r in recs] == [r["key"] for r in read_episodes(reference)]
+    assert _outcome(recs) == _outcome(read_episodes(reference))
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["suites"] == json.loads(json.dumps(summarize(read_episodes(reference))["suites"]))
+
+
+def test_replay_of_a_recorded_demo_succeeds(tmp_path: Path) -> None:
+    from mindvla.data.hdf5 import Demo, DemoWriter
+    from mindvla.sims import make_env, make_expert
+
+    entry = _plan(1)[0]
+    env = make_env(SUITE, entry["task"], cameras=False)
+    obs = env.reset(entry["init_state"], entry["seed"])
+    expert = make_expert(env)
+    expert.reset(obs)
+    actions = []
+    for _ in range(200):
+        a = expert.act(obs)
+        actions.append(a)
+        obs, _, ok, _ = env.step(a)
+        if ok:
+            break
+    env.close()
+    assert ok
+    T = len(actions)
+    with DemoWriter(tmp_path / f"{entry['task']}.hdf5", language=env.language) as w:
+        w.add(Demo("demo_0", np.stack(actions), {"state": np.zeros((T, 4), np.float32)}))
+    policy = ReplayPolicy(tmp_path)
+    assert policy.action_dim == 4 and policy.checkpoint_hash.startswith("replay-")
+    recs = run_plan(policy, SUITE, [entry], tmp_path / "out", plan_hash="h", workers=0, progress=False)
+    assert recs[0]["success"] and recs[0]["steps"] == T
+
+
+def test_dimension_mismatch_is_one_line(tmp_path: Path) -> None:
+    class Libero7(ExpertPolicy):
+        action_dim, state_dim, checkpoint_hash = 7, 8, "abc123"
+
+    with pytest.raises(EvalError) as e:
+        run_plan(Libero7(), SUITE, _plan(1)[:1], tmp_path, plan_hash="h", workers=0, progress=False)
+    msg = str(e.value)
+    assert "\n" not in msg and "abc123" in msg
+    assert "action_dim 7" in msg and "action_dim 4" in msg and "state_dim 8" in msg and "state_dim 4" in msg
