@@ -128,10 +128,11 @@ def test_strict_loading_roundtrip(tiny, tmp_path):
     full = {f"aggregator.{k}": v for k, v in sd.items()}
     full["camera_head.trunk.0.weight"] = torch.zeros(3)  # other VGGT heads are ignored
     torch.save(full, tmp_path / "model.pt")
+    save_file(full, str(tmp_path / "full.safetensors"))
     x = torch.rand(1, 3, 3, 56, 56, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
         ref = tiny(x, [2])[0]
-        for path in (tmp_path / "agg.safetensors", tmp_path / "model.pt", tmp_path):
+        for path in (tmp_path / "agg.safetensors", tmp_path / "full.safetensors", tmp_path / "model.pt", tmp_path):
             loaded = load_aggregator(path)
             assert loaded.cfg == tiny.cfg
             assert torch.equal(loaded(x, [2])[0], ref)

@@ -320,9 +320,13 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
         raise TeacherLoadError(f"{path}: VGGT checkpoint not found")
     try:
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
+            from safetensors import safe_open
 
-            sd = load_file(str(path))
+            with safe_open(str(path), framework="pt") as f:  # read only the aggregator of a full model
+                names = list(f.keys())
+                if any(k.startswith("aggregator.") for k in names):
+                    names = [k for k in names if k.startswith("aggregator.")]
+                sd = {k: f.get_tensor(k) for k in names}
         else:
             sd = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any reader failure is the user's file
