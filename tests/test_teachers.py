@@ -262,7 +262,7 @@ def test_qwen_parser_answers_and_errors(tmp_path):
         parser.parse("put the black bowl on the plate")  # '["black bowl", ["black bowl", ...' is no list
     ids = tiny_tokenizer(tmp_path / "good", first='["black bowl", "plate"]')
     tiny_qwen(tmp_path / "good", ids, silent=True)
-    good = load_teachers(parser=f"qwen:{tmp_path / 'good'}").parser
+    good = load_teachers(parser=str(tmp_path / "good")).parser  # a bare path is a Qwen3-VL directory
     good.max_new_tokens = 3
     assert good.parse("put the black bowl on the plate") == ["black bowl", "plate"]
     assert "put the black bowl on the plate" in good.prompt("put the black bowl on the plate")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from mindvla.teachers.defaults import AreaPoolLatents, GeometryDescriptors
@@ -31,7 +32,10 @@ class TeacherSet:
 def load_teachers(vggt: str | None = None, vae: str | None = None, clip: str | None = None,
                   sam3: str | None = None, parser: str | None = None, device: str = "cpu",
                   teacher_layers: Sequence[int] = (4, 11, 17, 23), latent_grid: int = 28) -> TeacherSet:
-    """Load every requested teacher (None -> embedded default or absent); fail early, one line per error."""
+    """Load every requested teacher (None -> embedded default or absent); fail early, one line per error.
+
+    ``parser`` is ``"qwen:PATH"`` (a bare PATH is taken as a Qwen3-VL directory too).
+    """
     names: dict[str, str] = {}
     if vggt is None:
         vggt_t: Any = GeometryDescriptors(n_levels=len(teacher_layers), dim=2048)
@@ -62,7 +66,9 @@ def load_teachers(vggt: str | None = None, vae: str | None = None, clip: str | N
         names["sam3"] = f"sam3:{sam3}"
     if parser is not None:
         kind, sep, path = parser.partition(":")
-        if kind != "qwen" or not sep or not path:
+        if not sep or (kind != "qwen" and Path(parser).exists()):
+            path = parser  # a bare path is a Qwen3-VL directory
+        elif kind != "qwen" or not path:
             raise TeacherLoadError(f"--parser {parser}: expected qwen:PATH (a local Qwen3-VL directory)")
         from mindvla.teachers.qwen import load_qwen_parser
 
