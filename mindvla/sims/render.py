@@ -42,7 +42,8 @@ class GLBackendError(UserError):
 
 def _probe_backend(backend: str) -> bool:
     """Whether ``MUJOCO_GL=backend`` can open an offscreen context (in a fresh subprocess)."""
-    code = "import mujoco; c = mujoco.GLContext(1, 1); c.make_current(); c.free()"
+    code = ("import mujoco; r = mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8); "
+            "r.render(); r.close()")
     env = {**os.environ, "MUJOCO_GL": backend}
     env.pop("PYOPENGL_PLATFORM", None)
     try:
@@ -54,15 +55,15 @@ def _probe_backend(backend: str) -> bool:
 
 @lru_cache(maxsize=1)
 def check_gl() -> str:
-    """Open a tiny offscreen context with the current ``MUJOCO_GL``; returns the backend name.
+    """Render one tiny offscreen frame with the current ``MUJOCO_GL``; returns the backend name.
 
     Raises GLBackendError (one line) naming MUJOCO_GL and the backends that do work, if any.
     """
     backend = os.environ.get("MUJOCO_GL", "")
     try:
-        ctx = mujoco.GLContext(1, 1)
-        ctx.make_current()
-        ctx.free()
+        r = mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8)
+        r.render()
+        r.close()
         return backend
     except Exception as e:  # noqa: BLE001 - any GL failure means the same thing to the user
         err = str(e).splitlines()[0] if str(e) else type(e).__name__

@@ -1,0 +1,98 @@
+"""Recording driver and ``mindvla demos``: HDF5 read back, resumability, table mode, CLI errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mindvla.data.hdf5 import DemoFile
+from mindvla.demos import record_demos, task_path
+
+pytestmark = pytest.mark.sim
+TASK = "drawer-close-v3"
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    report = record_demos("metaworld_mt10", TASK, per_task=2, out_dir=out, seed=0, image_size=48,
+                          with_depth_seg=True, progress=False)
+    return out, report
+
+
+def test_demo_file_reads_back(recorded):
+    out, report = recorded
+    row = report.rows[0]
+    assert row.task == TASK and row.kept == 2 and row.successes >= 2 and row.attempts >= 2
+    path = task_path(out, TASK)
+    with DemoFile(path) as f:
+        assert f.language == "close the drawer"
+        assert f.demo_names() == ["demo_0", "demo_1"]
+        args = f.env_args
+        assert args["suite"] == "metaworld_mt10" and args["task"] == TASK and args["image_size"] == 48
+        assert np.asarray(args["camera_K"]).shape == (3, 3) and np.asarray(args["camera_T_world"]).shape == (4, 4)
+        assert "drawer" in args["instance_names"].values()
+        demos = list(f)
+    for d in demos:
+        T = len(d)
+        assert 10 < T < 500 and d.actions.shape == (T, 4) and np.abs(d.actions).max() <= 1
+        assert d.obs["agentview_rgb"].shape == (T, 48, 48, 3) and d.obs["agentview_rgb"].dtype == np.uint8
+        assert d.obs["eye_in_hand_rgb"].shape == (T, 48, 48, 3)
+        assert d.obs["agentview_depth"].shape == (T, 48, 48) and d.obs["agentview_seg"].shape == (T, 48, 48)
+        assert d.state_vector().shape == (T, 4)
+        assert d.extra["object_poses/drawer_link"].shape == (T, 7)
+        assert d.rewards[-1] == 1 and d.dones[-1] == 1 and d.rewards[:-1].sum() == 0
+        assert d.states.shape[0] == T
+    # demos differ (different init states, seeded noise)
+    n = min(len(demos[0]), len(demos[1]))
+    assert not np.allclose(demos[0].actions[:n], demos[1].actions[:n])
+    assert not np.allclose(demos[0].extra["object_poses/drawer"][0], demos[1].extra["object_poses/drawer"][0])
+    assert demos[0].attrs["init_state"] != demos[1].attrs["init_state"]
+    # report table written, no temporary files left
+    md = (out / "experts.md").read_text()
+    assert f"| {TASK} | {row.attempts} | {row.successes} |" in md
+    assert (out / "experts.csv").read_text().startswith("suite,task,attempts")
+    assert not [p for p in os.listdir(out) if p.startswith(".")]
+
+
+def test_second_run_skips_finished_task(recorded):
+    out, _ = recorded
+    path = task_path(out, TASK)
+    mtime = path.stat().st_mtime_ns
+    report = record_demos("metaworld_mt10", TASK, per_task=2, out_dir=out, image_size=48, progress=False)
+    assert report.rows[0].skipped and report.rows[0].kept == 2
+    assert path.stat().st_mtime_ns == mtime
+
+
+def test_table_mode_writes_no_files(tmp_path):
+    report = record_demos("metaworld_mt10", "reach-v3", per_task=2, out_dir=tmp_path, cameras=False,
+                          progress=False)
+    row = report.rows[0]
+    assert row.attempts == 2 and row.kept == row.successes
+    assert not list(tmp_path.glob("*.hdf5")) and (tmp_path / "experts.md").exists()
+
+
+def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mindvla_cli", "demos", *args], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, **(env or {})})
+
+
+def test_cli_unknown_suite_and_task_exit_2(tmp_path):
+    r = _cli("--suite", "no_such_suite", "--per-task", "1", "--out", str(tmp_path))
+    assert r.returncode == 2 and "metaworld_mt10" in r.stderr and "libero_object" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = _cli("--suite", "metaworld_mt10", "--tasks", "0,fly-v3", "--per-task", "1", "--out", str(tmp_path))
+    assert r.returncode == 2 and "drawer-close-v3" in r.stderr and "fly-v3" in r.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_cli_names_mujoco_gl_when_no_backend_works(tmp_path):
+    env = {"MUJOCO_GL": "glfw", "DISPLAY": "", "WAYLAND_DISPLAY": ""}
+    r = _cli("--suite", "metaworld_mt10", "--tasks", "reach-v3", "--per-task", "1", "--out", str(tmp_path),
+             env=env)
+    assert r.returncode == 1 and "MUJOCO_GL" in r.stderr
+    assert not list(tmp_path.glob("*.hdf5"))
