@@ -105,3 +105,11 @@ def sup_dir(tmp_path_factory: pytest.TempPathFactory, demo_dir: Path) -> Path:
 @pytest.fixture()
 def test_overrides() -> list[str]:
     return list(TEST_OVERRIDES)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_thread():
+    """The test machine is shared: one torch thread keeps small models fast and deterministic."""
+    import torch
+
+    torch.set_num_threads(1)
