@@ -100,6 +100,7 @@ def test_area_pool_latents():
     mask = np.zeros((3, 64, 64), bool)
     mask[1] = True
     z = enc.encode_views(rgb, mask)
+    np.testing.assert_array_equal(enc.encode_views(rgb, mask.astype(np.uint8) * 255), z)  # any truthy mask
     assert z.shape == (3, 4, 8, 8) and z.dtype == np.float32
     assert np.allclose(z[0, :3, :4], 1.0) and np.allclose(z[0, :3, 4:], -1.0)
     assert np.allclose(z[1, 3], 1.0) and np.allclose(z[0, 3], -1.0)
@@ -177,6 +178,8 @@ def test_clip_similarity(tmp_path):
     np.testing.assert_array_equal(s, clip.similarity(crops, ["black bowl", "red mug", "plate"]))
     np.testing.assert_allclose(clip.similarity(crops[1:], ["plate"])[0, 0], s[1, 2], atol=1e-5)
     assert clip.similarity([], ["plate"]).shape == (0, 1)
+    with_empty = clip.similarity([crops[0], crops[1][:0]], ["plate", "red mug"])
+    assert np.all(with_empty[1] == -1) and np.allclose(with_empty[0], s[0, [2, 1]], atol=1e-5)
 
 
 # ----------------------------------------------------------------------------- SAM 3

@@ -52,14 +52,19 @@ class ClipRanker:
 
     @torch.no_grad()
     def similarity(self, crops: list[np.ndarray], phrases: list[str]) -> np.ndarray:
+        """Cosine similarity [N, P] float32; an empty (zero-area) crop scores -1 against every phrase."""
         if not crops or not phrases:
             return np.zeros((len(crops), len(phrases)), np.float32)
+        empty = np.array([np.asarray(c).size == 0 for c in crops])
+        crops = [np.zeros((1, 1, 3), np.uint8) if e else c for c, e in zip(crops, empty)]
         pix = clip_preprocess(crops, self.image_size).to(self.device, self.model.dtype)
         img = _features(self.model.get_image_features(pixel_values=pix))
         tok = self.tokenizer([self.template.format(p) for p in phrases], padding=True, truncation=True,
                              max_length=self.max_len, return_tensors="pt").to(self.device)
         txt = _features(self.model.get_text_features(input_ids=tok["input_ids"], attention_mask=tok["attention_mask"]))
-        return (F.normalize(img.float(), dim=-1) @ F.normalize(txt.float(), dim=-1).T).cpu().numpy()
+        sim = (F.normalize(img.float(), dim=-1) @ F.normalize(txt.float(), dim=-1).T).cpu().numpy()
+        sim[empty] = -1.0
+        return sim
 
 
 def load_clip(path: str | Path, device: str = "cpu") -> ClipRanker:

@@ -119,7 +119,7 @@ class GeometryDescriptors:
     def canonical(self, rgb: np.ndarray | None, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Three views: depth [3, S, S] float, mask [3, S, S] bool (rgb unused) -> [J, dim] float32."""
         mask = np.asarray(mask, bool)
-        d = normalise_depth(np.asarray(depth, np.float64), mask)
+        d = normalise_depth(np.nan_to_num(np.asarray(depth, np.float64), posinf=0.0, neginf=0.0), mask)
         maps = np.concatenate([(2.0 * mask - 1.0)[:, None], d[:, None], normals(d, mask)], axis=1)
         stats = np.stack([np.concatenate([[mask[v].mean()], _hist(d[v][mask[v]])]) for v in range(len(mask))])
         return self._levels(maps, stats, mode=0)
@@ -161,5 +161,5 @@ class AreaPoolLatents:
 
     def encode_views(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         x = np.asarray(rgb, np.float32).transpose(0, 3, 1, 2) / 127.5 - 1.0  # [3, 3, S, S]
-        m = np.ones(x[:, :1].shape, np.float32) if mask is None else 2.0 * np.asarray(mask, np.float32)[:, None] - 1
+        m = np.ones(x[:, :1].shape, np.float32) if mask is None else 2.0 * np.asarray(mask, bool)[:, None] - 1.0
         return _pool(np.concatenate([x, m], axis=1), self.latent_grid).astype(np.float32)
