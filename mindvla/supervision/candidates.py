@@ -29,8 +29,9 @@ NON_OBJECT = ("panda", "gripper", "robot", "mount", "arena", "background", "tabl
               "mocap", "tablelink", "retainingwall", "sawyer", "pedestal", "controller", "occluder", "right_",
               "camera", "light", "skybox")
 ROBOT_ROOTS = ("base",)
-MIN_PIXELS = 12  # an instance must cover this many pixels in some key frame
+MIN_PIXELS = 3  # an instance must cover this many pixels in some key frame
 KEY_FRAMES = 32  # frames analysed per demo
+CLOSED_ABOVE = 0.5  # commanded gripper action above this = closed (LIBERO: +1 close; metaworld: effort, noisy)
 
 
 # ---------------------------------------------------------------------------- demo view
@@ -125,7 +126,7 @@ def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: in
     seg = np.asarray(obs["agentview_seg"][idx], np.int32) if "agentview_seg" in obs else None
     ee = np.asarray(obs["ee_states"], np.float64)[:, :3] if "ee_states" in obs else None
     actions = np.asarray(f.require(name, "actions"))
-    closed = actions[:, -1] > 0
+    closed = actions[:, -1] > CLOSED_ABOVE
     poses = {k: np.asarray(v) for k, v in g["object_poses"].items()} if "object_poses" in g else {}
     env_args = f.env_args
     K, Tw = camera_from_env_args(env_args)

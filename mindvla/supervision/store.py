@@ -10,6 +10,10 @@ Layout of ``supervision/<suite>/``::
                                             <demo>/scene_geo [T, J, D] float16  (scene-frame teacher features)
                                             <demo>/crop_geo  [T, J, D] float16  (target-crop teacher features)
                                             <demo>/dyn [T, h, w] uint8          (dynamic-region mask, 0/1)
+                                            <demo>/geo_steps [F] int32 (optional: scene_geo / crop_geo were
+                                              computed on these F key steps only and are stored [F, J, D];
+                                              the reader expands them to [T, J, D], each step taking the
+                                              latest key step at or before it)
     audit.md, audit.json, supervision.rrd
 
 ``<task>`` is the demo file's stem. Every file is written atomically.
@@ -140,11 +144,26 @@ class SupervisionStore:
             raise SupervisionError(f"{self.root}/assignment/{task}.safetensors: no '{demo}/m'")
         return m.astype(np.int64)
 
+    def _geo(self, task: str, demo: str, name: str) -> np.ndarray | None:
+        a = self._demo_array(task, demo, name)
+        steps = self._demo_array(task, demo, "geo_steps")
+        if a is None or steps is None:
+            return a
+        T = len(self.assignment(task, demo))
+        idx = np.searchsorted(np.asarray(steps, np.int64), np.arange(T), side="right") - 1
+        return a[np.clip(idx, 0, len(a) - 1)]
+
     def scene_geo(self, task: str, demo: str) -> np.ndarray | None:
-        return self._demo_array(task, demo, "scene_geo")
+        """Scene-frame teacher features ``[T, J, D]`` float16 (expanded from key steps when stored so)."""
+        return self._geo(task, demo, "scene_geo")
 
     def crop_geo(self, task: str, demo: str) -> np.ndarray | None:
-        return self._demo_array(task, demo, "crop_geo")
+        """Target-crop teacher features ``[T, J, D]`` float16 (zeros where no target was visible)."""
+        return self._geo(task, demo, "crop_geo")
+
+    def geo_steps(self, task: str, demo: str) -> np.ndarray | None:
+        """The key steps on which scene/crop features were computed (None: every step)."""
+        return self._demo_array(task, demo, "geo_steps")
 
     def dyn_mask(self, task: str, demo: str) -> np.ndarray | None:
         return self._demo_array(task, demo, "dyn")

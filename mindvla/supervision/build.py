@@ -1,0 +1,447 @@
+"""``mindvla supervise build``: demo files → the instruction-aware supervision cache of one suite.
+
+    from mindvla.supervision.build import build_supervision
+    audit = build_supervision("demos/libero_10", "supervision/libero_10", teachers=None, workers=2)
+
+Per task (one demo file), in this order:
+
+1. parse the instruction once (``parse.parse``, or the Qwen3-VL parser when given);
+2. per demo: candidates on ``KEY_FRAMES`` key frames (recorded segmentation, or SAM 3), ranked per target
+   (``rank.rank``); the task's instance per target is the majority choice over its demos;
+3. reconstruct each chosen instance (``sim-mesh`` or ``rgbd-fusion``) from the first demo that chose it,
+   render its canonical views, hash the canonical geometry; the teachers encode a geometry only once per
+   output directory (target id ``<instance>-<hash8>``: an object used by many tasks is encoded once);
+4. per demo: temporal assignment m_t and the phase check (``assign.assign``), dynamic-region masks,
+   scene-frame and target-crop teacher features on the key frames (float16, stored with ``geo_steps``;
+   the store expands them to every step);
+5. the task's record and arrays go to ``SupervisionWriter`` (atomic; a finished task is skipped on rerun),
+   the audit (``audit.md``, ``audit.json``) is rewritten after each task; ``supervision.rrd`` (rerun) gets
+   frames, segmentation, candidate scores, clouds / meshes and canonical views.
+
+Where the demo carries its BDDL, the audit checks that the chosen instances are the goal's objects (the
+first argument of each goal predicate, regions mapped to their object). Workers (``workers > 1``) run
+steps 1-4 except the teachers; the main process encodes, writes and records.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from mindvla.data.hdf5 import DemoFile, DemoFileError, list_demo_files
+from mindvla.errors import UserError
+from mindvla.runs import atomic_write_json, atomic_write_text
+from mindvla.supervision import assign as assign_mod
+from mindvla.supervision import candidates as cand_mod
+from mindvla.supervision.canonical import canonical_views
+from mindvla.supervision.dynamic import dynamic_masks
+from mindvla.supervision.parse import parse
+from mindvla.supervision.rank import rank
+from mindvla.supervision.reconstruct import METHODS, ReconstructError, SceneModels, rgbd_fusion, sim_mesh
+from mindvla.supervision.store import SupervisionWriter
+
+BUILD_VERSION = 1
+DYN_SIZE = 32  # dynamic-mask resolution
+CROP_SIZE = 112  # target-crop resolution for crop features
+GEO_FRAMES = 16  # key frames with scene / crop teacher features per demo
+
+
+class BuildError(UserError):
+    """Supervision building cannot continue; the message names the file and the problem."""
+
+
+# ---------------------------------------------------------------------------- BDDL goal objects
+def bddl_goal_objects(bddl: str) -> list[str]:
+    """Objects that the goal predicates act on: each predicate's first argument, regions → their object."""
+    names: list[str] = []
+    for sec in ("objects", "fixtures"):
+        m = re.search(r"\(:" + sec + r"(.*?)\)", bddl, re.S | re.I)
+        if m:
+            for line in m.group(1).splitlines():
+                names += line.split(" - ")[0].split() if " - " in line else []
+    g = re.search(r"\(:goal(.*)", bddl, re.S | re.I)
+    if not g:
+        return []
+    out = []
+    for pred in re.findall(r"\(\s*([A-Za-z]+)\s+([^\s()]+)", g.group(1)):
+        if pred[0].lower() in ("and", "or", "not"):
+            continue
+        arg = pred[1]
+        owner = max((n for n in names if arg == n or arg.startswith(n + "_")), key=len, default=arg)
+        if owner not in out:
+            out.append(owner)
+    return out
+
+
+# ---------------------------------------------------------------------------- task analysis (worker)
+def _parse_task(language: str, parser: Any) -> tuple[list[str], list[int], list[str]]:
+    if parser is not None:
+        phrases = [str(p) for p in parser.parse(language)]
+        return phrases, list(range(len(phrases))), ["" for _ in phrases]
+    ts = parse(language)
+    return [t.phrase for t in ts], [t.entity for t in ts], [t.verb for t in ts]
+
+
+def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: Any
+                ) -> tuple[list[cand_mod.Candidate], np.ndarray | None]:
+    if sam3 is not None:
+        cands: list[cand_mod.Candidate] = []
+        for j, p in enumerate(dict.fromkeys(phrases)):
+            cands += cand_mod.sam3_candidates(view, sam3, p, start_id=1000 * (j + 1))
+    else:
+        cands = cand_mod.recorded_candidates(view)
+    sem = None
+    if clip is not None and cands:
+        sem = np.asarray(clip.similarity(cand_mod.crops(view, cands), phrases), np.float64).T  # [P, C]
+    return cands, sem
+
+
+def analyse_task(path: str, reconstruct: str = "sim-mesh", teachers: Any = None, key_frames: int = 32,
+                 max_demos: int | None = None, scenes: SceneModels | None = None) -> dict[str, Any]:
+    """Everything of one task that needs no VGGT/VAE: parse, candidates, rank, meshes, views, m_t, dyn."""
+    sam3 = getattr(teachers, "sam3", None)
+    clip = getattr(teachers, "clip", None)
+    parser = getattr(teachers, "parser", None)
+    own_scenes = scenes is None
+    scenes = scenes or SceneModels()
+    try:
+        with DemoFile(path) as f:
+            return _analyse(f, reconstruct, sam3, clip, parser, key_frames, max_demos, scenes)
+    finally:
+        if own_scenes:
+            scenes.close()
+
+
+def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, key_frames: int,
+             max_demos: int | None, scenes: SceneModels) -> dict[str, Any]:
+    language = f.language
+    phrases, entities, verbs = _parse_task(language, parser)
+    demos = f.demo_names()[:max_demos] if max_demos else f.demo_names()
+    if not demos:
+        raise DemoFileError(f"{f.path}: no demo_* groups in data")
+    per_demo: dict[str, dict[str, Any]] = {}
+    votes: list[Counter] = [Counter() for _ in phrases]
+    first_ranking: list[dict] = []
+    for name in demos:
+        view = cand_mod.load_demo_view(f, name, need_seg=sam3 is None, key_frames=key_frames)
+        cands, sem = _candidates(view, phrases, sam3, clip)
+        mot = cand_mod.candidate_motion(view, cands)
+        ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
+                      np.array([c.seg_score for c in cands]), mot, sem)
+        by_id = {c.instance: c for c in cands}
+        chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
+        for j, c in enumerate(chosen):
+            if c is not None:
+                votes[j][c.name if sam3 is None else f"#{j}"] += 1
+        if not first_ranking:
+            first_ranking = [{"phrase": r.phrase, "candidates": r.scores[:6], "why": r.why} for r in ranked]
+        per_demo[name] = {"view": view, "cands": cands, "chosen": chosen, "ranked": ranked}
+    # the task's instance per target: majority over demos (recorded names are stable across demos)
+    task_names: list[str | None] = []
+    for j in range(len(phrases)):
+        task_names.append(votes[j].most_common(1)[0][0] if votes[j] else None)
+    # reconstruct + canonical views per distinct chosen instance
+    meshes: dict[str, dict[str, Any]] = {}
+    for j, inst_name in enumerate(task_names):
+        if inst_name is None or inst_name in meshes:
+            continue
+        src = next((d for d, pd in per_demo.items() if pd["chosen"][j] is not None
+                    and (sam3 is not None or pd["chosen"][j].name == inst_name)), None)
+        pd = per_demo[src]
+        cand = pd["chosen"][j]
+        if reconstruct == "sim-mesh" and cand.source == "recorded":
+            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(f.require(src, "states")[0]), cand.name)
+        else:
+            tm = rgbd_fusion(pd["view"], cand)
+        mesh = tm.trimesh()
+        views, frame = canonical_views(mesh)
+        world = tm.vertices @ tm.to_world[:3, :3].T + tm.to_world[:3, 3]
+        meshes[inst_name] = {"hash": tm.geometry_hash(), "views": {"rgb": views["rgb"], "depth": views["depth"],
+                                                                   "mask": views["mask"].astype(np.uint8)},
+                             "frame": frame.to_dict(), "method": tm.method, "source_demo": src,
+                             "cloud": tm.points if tm.points is not None else world, "n_faces": int(len(tm.faces))}
+    # per demo: assignment, phase check, dynamic masks, geo key frames
+    demos_out: dict[str, dict[str, Any]] = {}
+    for name, pd in per_demo.items():
+        view = pd["view"]
+        chosen = [c if (c is not None and (sam3 is not None or c.name == task_names[j])) else None
+                  for j, c in enumerate(pd["chosen"])]
+        if sam3 is None:  # the task's choice, located in this demo
+            by_name = {c.name: c for c in pd["cands"]}
+            chosen = [by_name.get(n) if n else None for n in task_names]
+        inst = [c.instance if c is not None else None for c in chosen]
+        positions = {}
+        for c in chosen:
+            if c is None or c.instance in positions:
+                continue
+            pose = view.poses.get(c.name)
+            positions[c.instance] = (np.asarray(pose[:, :3], float) if pose is not None and len(pose) == view.T
+                                     else assign_mod.interpolate_positions(view.frames, c.position, c.valid, view.T))
+        world = all(c is None or c.world for c in chosen)
+        scale = 1.0 if world else 0.5  # image-height units without depth: looser thresholds
+        a = assign_mod.assign(view.T, inst, view.closed, positions, view.ee if world else None,
+                              move_min=assign_mod.MOVE_MIN * scale, push_speed=assign_mod.PUSH_SPEED * scale)
+        rgb_all = np.asarray(view.rgb_all)
+        depth_all = (np.asarray(f.data[name]["obs"]["agentview_depth"]) if "agentview_depth" in f.data[name]["obs"]
+                     else None)
+        dyn = dynamic_masks(rgb_all, depth_all, out_size=DYN_SIZE)
+        gk = np.unique(np.linspace(0, len(view.frames) - 1, min(GEO_FRAMES, len(view.frames))).round().astype(int))
+        steps = view.frames[gk]
+        crops, crop_masks, crop_ok = _target_crops(view, gk, a.m[steps], chosen)
+        demos_out[name] = {
+            "m": a.m, "dyn": dyn, "summary": dict(a.summary(), chosen=[c.name if c else None for c in chosen]),
+            "geo_steps": steps.astype(np.int32), "scene_frames": view.rgb[gk],
+            "scene_depth": None if view.depth is None else view.depth[gk], "crops": crops, "crop_masks": crop_masks,
+            "crop_ok": crop_ok,
+        }
+    first = per_demo[demos[0]]
+    rrd = {"frames": first["view"].rgb, "seg": first["view"].seg,
+           "instance_names": first["view"].instance_names}
+    bddl = f.bddl
+    goal = bddl_goal_objects(bddl) if bddl else None
+    return {"path": str(f.path), "task": f.path.stem, "language": language, "phrases": phrases,
+            "entities": entities, "verbs": verbs, "ranking": first_ranking,
+            "votes": [dict(v) for v in votes], "instances": task_names, "meshes": meshes, "demos": demos_out,
+            "goal_objects": goal, "env_args": {k: v for k, v in f.env_args.items() if k in ("suite", "task")},
+            "rrd": rrd}
+
+
+def _target_crops(view: cand_mod.DemoView, gk: np.ndarray, m: np.ndarray, chosen: list
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crops [N, S, S, 3] of the active target's box in each geo key frame (zeros where not visible)."""
+    import cv2
+
+    N = len(gk)
+    out = np.zeros((N, CROP_SIZE, CROP_SIZE, 3), np.uint8)
+    masks = np.zeros((N, CROP_SIZE, CROP_SIZE), bool)
+    ok = np.zeros(N, bool)
+    H, W = view.hw
+    for i, (k, t) in enumerate(zip(gk, m, strict=True)):
+        c = chosen[t] if 0 <= t < len(chosen) else None
+        if c is None:
+            continue
+        ys, xs = np.nonzero(c.masks[k])
+        if len(xs) < cand_mod.MIN_PIXELS:
+            continue
+        cy, cx = (ys.min() + ys.max()) / 2, (xs.min() + xs.max()) / 2
+        half = max(ys.max() - ys.min(), xs.max() - xs.min(), 8) * 0.6 + 2
+        y0, y1 = int(max(cy - half, 0)), int(min(cy + half + 1, H))
+        x0, x1 = int(max(cx - half, 0)), int(min(cx + half + 1, W))
+        out[i] = cv2.resize(np.ascontiguousarray(view.rgb[k, y0:y1, x0:x1]), (CROP_SIZE, CROP_SIZE))
+        masks[i] = cv2.resize(c.masks[k, y0:y1, x0:x1].astype(np.uint8), (CROP_SIZE, CROP_SIZE),
+                              interpolation=cv2.INTER_NEAREST) > 0
+        ok[i] = True
+    return out, masks, ok
+
+
+def _worker(args: tuple) -> dict[str, Any]:
+    path, reconstruct, key_frames, max_demos, paths = args
+    teachers = None
+    if paths and any(paths.get(k) for k in ("clip", "sam3", "parser")):
+        from mindvla.teachers.registry import load_teachers
+
+        teachers = load_teachers(clip=paths.get("clip"), sam3=paths.get("sam3"), parser=paths.get("parser"),
+                                 device=paths.get("device", "cpu"))
+    return analyse_task(path, reconstruct, teachers, key_frames, max_demos)
+
+
+# ---------------------------------------------------------------------------- main process
+def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any = None, workers: int = 1,
+                      reconstruct: str = "sim-mesh", teacher_paths: dict[str, Any] | None = None,
+                      rrd: bool = True, key_frames: int = 32, max_demos: int | None = None,
+                      progress: bool | None = None) -> dict[str, Any]:
+    """Build (or resume) ``out_dir`` from every demo file under ``demos_dir``; returns the audit dict."""
+    if reconstruct not in METHODS:
+        raise BuildError(f"--reconstruct {reconstruct!r}: expected one of {', '.join(METHODS)}")
+    files = list_demo_files(demos_dir)
+    paths = {k: v for k, v in (teacher_paths or {}).items() if v is not None}
+    if teachers is None:
+        from mindvla.teachers.registry import load_teachers
+
+        teachers = load_teachers(**paths)
+    out = Path(out_dir)
+    names = dict(teachers.names)
+    layers = tuple(getattr(teachers.vggt, "layers", (4, 11, 17, 23)))
+    old = out / "targets.json"
+    if old.exists():
+        try:
+            prev = json.loads(old.read_text())
+        except json.JSONDecodeError as e:
+            raise BuildError(f"{old}: not valid JSON ({e.msg}); remove it or use another --out") from None
+        if prev.get("teachers") != names or prev.get("reconstruct", reconstruct) != reconstruct:
+            raise BuildError(f"{old}: built with teachers {prev.get('teachers')} / {prev.get('reconstruct')}, "
+                             f"not {names} / {reconstruct}; use another --out")
+    writer = SupervisionWriter(out, names, tuple(), layers, extra={"reconstruct": reconstruct,
+                                                                   "build_version": BUILD_VERSION})
+    if old.exists():
+        writer.index["latent_shape"] = json.loads(old.read_text()).get("latent_shape", [])
+    todo = [p for p in files if not (p.stem in writer.index["tasks"]
+                                     and (out / "assignment" / f"{p.stem}.safetensors").exists())]
+    recorder = _Recorder(out / "supervision.rrd") if rrd else None
+    bar = tqdm(total=len(todo), desc="supervise", unit="task", disable=None if progress is None else not progress)
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            scenes = SceneModels()
+            try:
+                for p in todo:
+                    res = analyse_task(str(p), reconstruct, teachers, key_frames, max_demos, scenes)
+                    _finish(res, writer, teachers, recorder)
+                    _write_audit(out, writer)
+                    bar.update(1)
+            finally:
+                scenes.close()
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                jobs = [(str(p), reconstruct, key_frames, max_demos, paths) for p in todo]
+                for res in pool.map(_worker, jobs):
+                    _finish(res, writer, teachers, recorder)
+                    _write_audit(out, writer)
+                    bar.update(1)
+    except ReconstructError:
+        raise
+    finally:
+        bar.close()
+        if recorder is not None:
+            recorder.close()
+    return _write_audit(out, writer)
+
+
+def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recorder: Any) -> None:
+    """Encode new geometries, compute frame features, write the task, log it to the recording."""
+    task = res["task"]
+    tids: dict[str, str] = {}
+    for inst, mesh in res["meshes"].items():
+        tid = f"{re.sub(r'[^A-Za-z0-9_]+', '_', inst)}-{mesh['hash'][:8]}"
+        tids[inst] = tid
+        v = mesh["views"]
+        if not writer.has_target(tid):
+            tri = np.asarray(teachers.vae.encode_views(v["rgb"], v["mask"].astype(bool)), np.float32)
+            geo = np.asarray(teachers.vggt.canonical(v["rgb"], v["depth"], v["mask"].astype(bool)), np.float32)
+            writer.add_target(tid, {"instance": inst, "geometry_hash": mesh["hash"], "method": mesh["method"],
+                                    "frame": mesh["frame"], "faces": mesh["n_faces"], "tasks": [task]},
+                              tri, geo, views=v)
+            writer.index["latent_shape"] = list(tri.shape)
+        elif task not in writer.index["targets"][tid].setdefault("tasks", []):
+            writer.index["targets"][tid]["tasks"].append(task)
+    targets = [tids.get(n) if n else None for n in res["instances"]]
+    per_demo: dict[str, dict[str, np.ndarray]] = {}
+    demos_info: dict[str, Any] = {}
+    for name, d in res["demos"].items():
+        scene = np.asarray(teachers.vggt.frames(d["scene_frames"], d["scene_depth"]), np.float16)
+        crop = np.zeros_like(scene)
+        if d["crop_ok"].any():
+            ok = d["crop_ok"]
+            crop[ok] = np.asarray(teachers.vggt.frames(d["crops"][ok], None, d["crop_masks"][ok]), np.float16)
+        per_demo[name] = {"m": d["m"].astype(np.int16), "dyn": d["dyn"].astype(np.uint8), "geo_steps": d["geo_steps"],
+                          "scene_geo": scene, "crop_geo": crop}
+        ok = d["summary"]["phase_ok"] and all(t is not None for t in targets)
+        demos_info[name] = dict(d["summary"], phase_ok=bool(ok))
+        del demos_info[name]["stages"]
+        demos_info[name]["stages"] = d["summary"]["stages"]
+    goal = res["goal_objects"]
+    chosen = [n for n in res["instances"] if n]
+    audit = {
+        "language": res["language"], "phrases": res["phrases"], "verbs": res["verbs"], "entities": res["entities"],
+        "ranking": res["ranking"], "votes": res["votes"], "instances": res["instances"],
+        "goal_objects": goal, "goal_match": None if goal is None else sorted(set(chosen)) == sorted(set(goal)),
+        "phase_ok": sum(v["phase_ok"] for v in demos_info.values()), "demos": len(demos_info),
+    }
+    info = {"language": res["language"], "phrases": res["phrases"], "targets": [t for t in targets if t],
+            "target_slots": targets, "demos": demos_info, "audit": audit, **res["env_args"]}
+    writer.add_task(task, info, per_demo)
+    if recorder is not None:
+        recorder.log_task(res, tids)
+
+
+def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
+    tasks = writer.index["tasks"]
+    rows = {t: info.get("audit", {}) for t, info in sorted(tasks.items())}
+    bddl = [a for a in rows.values() if a.get("goal_match") is not None]
+    summary = {"tasks": len(rows), "targets": len(writer.index["targets"]),
+               "bddl_tasks": len(bddl), "bddl_match": sum(bool(a["goal_match"]) for a in bddl),
+               "demos": sum(a.get("demos", 0) for a in rows.values()),
+               "phase_ok": sum(a.get("phase_ok", 0) for a in rows.values()),
+               "teachers": writer.index["teachers"], "reconstruct": writer.index.get("reconstruct")}
+    audit = {"summary": summary, "tasks": rows}
+    atomic_write_json(out / "audit.json", audit)
+    atomic_write_text(out / "audit.md", audit_markdown(audit))
+    return audit
+
+
+def audit_markdown(audit: dict[str, Any]) -> str:
+    s = audit["summary"]
+    lines = ["# Supervision audit", "",
+             f"- tasks: {s['tasks']}, distinct target geometries: {s['targets']}",
+             f"- chosen instances = BDDL goal objects: {s['bddl_match']}/{s['bddl_tasks']} tasks",
+             f"- phase consistency: {s['phase_ok']}/{s['demos']} demos",
+             f"- teachers: {s['teachers']}; reconstruction: {s['reconstruct']}", "",
+             "| task | phrases | instances | goal objects | match | phase ok |", "|---|---|---|---|---|---|"]
+    for t, a in audit["tasks"].items():
+        lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "
+                     f"| {', '.join(a.get('goal_objects') or []) or '-'} | "
+                     f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | "
+                     f"{a.get('phase_ok', 0)}/{a.get('demos', 0)} |")
+    lines.append("")
+    for t, a in audit["tasks"].items():
+        lines += [f"## {t}", "", f"instruction: {a.get('language', '')}", ""]
+        for r in a.get("ranking", []):
+            lines.append(f"- **{r['phrase']}** → {r['why'] or 'no choice'}")
+            for c in r["candidates"]:
+                lines.append(f"  - {c['name']}: {c['score']:.3f} (semantic {c['semantic']:.2f}, "
+                             f"segmentation {c['segmentation']:.2f}, motion {c['motion']:.2f})")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+class _Recorder:
+    """supervision.rrd: per task the first demo's key frames + segmentation, candidate scores, clouds, views."""
+
+    def __init__(self, path: Path):
+        import rerun as rr
+
+        self.path = path
+        self.tmp = path.with_name(f".{path.name}.tmp")
+        self.rec = rr.RecordingStream("mindvla_supervision")
+        self.rec.save(str(self.tmp))
+        self.rr = rr
+
+    def log_task(self, res: dict[str, Any], tids: dict[str, str]) -> None:
+        rr, rec = self.rr, self.rec
+        task = res["task"]
+        rec.log(f"{task}/instruction", rr.TextDocument(f"{res['language']}\n\ntargets: {res['phrases']}\n"
+                                                       f"instances: {res['instances']}"), static=True)
+        fr = res["rrd"]
+        for k, img in enumerate(fr["frames"]):
+            rec.set_time("key_frame", sequence=k)
+            rec.log(f"{task}/frames/rgb", rr.Image(img))
+            if fr["seg"] is not None:
+                rec.log(f"{task}/frames/seg", rr.SegmentationImage(np.maximum(fr["seg"][k], 0).astype(np.uint16)))
+        rec.reset_time()
+        for r in res["ranking"]:
+            txt = "\n".join(f"{c['name']}: {c['score']:.3f} (sem {c['semantic']:.2f}, mot {c['motion']:.2f})"
+                            for c in r["candidates"])
+            rec.log(f"{task}/candidates/{re.sub(r'[^A-Za-z0-9_]+', '_', r['phrase'])}",
+                    rr.TextDocument(f"{r['why']}\n\n{txt}"), static=True)
+        for inst, mesh in res["meshes"].items():
+            base = f"{task}/targets/{tids[inst]}"
+            rec.log(f"{base}/cloud", rr.Points3D(np.asarray(mesh["cloud"], np.float32)), static=True)
+            for v in range(3):
+                rec.log(f"{base}/view{v}/rgb", rr.Image(mesh["views"]["rgb"][v]), static=True)
+                rec.log(f"{base}/view{v}/depth", rr.DepthImage(mesh["views"]["depth"][v]), static=True)
+
+    def close(self) -> None:
+        import os
+
+        self.rec.flush()
+        self.rec.disconnect()
+        if self.tmp.exists():
+            os.replace(self.tmp, self.path)

@@ -1,0 +1,340 @@
+"""Target geometry: a coloured triangle mesh of the chosen instance.
+
+``sim-mesh`` (default): the instance's geoms from the scene model, rebuilt from what the demo recorded —
+LIBERO through ``mindvla.sims.libero.LiberoEnv(suite, task)`` (``env_args`` suite/task, or the official
+files' BDDL file name), metaworld through ``mindvla.sims.metaworld.MetaworldEnv(task)`` — and put in the
+demo's first state (``states[0]``). Visual geoms are used when the instance has any (LIBERO's group-1
+meshes), else all its geoms. Mesh, box, sphere, cylinder, capsule and ellipsoid geoms become triangles;
+colours come from the 2D texture sampled at the mesh's texture coordinates, else the material or geom
+RGBA. The mesh is returned in the instance's root-body frame (``to_world`` maps it back).
+
+``rgbd-fusion``: the instance's masked depth on the key frames *before contact* (before the gripper
+first comes within ``NEAR_M`` of it, at most ``MAX_FUSION_FRAMES`` frames) is back-projected with the
+camera matrices into a world-frame point cloud (mask eroded by one pixel against edge bleeding, 5 mm
+voxel filter, points farther than 3 median distances from the centroid dropped), then meshed as its
+convex hull with per-vertex colours of the nearest cloud point. From one static camera this sees one
+side only and the hull fills concavities (a bowl comes out solid): a coarse but pose-consistent shape.
+
+SAM 3D Objects (image-to-3D) is not available here (no weights, no network); it is not implemented.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mindvla.errors import UserError
+
+NEAR_M = 0.12
+MAX_FUSION_FRAMES = 8
+METHODS = ("sim-mesh", "rgbd-fusion")
+
+
+class ReconstructError(UserError):
+    """The target geometry cannot be built from this demo; names the file and what is missing."""
+
+
+@dataclass
+class TargetMesh:
+    vertices: np.ndarray  # [V, 3]
+    faces: np.ndarray  # [F, 3]
+    colors: np.ndarray  # [V, 3] uint8
+    method: str
+    to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    points: np.ndarray | None = None  # the fused cloud (rgbd-fusion), world frame
+
+    def trimesh(self):
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, vertex_colors=self.colors, process=False)
+
+    def geometry_hash(self) -> str:
+        """Hash of the canonicalised geometry and colours: equal objects in different poses share it."""
+        from mindvla.supervision.canonical import canonical_frame
+
+        fr = canonical_frame(self.vertices, self.faces)
+        v = np.round(fr.apply(self.vertices), 3)
+        order = np.lexsort(v.T[::-1])
+        h = hashlib.sha256()
+        h.update(v[order].astype(np.float32).tobytes())
+        h.update(np.asarray(self.colors)[order].astype(np.uint8).tobytes())
+        h.update(self.method.encode())
+        return h.hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------- mujoco geoms → triangles
+def _primitive(gtype: int, size: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    import mujoco
+    import trimesh
+
+    T = mujoco.mjtGeom
+    if gtype == T.mjGEOM_BOX:
+        m = trimesh.creation.box(extents=2 * size[:3])
+    elif gtype == T.mjGEOM_SPHERE:
+        m = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    elif gtype == T.mjGEOM_ELLIPSOID:
+        m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        m.vertices *= size[:3]
+    elif gtype == T.mjGEOM_CYLINDER:
+        m = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
+    elif gtype == T.mjGEOM_CAPSULE:
+        m = trimesh.creation.capsule(radius=size[0], height=2 * size[1], count=[12, 12])
+    else:
+        return None
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def _texture_rgb(model: Any, tex: int) -> np.ndarray | None:
+    """[H, W, 3] uint8 of a 2D texture (None for cube/skybox textures)."""
+    if int(model.tex_type[tex]) != 0:
+        return None
+    h, w, c = int(model.tex_height[tex]), int(model.tex_width[tex]), int(model.tex_nchannel[tex])
+    a = int(model.tex_adr[tex])
+    data = np.asarray(model.tex_data[a:a + h * w * c]).reshape(h, w, c)
+    return data[..., :3] if c >= 3 else np.repeat(data[..., :1], 3, -1)
+
+
+def geoms_to_mesh(model: Any, data: Any, geoms: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World-frame vertices [V,3], faces [F,3], colours [V,3] uint8 of the given geoms (current state)."""
+    import mujoco
+
+    vs, fs, cs = [], [], []
+    n = 0
+    for g in geoms:
+        gtype = int(model.geom_type[g])
+        rgba = np.asarray(model.geom_rgba[g][:3], float)
+        mat = int(model.geom_matid[g])
+        tex = -1
+        if mat >= 0:
+            if np.allclose(model.geom_rgba[g], (0.5, 0.5, 0.5, 1.0)):  # an explicit geom rgba wins
+                rgba = np.asarray(model.mat_rgba[mat][:3], float)
+            tid = np.atleast_1d(model.mat_texid[mat])
+            tex = int(tid[int(mujoco.mjtTextureRole.mjTEXROLE_RGB)] if tid.size > 1 else tid[0])
+        if gtype == mujoco.mjtGeom.mjGEOM_MESH:
+            mid = int(model.geom_dataid[g])
+            va, vn = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
+            fa, fn = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
+            v = np.asarray(model.mesh_vert[va:va + vn], float)
+            f = np.asarray(model.mesh_face[fa:fa + fn], np.int64)
+            img = _texture_rgb(model, tex) if tex >= 0 else None
+            ta = int(model.mesh_texcoordadr[mid])
+            if img is not None and ta >= 0:
+                # split vertices per face corner so each corner gets its own texture coordinate
+                uv_idx = np.asarray(model.mesh_facetexcoord[fa:fa + fn], np.int64)
+                uv = np.asarray(model.mesh_texcoord[ta:ta + int(model.mesh_texcoordnum[mid])], float)[uv_idx.ravel()]
+                h, w = img.shape[:2]
+                px = np.clip((uv[:, 0] % 1.0) * (w - 1), 0, w - 1).astype(int)
+                py = np.clip((1 - uv[:, 1] % 1.0) * (h - 1), 0, h - 1).astype(int)
+                col = img[py, px].astype(float) * rgba
+                v = v[f.ravel()]
+                f = np.arange(len(v)).reshape(-1, 3)
+            else:
+                base = rgba * (255.0 if img is None else img.reshape(-1, 3).mean(0))
+                col = np.repeat(base[None], len(v), 0)
+        else:
+            prim = _primitive(gtype, np.asarray(model.geom_size[g]))
+            if prim is None:
+                continue
+            v, f = prim
+            base = rgba * (255.0 if tex < 0 or _texture_rgb(model, tex) is None
+                           else _texture_rgb(model, tex).reshape(-1, 3).mean(0))
+            col = np.repeat(base[None], len(v), 0)
+        R = np.asarray(data.geom_xmat[g]).reshape(3, 3)
+        vs.append(v @ R.T + np.asarray(data.geom_xpos[g]))
+        fs.append(f + n)
+        cs.append(np.clip(col, 0, 255).astype(np.uint8))
+        n += len(v)
+    if not vs:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+    return np.concatenate(vs), np.concatenate(fs), np.concatenate(cs)
+
+
+def _visual_first(model: Any, geoms: list[int]) -> list[int]:
+    import mujoco
+
+    geoms = [g for g in geoms if int(model.geom_type[g]) != mujoco.mjtGeom.mjGEOM_PLANE]
+    visual = [g for g in geoms if model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0]
+    return visual or geoms
+
+
+def _body_pose(data: Any, body: int) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(data.xmat[body]).reshape(3, 3)
+    T[:3, 3] = data.xpos[body]
+    return T
+
+
+def _in_body_frame(v: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return (v - T[:3, 3]) @ T[:3, :3]
+
+
+# ---------------------------------------------------------------------------- scene rebuild
+class SceneModels:
+    """Rebuilt scene models, one per (suite, task), shared by every demo and target of that task."""
+
+    def __init__(self) -> None:
+        self._envs: dict[tuple[str, str], Any] = {}
+
+    def env(self, path: Any, env_args: dict, bddl: str | None) -> Any:
+        suite, task = env_args.get("suite"), env_args.get("task")
+        if not suite or not task:
+            suite, task = _official_libero_task(path, env_args, bddl)
+        key = (suite, task)
+        if key not in self._envs:
+            if suite.startswith("libero"):
+                os.environ.setdefault("LIBERO_CONFIG_PATH", os.path.join(os.path.expanduser("~"), ".mindvla",
+                                                                         "libero"))
+                from mindvla.sims.libero import LiberoEnv
+
+                self._envs[key] = LiberoEnv(suite, task, cameras=False)
+            elif suite.startswith("metaworld"):
+                from mindvla.sims.metaworld import MetaworldEnv
+
+                self._envs[key] = MetaworldEnv(task, suite=suite, cameras=False)
+            else:
+                raise ReconstructError(f"{path}: sim-mesh cannot rebuild suite {suite!r} (use --reconstruct "
+                                       "rgbd-fusion)")
+        return self._envs[key]
+
+    def close(self) -> None:
+        for e in self._envs.values():
+            e.close()
+        self._envs.clear()
+
+
+def _official_libero_task(path: Any, env_args: dict, bddl: str | None) -> tuple[str, str]:
+    """(suite, task) of an official LIBERO file from its BDDL file name."""
+    kw = env_args.get("env_kwargs", {}) if isinstance(env_args.get("env_kwargs"), dict) else {}
+    name = kw.get("bddl_file_name") or env_args.get("bddl_file") or ""
+    stem = os.path.splitext(os.path.basename(str(name)))[0]
+    if stem:
+        from mindvla.sims.libero import SUITES, task_names
+
+        for suite in SUITES:
+            if stem in task_names(suite):
+                return suite, stem
+    raise ReconstructError(f"{path}: data.env_args has no 'suite'/'task' and no known BDDL file name; "
+                           "cannot rebuild the scene for sim-mesh (use --reconstruct rgbd-fusion)")
+
+
+def _set_state(env: Any, state: np.ndarray) -> tuple[Any, Any]:
+    """Put the rebuilt env in a recorded flat state; returns (mj model, mj data)."""
+    import mujoco
+
+    if hasattr(env, "set_state") and hasattr(env, "sim"):  # LIBERO
+        env.set_state(state)
+        return env.sim.model._model, env.sim.data._data
+    m, d = env.model, env.data  # metaworld: [time, qpos, qvel, mocap_pos, mocap_quat]
+    s = np.asarray(state, float)
+    i = 1
+    d.qpos[:] = s[i:i + m.nq]
+    i += m.nq
+    d.qvel[:] = s[i:i + m.nv]
+    i += m.nv
+    if m.nmocap and len(s) >= i + 7 * m.nmocap:
+        d.mocap_pos[:] = s[i:i + 3 * m.nmocap].reshape(-1, 3)
+        d.mocap_quat[:] = s[i + 3 * m.nmocap:i + 7 * m.nmocap].reshape(-1, 4)
+    mujoco.mj_forward(m, d)
+    return m, d
+
+
+def instance_geoms(env: Any, name: str) -> tuple[list[int], int]:
+    """Geom ids and root body id of the instance called ``name`` in a rebuilt env."""
+    if hasattr(env, "env") and hasattr(env.env, "model") and hasattr(env.env.model, "geom_ids_to_instances"):
+        m = env.sim.model._model
+        gi = dict(env.env.model.geom_ids_to_instances)
+        geoms = [g for g, n in gi.items() if n == name]
+        body = int(env.env.obj_body_id[name]) if name in getattr(env.env, "obj_body_id", {}) else (
+            int(m.geom_bodyid[geoms[0]]) if geoms else 0)
+        if not geoms:  # arena bodies (named by body)
+            import mujoco
+
+            geoms = [g for g in range(m.ngeom)
+                     if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.geom_bodyid[g])) == name]
+        return geoms, body
+    m = env.model
+    try:
+        root = m.body(name).id
+    except KeyError:
+        return [], 0
+    geoms = [g for g in range(m.ngeom) if int(m.body_rootid[m.geom_bodyid[g]]) == root]
+    return geoms, root
+
+
+def sim_mesh(scenes: SceneModels, path: Any, env_args: dict, bddl: str | None, state: np.ndarray,
+             name: str) -> TargetMesh:
+    """The instance ``name``'s geoms in recorded state ``state``, in its root-body frame."""
+    env = scenes.env(path, env_args, bddl)
+    model, data = _set_state(env, state)
+    geoms, body = instance_geoms(env, name)
+    geoms = _visual_first(model, geoms)
+    if not geoms:
+        raise ReconstructError(f"{path}: instance {name!r} has no geoms in the rebuilt scene")
+    v, f, c = geoms_to_mesh(model, data, geoms)
+    if len(f) == 0:
+        raise ReconstructError(f"{path}: instance {name!r} has no triangle geoms")
+    T = _body_pose(data, body)
+    return TargetMesh(_in_body_frame(v, T), f, c, "sim-mesh", T)
+
+
+# ---------------------------------------------------------------------------- rgbd fusion
+def fusion_frames(view: Any, cand: Any) -> list[int]:
+    """Key frames before the end effector first comes near the candidate (at most MAX_FUSION_FRAMES)."""
+    F = len(view.frames)
+    stop = F
+    if view.ee is not None and cand.world:
+        d = np.linalg.norm(view.ee[view.frames] - cand.position, axis=1)
+        near = np.nonzero((d < NEAR_M) & cand.valid)[0]
+        stop = int(near[0]) if len(near) else F
+    keep = [k for k in range(max(stop, 1)) if cand.masks[k].sum() >= 4]
+    if not keep:
+        keep = [int(np.argmax(cand.masks.reshape(F, -1).sum(1)))]
+    idx = np.unique(np.linspace(0, len(keep) - 1, min(MAX_FUSION_FRAMES, len(keep))).round().astype(int))
+    return [keep[i] for i in idx]
+
+
+def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005) -> TargetMesh:
+    """Convex hull of the candidate's fused, pre-contact, world-frame point cloud (see module docstring)."""
+    import cv2
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    for key, val in (("agentview_depth", view.depth), ("camera_K", view.K), ("camera_T_world", view.T_world)):
+        if val is None:
+            where = "obs" if key == "agentview_depth" else "data.env_args"
+            raise ReconstructError(f"{view.path}: {where} has no '{key}' (rgbd-fusion needs depth and camera "
+                                   "matrices)")
+    pts, cols = [], []
+    for k in fusion_frames(view, cand):
+        m = cv2.erode(cand.masks[k].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        if m.sum() < 8:
+            m = cand.masks[k]
+        p = view.world_points(k, m)
+        ys, xs = np.nonzero(m)
+        ok = view.depth[k][ys, xs] > 0
+        pts.append(p)
+        cols.append(view.rgb[k][ys[ok], xs[ok]])
+    P = np.concatenate(pts) if pts else np.zeros((0, 3))
+    C = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
+    if len(P) < 4:
+        raise ReconstructError(f"{view.path}: {cand.name} has too few depth pixels to fuse ({len(P)})")
+    _, keep = np.unique(np.floor(P / voxel).astype(np.int64), axis=0, return_index=True)
+    P, C = P[keep], C[keep]
+    d = np.linalg.norm(P - np.median(P, 0), axis=1)
+    ok = d <= 3 * max(np.median(d), 1e-4)
+    P, C = P[ok], C[ok]
+    try:
+        hull = trimesh.convex.convex_hull(P)
+    except Exception as e:  # noqa: BLE001 - qhull fails on degenerate (planar) clouds
+        jitter = np.random.default_rng(0).normal(0, voxel * 0.2, P.shape)
+        try:
+            hull = trimesh.convex.convex_hull(P + jitter)
+        except Exception:  # noqa: BLE001
+            raise ReconstructError(f"{view.path}: {cand.name}: cannot mesh the fused cloud ({e})") from None
+    _, nn = cKDTree(P).query(hull.vertices)
+    return TargetMesh(np.asarray(hull.vertices), np.asarray(hull.faces), C[nn].astype(np.uint8), "rgbd-fusion",
+                      np.eye(4), points=P)
