@@ -18,9 +18,9 @@ Per task (one demo file), in this order:
    the audit (``audit.md``, ``audit.json``) is rewritten after each task; ``supervision.rrd`` (rerun) gets
    frames, segmentation, candidate scores, clouds / meshes and canonical views.
 
-Where the demo carries its BDDL, the audit checks that the chosen instances are the goal's objects (the
-first argument of each goal predicate, regions mapped to their object). Workers (``workers > 1``) run
-steps 1-4 except the teachers; the main process encodes, writes and records.
+Where the demo carries its BDDL, the audit checks that the chosen instances are goal objects (the first
+argument of each goal predicate, regions mapped to their object) and lists goal objects no target chose.
+Workers (``workers > 1``) run steps 1-4 except the teachers; the main process encodes, writes and records.
 """
 
 from __future__ import annotations
@@ -352,7 +352,11 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
     audit = {
         "language": res["language"], "phrases": res["phrases"], "verbs": res["verbs"], "entities": res["entities"],
         "ranking": res["ranking"], "votes": res["votes"], "instances": res["instances"],
-        "goal_objects": goal, "goal_match": None if goal is None else sorted(set(chosen)) == sorted(set(goal)),
+        "goal_objects": goal,
+        # every chosen instance is one of the goal's objects (a goal may hold more: "Turnon flat_stove_1"
+        # in "put both moka pots on the stove"); goal_missing lists those that no target chose
+        "goal_match": None if goal is None else bool(chosen) and set(chosen) <= set(goal),
+        "goal_missing": None if goal is None else [g for g in goal if g not in chosen],
         "phase_ok": sum(v["phase_ok"] for v in demos_info.values()), "demos": len(demos_info),
     }
     info = {"language": res["language"], "phrases": res["phrases"], "targets": [t for t in targets if t],
