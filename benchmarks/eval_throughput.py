@@ -1,0 +1,160 @@
+"""Evaluation throughput: the harness (workers, envs kept per task, batched policy) vs a serial loop.
+
+    python -m benchmarks.eval_throughput                                  # metaworld, expert, 2 workers
+    python -m benchmarks.eval_throughput --tasks drawer-close-v3 reach-v3 --episodes 4 --workers 4 --json
+    python -m benchmarks.eval_throughput --run runs/tiny --suite libero_goal --episodes 2
+
+The serial loop is how the public LIBERO evaluation scripts do it: one env, rebuilt for every episode,
+one policy call per step with batch 1, rendering every step. Both run the same plan entries (same init
+states and seeds) in one invocation, so the ratio is measured on the same machine at the same time.
+Cameras are rendered in both even for the expert (``needs_images``), so the simulator work is the same.
+"Policy share" is the fraction of wall time spent inside ``policy.act`` (for the expert: the expert's
+action; in the harness the expert runs inside the workers, so its share there is the main-process side).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+
+class Timed:
+    """A policy proxy that sums the wall time of ``act`` and always asks for camera images."""
+
+    needs_images = True
+
+    def __init__(self, policy: Any):
+        self.policy = policy
+        self.seconds = 0.0
+        self.calls = 0
+        for k in ("action_dim", "state_dim", "checkpoint_hash", "config", "needs_expert"):
+            if hasattr(policy, k):
+                setattr(self, k, getattr(policy, k))
+        if hasattr(policy, "reset_env"):
+            self.reset_env = policy.reset_env
+
+    def reset(self, batch_size: int) -> None:
+        self.policy.reset(batch_size)
+
+    def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
+        t = time.perf_counter()
+        out = self.policy.act(obs_batch)
+        self.seconds += time.perf_counter() - t
+        self.calls += 1
+        return out
+
+
+def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_size: int) -> dict[str, Any]:
+    """One env rebuilt per episode, one policy call per step (batch 1)."""
+    from mindvla.evaluation.protocols import goal_of
+    from mindvla.evaluation.rollout import _noop
+    from mindvla.sims import make_env, make_expert
+
+    needs_expert = getattr(policy, "needs_expert", False)
+    policy_s, steps, results = 0.0, 0, []
+    t0 = time.perf_counter()
+    for e in entries:
+        if suite == "chains":
+            from mindvla.sims.libero import CHAIN_SCENE_TASK
+
+            env = make_env("libero_goal", CHAIN_SCENE_TASK, image_size=image_size)
+        else:
+            env = make_env(suite, e["task"], image_size=image_size, occlusion=e.get("occlusion"))
+        obs = env.reset(e["init_state"], e["seed"])
+        for _ in range(e["wait_steps"]):
+            obs, *_ = env.step(_noop(env.action_dim))
+        expert = None
+        if needs_expert:
+            expert = make_expert(env)
+            expert.reset(obs)
+        policy.reset(1)
+        ok, t = False, 0
+        sub = 0
+        while t < e["max_steps"]:
+            tp = time.perf_counter()
+            if expert is not None:
+                obs["expert_action"] = expert.act(obs)
+            obs["eval_task"], obs["eval_episode"] = e.get("task"), e.get("episode")
+            a = policy.act([obs])[0]
+            policy_s += time.perf_counter() - tp
+            obs, _, ok, info = env.step(a)
+            t += 1
+            steps += 1
+            if suite == "chains":  # serial chains: first subtask only is enough for a throughput figure
+                ok = env.check_predicates(goal_of(e["subtasks"][sub]))
+            if ok:
+                break
+        results.append((e.get("task"), e.get("episode"), bool(ok), t))
+        env.close()
+    wall = time.perf_counter() - t0
+    return {"wall_s": wall, "policy_s": policy_s, "steps": steps, "results": results}
+
+
+def harness(policy: Any, suite: str, entries: list[dict[str, Any]], workers: int, image_size: int) -> dict[str, Any]:
+    from mindvla.evaluation.protocols import plan_hash
+    from mindvla.evaluation.rollout import run_plan
+
+    timed = Timed(policy)
+    with tempfile.TemporaryDirectory(prefix="mindvla-bench-") as d:
+        t0 = time.perf_counter()
+        recs = run_plan(timed, suite, entries, d, plan_hash=plan_hash(entries), workers=workers,
+                        image_size=image_size, progress=False)
+        wall = time.perf_counter() - t0
+    order = {(e.get("task"), e.get("episode")): i for i, e in enumerate(entries)}
+    results = sorted(((r.get("task"), r.get("episode"), bool(r["success"]), int(r["steps"])) for r in recs),
+                     key=lambda x: order[(x[0], x[1])])
+    return {"wall_s": wall, "policy_s": timed.seconds, "steps": sum(r[3] for r in results), "results": results}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--suite", default="metaworld_mt10")
+    ap.add_argument("--tasks", nargs="+", default=["drawer-close-v3", "button-press-topdown-v3"])
+    ap.add_argument("--episodes", type=int, default=3, help="episodes per task")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--image-size", type=int, default=128)
+    ap.add_argument("--run", help="run directory (default: the suite's scripted expert)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(1)
+    from mindvla.evaluation.protocols import build_plan
+    from mindvla.evaluation.rollout import make_policy
+
+    entries = build_plan(args.suite, tasks=args.tasks, rollouts_per_task=args.episodes)
+    policy = make_policy(run=args.run, policy=None if args.run else "expert")
+    serial_policy = Timed(policy)
+    s = serial_loop(serial_policy, args.suite, entries, args.image_size)
+    h = harness(policy, args.suite, entries, args.workers, args.image_size)
+    def figures(r: dict[str, Any]) -> dict[str, Any]:
+        return {"wall_s": round(r["wall_s"], 2), "steps": r["steps"],
+                "steps_per_s": round(r["steps"] / r["wall_s"], 1),
+                "policy_share": round(r["policy_s"] / r["wall_s"], 4)}
+
+    out = {
+        "suite": args.suite, "tasks": args.tasks, "episodes": len(entries), "workers": args.workers,
+        "policy": args.run or "expert", "image_size": args.image_size,
+        "serial": figures(s), "harness": figures(h), "speedup": round(s["wall_s"] / h["wall_s"], 2),
+        "same_outcomes": s["results"] == h["results"],
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"{out['episodes']} episodes of {args.suite} ({out['policy']}), {args.workers} workers")
+        for k in ("serial", "harness"):
+            r = out[k]
+            print(f"  {k:8s} {r['wall_s']:8.2f} s  {r['steps_per_s']:7.1f} steps/s  "
+                  f"policy {100 * r['policy_share']:.1f}%")
+        print(f"  speed-up {out['speedup']:.2f}x; same outcomes: {out['same_outcomes']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
