@@ -567,8 +567,9 @@ def _markdown(rows: list[dict[str, Any]], tests: list[dict[str, Any]], spec: Gri
     for s in cols:
         name = "Avg" if s == "avg" else _label(s)
         heads.append(f"{name} (n={next(iter(ns[s]))})" if len(ns[s]) == 1 else name)
-    lines = [f"# Ablation ({spec.preset} preset{', ' + ' '.join(spec.overrides) if spec.overrides else ''})", "",
-             "Success rate % [95% Wilson interval]" + (" (chains: mean completed subtasks [95% CI])"
+    lines = ["# Ablation grid", "", f"Preset `{spec.preset}`" + (f", overrides `{' '.join(spec.overrides)}`"
+                                                                if spec.overrides else "") + ".",
+             "", "Success rate % [95% Wilson interval]" + (" (chains: mean completed subtasks [95% CI])"
                                                        if "chains" in spec.suites else "") + ".", "",
              "| ID | Configuration | L_tri | VGGT target | " + " | ".join(heads) + " |",
              "|" + "---|" * (4 + len(cols))]

@@ -196,3 +196,46 @@ def test_cli_usage_errors(tmp_path, capsys):
     rc = main(["ablate", "--out", str(tmp_path / "nothing"), "--table-only"])
     assert rc == 1 and "grid.json" in capsys.readouterr().err
     assert not (tmp_path / "g").exists()
+
+
+# ---------------------------------------------------------------- a tiny grid end to end (metaworld)
+
+TASK = "drawer-close-v3"
+
+
+@pytest.fixture(scope="module")
+def mw_data(tmp_path_factory):
+    """Two scripted drawer-close demos (32 px) and a supervision dir for them."""
+    from conftest import write_supervision_dir
+
+    from mindvla.demos import record_demos
+
+    root = tmp_path_factory.mktemp("mw")
+    record_demos("metaworld_mt10", [TASK], 2, root / "demos", image_size=32, progress=False)
+    write_supervision_dir(root / "sup", root / "demos")
+    return root
+
+
+@pytest.mark.sim
+def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
+    out = tmp_path / "grid"
+    kw = dict(supervision=mw_data / "sup", overrides=test_overrides + ["train.steps=2"], tasks=[TASK],
+              rollouts_per_task=1, workers=0, image_size=32)
+    paths = ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, jobs=1, **kw)
+    rows = {r["id"]: r for r in csv.DictReader(open(paths["csv"]))}
+    assert set(rows) == {"A0", "A6"}
+    assert all(int(r["metaworld_mt10_n"]) == 1 for r in rows.values())
+    a0, a6 = (ablate.run_dir_for(out, "metaworld_mt10", v, 1) for v in ("A0", "A6"))
+    from mindvla.config import load_config
+
+    d = diff(load_config(a6 / "config.json"), load_config(a0 / "config.json"))
+    assert d == {"variant": ("A6", "A0"), **VS_A0["A6"]}
+    ep = {v: [json.loads(x) for x in open(r / "eval" / "metaworld_mt10" / "episodes.jsonl")] for v, r in
+          (("A0", a0), ("A6", a6))}
+    assert [e["key"] for e in ep["A0"]] == [e["key"] for e in ep["A6"]] == [f"metaworld_mt10/{TASK}/0"]
+    assert ep["A0"][0]["seed"] == ep["A6"][0]["seed"]  # identical plan
+    # resumed, in two spawned processes (--jobs 2): nothing is retrained or re-run
+    stamp = {p: p.stat().st_mtime_ns for p in (a0 / "last", a6 / "last")}
+    ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, jobs=2, **kw)
+    assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
+    assert [json.loads(x) for x in open(a6 / "eval" / "metaworld_mt10" / "episodes.jsonl")] == ep["A6"]

@@ -101,3 +101,106 @@ def test_ceiling_is_one_inside_the_span_and_lower_outside():
     assert probe_layer(X, labels, Y, alpha=1.0).ceiling == pytest.approx(1.0)
     Yhi = np.random.default_rng(1).normal(size=(10, 64))  # 64-dim: a new object is mostly off the span
     assert probe_layer(X, labels, Yhi, alpha=1.0).ceiling < 0.6
+
+
+# ---------------------------------------------------------------- the command on a trained tiny model
+
+OBJECTS = ["alphabet soup", "cream cheese", "ketchup", "milk"]
+
+
+@pytest.fixture(scope="module")
+def probe_data(tmp_path_factory):
+    """Four pick-and-place tasks (one target object each), supervision, and a 2-step A6 run."""
+    from conftest import TEST_OVERRIDES, make_demo
+
+    from mindvla.config import make_config
+    from mindvla.data.hdf5 import DemoFile, DemoWriter, list_demo_files
+    from mindvla.supervision.store import SupervisionWriter
+    from mindvla.train import train
+
+    root = tmp_path_factory.mktemp("probe")
+    rng = np.random.default_rng(0)
+    for k, obj in enumerate(OBJECTS):
+        language = f"pick up the {obj} and place it in the basket"
+        with DemoWriter(root / "demos" / f"task_{k}.hdf5", language=language) as w:
+            for d in range(2):
+                w.add(make_demo(rng, 12 + d, 32))
+    w = SupervisionWriter(root / "sup", teachers={"vae": "test", "vggt": "test"}, latent_shape=(3, 2, 4, 4),
+                          teacher_layers=(4, 11))
+    for path in list_demo_files(root / "demos"):
+        k = int(path.stem.split("_")[1])
+        tid = f"{path.stem}__t0"
+        w.add_target(tid, {"phrase": OBJECTS[k], "name": OBJECTS[k].replace(" ", "_") + "_1"},
+                     tri=rng.normal(size=(3, 2, 4, 4)).astype(np.float32),
+                     geo=rng.normal(size=(2, 16)).astype(np.float32))
+        per_demo, demos = {}, {}
+        with DemoFile(path) as f:
+            for name in f.demo_names():
+                T = f.length(name)
+                m = np.zeros(T, np.int16)
+                m[-3:] = -1  # the last steps have no active target
+                per_demo[name] = {"m": m}
+                demos[name] = {"phase_ok": name != "demo_1" or k != 0, "length": T}
+            w.add_task(path.stem, {"language": f.language, "targets": [tid], "phrases": [OBJECTS[k]],
+                                   "demos": demos}, per_demo)
+    cfg = make_config("tiny", "A6", TEST_OVERRIDES + ["train.steps=2"])
+    train(cfg, root / "demos", root / "runs" / "A6", supervision=root / "sup")
+    return root
+
+
+def test_samples_follow_the_assignment(probe_data):
+    from mindvla.probe import collect_samples
+
+    s = collect_samples(probe_data / "demos", probe_data / "sup", ("agentview_rgb", "eye_in_hand_rgb"), 32, stride=1)
+    assert s.objects == sorted(o.replace(" ", "_") + "_1" for o in OBJECTS)
+    assert s.descriptors.shape == (4, 32)
+    assert len(s.episodes) == 7  # task_0/demo_1 failed the phase check
+    for ep in s.episodes:
+        assert ep.frames.max() < ep.images.shape[1] - 3  # frames without an active target are left out
+        assert ep.control_language == "pick up the object and place it in the basket"
+    assert np.bincount(s.labels).tolist() == [9, 19, 19, 19]  # steps with m_t = 0: T - 3 per demo (T = 12, 13)
+
+
+def test_control_instruction_changes_the_features(probe_data):
+    from mindvla.policy import load_policy
+    from mindvla.probe import collect_samples, extract_features
+
+    policy = load_policy(probe_data / "runs" / "A6")
+    s = collect_samples(probe_data / "demos", probe_data / "sup", policy.config.model.cameras, 32, stride=4)
+    a = extract_features(policy, s)
+    b = extract_features(policy, s, control=True)
+    assert a.shape == (s.n_frames, policy.config.model.n_layer, policy.config.model.n_embd)
+    assert np.isfinite(a).all() and not np.allclose(a, b)
+    np.testing.assert_allclose(extract_features(policy, s, batch_size=3), a, rtol=1e-4, atol=1e-5)
+
+
+def test_probe_layerwise_command(probe_data, tmp_path, capsys):
+    import csv
+
+    from mindvla_cli.__main__ import main
+
+    out = tmp_path / "probe"
+    rc = main(["probe", "layerwise", "--runs", str(probe_data / "runs" / "A6"), "--suite", "libero_object",
+               "--demos", str(probe_data / "demos"), "--supervision", str(probe_data / "sup"), "--out", str(out),
+               "--stride", "3"])
+    assert rc == 0, capsys.readouterr().err
+    rows = list(csv.DictReader(open(out / "layerwise.csv")))
+    assert [(r["condition"], int(r["layer"])) for r in rows] == [(c, j) for c in ("instruction", "control")
+                                                                  for j in range(4)]
+    assert [int(r["aligned"]) for r in rows[:4]] == [0, 1, 0, 1]  # model.align_layers=1,3 in the test config
+    assert all(float(r["chance"]) == 0.25 and int(r["n_objects"]) == 4 for r in rows)
+    assert (out / "A6.csv").read_text() == (out / "layerwise.csv").read_text()
+    assert len(list(csv.DictReader(open(out / "layerwise_folds.csv")))) == 2 * 4 * 4
+    assert (out / "layerwise.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_probe_errors_are_one_line(probe_data, tmp_path, capsys):
+    from mindvla_cli.__main__ import main
+
+    rc = main(["probe", "layerwise", "--runs", str(tmp_path / "nope"), "--suite", "libero_object",
+               "--demos", str(probe_data / "demos"), "--supervision", str(probe_data / "sup"), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 1 and len(err.strip().splitlines()) == 1
+    rc = main(["probe", "layerwise", "--runs", str(probe_data / "runs" / "A6"), "--suite", "libero_object",
+               "--demos", str(probe_data / "demos"), "--supervision", str(tmp_path / "nosup"), "--out", str(tmp_path)])
+    assert rc == 1 and "targets.json" in capsys.readouterr().err
