@@ -37,7 +37,7 @@ class ModelConfig:
     vision_path: str | None = None  # local dir with a transformers ViTMAEModel (paper preset)
     vision_width: int = 64  # channels of the small conv encoder (vision="cnn")
     n_resampler_latents: int = 4  # perceiver-resampler tokens per camera (paper: 16)
-    resampler_depth: int = 2  # perceiver-resampler layers
+    resampler_depth: int = 1  # perceiver-resampler layers (paper: 3)
     text: str = "small"  # "small": trainable text encoder over a vocabulary built from the data; "clip"
     text_path: str | None = None  # local dir with a transformers CLIPTextModel (text="clip")
     max_text_tokens: int = 24  # instruction length after tokenisation
@@ -48,7 +48,7 @@ class ModelConfig:
     n_object_queries: int = 9  # object-level queries (Mind-VLA)
     n_action_queries: int = 3  # action queries
     future_offset: int = 3  # dream queries predict the frame at t + future_offset
-    dream_patch: int = 8  # patch side of the MAE-style future-frame decoder (paper: 16)
+    dream_patch: int = 16  # patch side of the MAE-style future-frame decoder
     dream_dec_width: int = 64  # future-frame decoder width
     dream_dec_depth: int = 1  # future-frame decoder transformer layers
     head_hidden: int = 0  # hidden width of the 2-layer latent / projection heads (0 = n_embd)
