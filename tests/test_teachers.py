@@ -90,7 +90,8 @@ def test_geometry_default_frame_mode(geo):
     assert geo.frames(frames[:0]).shape == (0, 4, 2048)
     crops = geo.frames([frames[0, :20, :30], frames[2]])  # crops of different sizes
     assert crops.shape == (2, 4, 2048)
-    np.testing.assert_array_equal(crops[1], f[2])
+    np.testing.assert_allclose(crops[1], f[2], atol=1e-6)
+    assert geo.frames([frames[0, :3, :5]]).shape == (1, 4, 2048)  # a crop smaller than the finest grid
 
 
 def test_area_pool_latents():

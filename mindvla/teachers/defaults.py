@@ -85,16 +85,19 @@ class _Projector:
 
     def __init__(self, dim: int):
         self.dim = dim
-        self._cache: dict[tuple[int, int, int], np.ndarray] = {}
+        self._cache: dict[tuple[int, int, int], torch.Tensor] = {}
 
     def __call__(self, x: np.ndarray, mode: int, level: int) -> np.ndarray:
-        key = (mode, level, x.size)
+        # x [N, in] -> rows L2-normalised, projected -> [N, dim]
+        n_in = x.shape[1]
+        key = (mode, level, n_in)
         if key not in self._cache:
-            rng = np.random.Generator(np.random.PCG64(1000 * mode + 17 * level + x.size))
-            self._cache[key] = (rng.standard_normal((x.size, self.dim)) / np.sqrt(x.size)).astype(np.float32)
-        x = x.astype(np.float32).ravel()
-        x = x / (np.linalg.norm(x) + 1e-12)
-        return x @ self._cache[key]
+            rng = np.random.Generator(np.random.PCG64(1000 * mode + 17 * level + n_in))
+            P = (rng.standard_normal((n_in, self.dim)) / np.sqrt(n_in)).astype(np.float32)
+            self._cache[key] = torch.from_numpy(P)
+        x = x.astype(np.float32)
+        x = x / (np.linalg.norm(x, axis=1, keepdims=True) + 1e-12)
+        return (torch.from_numpy(x) @ self._cache[key]).numpy()
 
 
 class GeometryDescriptors:
@@ -107,48 +110,47 @@ class GeometryDescriptors:
         self.dim = dim
         self._project = _Projector(dim)
 
-    def _levels(self, maps: np.ndarray, stats: np.ndarray, mode: int) -> np.ndarray:
-        # maps [V, C, H, W], stats [V, k] -> [J, dim]
+    def _levels(self, maps: list[np.ndarray], stats: np.ndarray, mode: int) -> np.ndarray:
+        # N items of maps [V, C, H, W] (same V, C), stats [N, k] -> [N, J, dim], one projection per level
         out = []
         for j in range(self.n_levels):
-            r = min(2 ** (j + 1), maps.shape[-1], maps.shape[-2])
-            vec = np.concatenate([_pool(maps, r).ravel(), stats.ravel()])
-            out.append(self._project(vec, mode, j))
-        return np.stack(out).astype(np.float32)
+            vecs = [_pool(m, 2 ** (j + 1)).ravel() for m in maps]  # (crops smaller than the grid replicate)
+            out.append(self._project(np.concatenate([np.stack(vecs), stats], axis=1), mode, j))
+        return np.stack(out, axis=1).astype(np.float32)
 
     def canonical(self, rgb: np.ndarray | None, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Three views: depth [3, S, S] float, mask [3, S, S] bool (rgb unused) -> [J, dim] float32."""
         mask = np.asarray(mask, bool)
         d = normalise_depth(np.nan_to_num(np.asarray(depth, np.float64), posinf=0.0, neginf=0.0), mask)
         maps = np.concatenate([(2.0 * mask - 1.0)[:, None], d[:, None], normals(d, mask)], axis=1)
-        stats = np.stack([np.concatenate([[mask[v].mean()], _hist(d[v][mask[v]])]) for v in range(len(mask))])
-        return self._levels(maps, stats, mode=0)
+        stats = np.concatenate([np.concatenate([[mask[v].mean()], _hist(d[v][mask[v]])]) for v in range(len(mask))])
+        return self._levels([maps], stats[None], mode=0)[0]
 
     def frames(self, frames: np.ndarray | list[np.ndarray], depth: np.ndarray | None = None,
                mask: np.ndarray | None = None) -> np.ndarray:
         """[N, H, W, 3] uint8 or a list of crops (+ depth [N, H, W], mask [N, H, W]) -> [N, J, dim] float32,
         each frame alone."""
-        out = []
+        maps, stats = [], []
         for i, img in enumerate(frames):
             x = np.asarray(img).astype(np.float32) / 255.0
             gray = x.mean(axis=-1)
-            gy, gx = np.gradient(gray)
+            gy, gx = np.gradient(gray) if min(gray.shape) > 1 else (np.zeros_like(gray),) * 2
             chans = [2 * x.transpose(2, 0, 1) - 1, (np.hypot(gx, gy) * 4)[None]]
-            stats = [_hist(4 * (gray.ravel() - 0.5))]
+            st = [_hist(4 * (gray.ravel() - 0.5))]
             if mask is not None:
                 m = np.asarray(mask[i], bool)
                 chans.append((2.0 * m - 1.0)[None])
-                stats.append(np.array([m.mean()], np.float32))
+                st.append(np.array([m.mean()], np.float32))
             if depth is not None:
                 m = np.asarray(mask[i], bool) if mask is not None else np.isfinite(depth[i])
                 d = normalise_depth(np.nan_to_num(np.asarray(depth[i], np.float64))[None], m[None])
                 chans += [d, normals(d, m[None])[0]]
-                stats.append(_hist(d[0][m]))
-            maps = np.concatenate(chans, axis=0)[None]
-            out.append(self._levels(maps, np.concatenate(stats)[None], mode=1 + maps.shape[1]))
-        if not out:
+                st.append(_hist(d[0][m]))
+            maps.append(np.concatenate(chans, axis=0)[None])
+            stats.append(np.concatenate(st))
+        if not maps:
             return np.zeros((0, self.n_levels, self.dim), np.float32)
-        return np.stack(out)
+        return self._levels(maps, np.stack(stats), mode=1 + maps[0].shape[1])
 
 
 class AreaPoolLatents:
