@@ -112,7 +112,7 @@ def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
         obs, _, success, info = env.step(action)
         successes.append(float(success))
         contact = contact or bool(info.get("occluder_contact", False))
-        if success:
+        if success or getattr(expert, "failed", False):  # an expert may give up early (LIBERO)
             break
     ep_info = {"contact": contact, "occluded_fraction": obs.get("occluded_fraction"), "first_obs": first}
     if not record:
@@ -125,8 +125,11 @@ def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
 
 def _env_args(env: Any, suite: str, task: str, image_size: int, obs: dict[str, Any],
               occlusion: float | None) -> dict[str, Any]:
+    # env_name / type / env_kwargs: the keys robomimic-style readers expect (type 1 = robosuite, 2 = gym)
     args: dict[str, Any] = {
-        "type": "mindvla", "suite": suite, "task": task, "env_name": task, "image_size": image_size,
+        "env_name": task, "type": 2 if suite.startswith("metaworld") else 1,
+        "env_kwargs": {"suite": suite, "task": task, "camera_heights": image_size, "camera_widths": image_size},
+        "suite": suite, "task": task, "image_size": image_size,
         "camera_names": getattr(env, "camera_names", {}), "action_dim": int(env.action_dim),
         "max_steps": int(env.max_steps), "instance_names": {str(k): v for k, v in env.instance_names.items()},
         "occlusion": occlusion,
@@ -183,6 +186,9 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
             if queue is not None:
                 queue.put(("skip", task))
             return row
+    if path is not None:  # temporaries of an interrupted earlier run of this task
+        for stale in path.parent.glob(f".{path.name}.*.tmp"):
+            stale.unlink(missing_ok=True)
     cap = per_task if table_mode else (max_attempts or 3 * per_task + 5)
     env = make_env(suite, task, image_size=image_size, cameras=cameras, depth_seg=with_depth_seg and cameras,
                    occlusion=occlusion, seed=seed)

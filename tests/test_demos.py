@@ -96,3 +96,21 @@ def test_cli_names_mujoco_gl_when_no_backend_works(tmp_path):
              env=env)
     assert r.returncode == 1 and "MUJOCO_GL" in r.stderr
     assert not list(tmp_path.glob("*.hdf5"))
+
+
+def test_interrupted_task_leaves_no_file(tmp_path, monkeypatch):
+    import mindvla.demos as demos
+
+    real, calls = demos.run_episode, []
+
+    def flaky(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(demos, "run_episode", flaky)
+    (tmp_path / f".{TASK}.hdf5.999.tmp").write_bytes(b"stale")
+    with pytest.raises(KeyboardInterrupt):
+        demos.record_task("metaworld_mt10", TASK, per_task=2, out_dir=tmp_path, image_size=32, progress=False)
+    assert list(tmp_path.iterdir()) == []  # neither a final file nor temporaries

@@ -156,6 +156,9 @@ class MetaworldEnv(SimEnv):
         self.suite, self.task, self.language = suite, task, INSTRUCTIONS[task]
         self.image_size, self.cameras, self.depth_seg, self.occlusion = image_size, cameras, depth_seg, occlusion
         self.camera_names = {"agentview": AGENTVIEW_CAMERA, "eye_in_hand": EYE_IN_HAND_CAMERA}
+        need_renderer = cameras or depth_seg or occlusion is not None
+        if need_renderer:
+            _render.check_gl()  # fail fast, before the env is built
         self._env = _env_class(task, occlusion is not None)()
         self._tasks = metaworld.MT1(task, seed=MT1_SEED).train_tasks
         self._env.set_task(self._tasks[0])  # MT1 tasks are fully observable: the goal is in sim_state
@@ -165,7 +168,6 @@ class MetaworldEnv(SimEnv):
         self._robot_root = m.body(ROBOT_ROOT).id
         self._object_bodies = self._pose_bodies()
         self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
-        need_renderer = cameras or depth_seg or occlusion is not None
         self._renderer = (_render.CameraRenderer(m, image_size, image_size, FLIPPED_CAMERAS)
                           if need_renderer else None)
         self._occluder = occ.Occluder.find(m) if occlusion is not None else None
@@ -309,11 +311,16 @@ class MetaworldExpert:
 
 
 def steps_per_second(task: str = "pick-place-v3", steps: int = 200, image_size: int = 128,
-                     cameras: bool = True, rebuild: bool = False) -> float:
-    """Expert stepping speed (serial) with env reuse, or rebuilding the env every episode (``rebuild``)."""
+                     cameras: bool = True, rebuild: bool = False) -> dict[str, float]:
+    """Expert stepping speed (serial), reusing one env or rebuilding it every episode (``rebuild``).
+
+    Returns {"wall": steps per wall-clock second, "cpu": steps per CPU second of this process (all its
+    threads; less sensitive to a shared, loaded machine)}. Episodes are capped at 100 steps; the first
+    build is not timed, later rebuilds are.
+    """
     env = MetaworldEnv(task, image_size=image_size, cameras=cameras)
-    t0, n = time.perf_counter(), 0
-    ep = 0
+    w0, c0 = time.perf_counter(), time.process_time()  # the first build is not counted
+    n = ep = 0
     while n < steps:
         if rebuild and ep > 0:
             env.close()
@@ -326,6 +333,6 @@ def steps_per_second(task: str = "pick-place-v3", steps: int = 200, image_size: 
             if done:
                 break
         ep += 1
-    dt = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     env.close()
-    return n / dt
+    return {"wall": n / wall, "cpu": n / cpu}
