@@ -1,0 +1,228 @@
+"""supervise build end to end.
+
+* A two-target demo rendered here from a small MuJoCo scene (real depth, instance segmentation and camera
+  matrices; two identical black bowls, one of them manipulated, then the cream cheese), built with
+  rgbd-fusion: choice among identical distractors by motion, m_t switching after the first grasp, phase
+  check, BDDL goal match, resume, feature cache, one-line errors.
+* A metaworld demo recorded with ``mindvla.demos.record_demos(..., with_depth_seg=True)``, built with
+  sim-mesh (the scene rebuilt from env_args).
+* LIBERO (libero_object, libero_10) demos recorded the same way cost 2-9 minutes each on this machine's
+  CPUs (the LIBERO scene build alone is ~45 s), beyond the test budget: they run only with
+  MINDVLA_SLOW_TESTS=1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mindvla.data.hdf5 import Demo, DemoFile, DemoWriter
+from mindvla.errors import UserError
+from mindvla.supervision.build import bddl_goal_objects, build_supervision
+from mindvla.supervision.store import SupervisionStore
+
+SCENE = """
+<mujoco>
+  <visual><global offwidth="128" offheight="128"/></visual>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1"/>
+    <geom name="table" type="box" size="0.6 0.6 0.02" pos="0 0 -0.02" rgba="0.6 0.5 0.4 1"/>
+    <camera name="agentview" pos="0 -0.9 0.9" xyaxes="1 0 0 0 0.7071 0.7071" fovy="50"/>
+    <body name="akita_black_bowl_1" mocap="true" pos="-0.25 0.1 0.03">
+      <geom type="cylinder" size="0.06 0.03" rgba="0.1 0.1 0.1 1"/></body>
+    <body name="akita_black_bowl_2" mocap="true" pos="0.05 0.1 0.03">
+      <geom type="cylinder" size="0.06 0.03" rgba="0.1 0.1 0.1 1"/></body>
+    <body name="cream_cheese_1" mocap="true" pos="0.25 -0.15 0.03">
+      <geom type="box" size="0.05 0.03 0.03" rgba="0.9 0.9 0.95 1"/></body>
+    <body name="basket_1" pos="-0.2 -0.25 0.03">
+      <geom type="box" size="0.1 0.08 0.03" rgba="0.7 0.2 0.2 1"/></body>
+    <body name="PandaGripper0" mocap="true" pos="0 0 0.4">
+      <geom type="box" size="0.02 0.02 0.04" rgba="0.8 0.8 0.8 1" contype="0" conaffinity="0"/></body>
+  </worldbody>
+</mujoco>
+"""
+BDDL = """(define (problem test)
+  (:objects
+    akita_black_bowl_1 akita_black_bowl_2 - akita_black_bowl
+    cream_cheese_1 - cream_cheese
+    basket_1 - basket
+  )
+  (:goal
+    (And (On akita_black_bowl_2 basket_1_contain_region) (On cream_cheese_1 basket_1_contain_region))
+  )
+)
+"""
+LANGUAGE = "pick up the black bowl and place it in the basket, then put the cream cheese in the basket"
+
+
+def _script(T: int = 60) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """Gripper path, mocap object paths and gripper command: bowl_2 then cream cheese into the basket."""
+    basket = np.array([-0.2, -0.25, 0.09])
+    bowl2, cheese = np.array([0.05, 0.1, 0.03]), np.array([0.25, -0.15, 0.03])
+    lift = np.array([0, 0, 0.06])
+    ee = np.zeros((T, 3))
+    pos = {"akita_black_bowl_2": np.repeat(bowl2[None], T, 0), "cream_cheese_1": np.repeat(cheese[None], T, 0)}
+    closed = np.zeros(T, bool)
+    ee[0:8] = np.linspace((0.3, 0.2, 0.4), bowl2 + lift, 8)
+    closed[8:24] = True
+    ee[8:24] = np.linspace(bowl2 + lift, basket + lift, 16)
+    pos["akita_black_bowl_2"][8:24] = ee[8:24] - lift
+    pos["akita_black_bowl_2"][24:] = basket
+    ee[24:34] = np.linspace(basket + lift, cheese + lift, 10)
+    closed[34:50] = True
+    ee[34:50] = np.linspace(cheese + lift, basket + 2 * lift, 16)
+    pos["cream_cheese_1"][34:50] = ee[34:50] - lift
+    pos["cream_cheese_1"][50:] = basket + lift
+    ee[50:] = np.linspace(basket + 2 * lift, (0, 0, 0.4), T - 50)
+    return ee, pos, closed
+
+
+def render_fixture(path: Path, size: int = 64, T: int = 60, drop_seg: bool = False) -> Path:
+    """Render the scripted two-target demo with MuJoCo and write it in the LIBERO layout."""
+    from mindvla.sims.render import CameraRenderer, mujoco  # sets MUJOCO_GL before importing mujoco
+
+    m = mujoco.MjModel.from_xml_string(SCENE)
+    d = mujoco.MjData(m)
+    r = CameraRenderer(m, size, size)
+    ee, pos, closed = _script(T)
+    obs: dict[str, list] = {"agentview_rgb": [], "agentview_depth": [], "agentview_seg": []}
+    for t in range(T):
+        for name, p in pos.items():
+            d.mocap_pos[m.body_mocapid[m.body(name).id]] = p[t]
+        d.mocap_pos[m.body_mocapid[m.body("PandaGripper0").id]] = ee[t] + (0, 0, 0.05)
+        mujoco.mj_forward(m, d)
+        obs["agentview_rgb"].append(r.rgb(d, "agentview"))
+        obs["agentview_depth"].append(r.depth(d, "agentview"))
+        obs["agentview_seg"].append(r.seg(d, "agentview"))
+    names = {int(b): m.body(int(b)).name for b in np.unique(m.body_rootid)}
+    names[-1] = "background"
+    names[0] = "table"  # the world body holds the table geom
+    env_args = {"type": "test", "instance_names": {str(k): v for k, v in names.items()},
+                "camera_K": r.K("agentview").tolist(), "camera_T_world": r.T_world(d, "agentview").tolist()}
+    r.close()
+    actions = np.zeros((T, 7))
+    actions[:, -1] = np.where(closed, 1.0, -1.0)
+    o = {k: np.stack(v) for k, v in obs.items()}
+    if drop_seg:
+        del o["agentview_seg"]
+    o["ee_states"] = np.concatenate([ee, np.zeros((T, 3))], 1)
+    o["gripper_states"] = np.zeros((T, 2))
+    with DemoWriter(path, language=LANGUAGE, env_args=env_args, bddl=BDDL) as w:
+        w.add(Demo(name="", actions=actions, obs=o, states=np.zeros((T, 4))))
+    return path
+
+
+@pytest.fixture(scope="module")
+def fixture_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("demos")
+    render_fixture(root / "two_bowls_task.hdf5")
+    return root
+
+
+def test_bddl_goal_objects() -> None:
+    assert bddl_goal_objects(BDDL) == ["akita_black_bowl_2", "cream_cheese_1"]
+    assert bddl_goal_objects("(:objects a_1 - a\n c_1 - c)\n(:goal (And (Open c_1_top_region)))") == ["c_1"]
+
+
+def test_build_two_target_fixture(fixture_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "sup"
+    audit = build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False)
+    s = audit["summary"]
+    assert (s["tasks"], s["bddl_match"], s["bddl_tasks"], s["phase_ok"], s["demos"]) == (1, 1, 1, 1, 1)
+    a = audit["tasks"]["two_bowls_task"]
+    assert a["phrases"] == ["black bowl", "cream cheese"]
+    assert a["instances"] == ["akita_black_bowl_2", "cream_cheese_1"]  # the moved one of two identical bowls
+    bowl = a["ranking"][0]["candidates"]
+    assert bowl[0]["name"] == "akita_black_bowl_2" and bowl[1]["name"] == "akita_black_bowl_1"
+    assert bowl[0]["semantic"] == bowl[1]["semantic"] and bowl[0]["motion"] > bowl[1]["motion"]
+    store = SupervisionStore(out)
+    tids = store.targets("two_bowls_task")
+    assert len(tids) == 2 and store.phase_ok("two_bowls_task", "demo_0")
+    m = store.assignment("two_bowls_task", "demo_0")
+    assert m[0] == 0 and m[-1] == 1 and m[20] == 0 and m[30] == 1  # switches after the first grasp ends (23)
+    assert store.scene_geo("two_bowls_task", "demo_0").shape == (60, 4, 2048)
+    assert store.crop_geo("two_bowls_task", "demo_0").dtype == np.float16
+    dyn = store.dyn_mask("two_bowls_task", "demo_0")
+    assert dyn.shape == (60, 32, 32) and dyn[10].any()
+    v = store.views(tids[0])
+    assert v["rgb"].shape == (3, 224, 224, 3) and v["mask"].any(axis=(1, 2)).all()
+    assert store.tri_latent(tids[0]).shape[0] == 3 and store.geo_canonical(tids[1]).shape == (4, 2048)
+    md = (out / "audit.md").read_text()
+    assert "akita_black_bowl_2" in md and "phase consistency: 1/1" in md
+    assert (out / "supervision.rrd").stat().st_size > 1000
+    # resume: a rerun skips the finished task and rewrites nothing
+    before = (out / "assignment" / "two_bowls_task.safetensors").stat().st_mtime_ns
+    build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False, rrd=False)
+    assert (out / "assignment" / "two_bowls_task.safetensors").stat().st_mtime_ns == before
+    # another reconstruction into the same dir is refused, one line
+    with pytest.raises(UserError, match="use another --out"):
+        build_supervision(fixture_dir, out, reconstruct="sim-mesh", progress=False)
+
+
+def test_same_geometry_is_encoded_once(fixture_dir: Path, tmp_path: Path) -> None:
+    """Two task files with the same scene share the target records (cache by geometry hash)."""
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for name in ("task_a", "task_b"):
+        os.link(fixture_dir / "two_bowls_task.hdf5", demos / f"{name}.hdf5")
+    build_supervision(demos, tmp_path / "sup", reconstruct="rgbd-fusion", progress=False, rrd=False)
+    idx = json.loads((tmp_path / "sup" / "targets.json").read_text())
+    assert len(idx["targets"]) == 2
+    assert all(t["tasks"] == ["task_a", "task_b"] for t in idx["targets"].values())
+
+
+def test_missing_key_and_sim_mesh_errors_are_one_line(tmp_path: Path) -> None:
+    demos = tmp_path / "demos"
+    render_fixture(demos / "noseg.hdf5", size=32, drop_seg=True)
+    r = subprocess.run([sys.executable, "-m", "mindvla_cli", "supervise", "build", "--demos", str(demos),
+                        "--out", str(tmp_path / "sup"), "--no-rrd"], capture_output=True, text=True)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1
+    assert "noseg.hdf5" in r.stderr and "agentview_seg" in r.stderr
+    assert not (tmp_path / "sup" / "assignment").exists()
+    demos2 = tmp_path / "demos2"
+    render_fixture(demos2 / "nosuite.hdf5", size=32)
+    with pytest.raises(UserError, match="nosuite.hdf5.*suite"):
+        build_supervision(demos2, tmp_path / "sup2", reconstruct="sim-mesh", progress=False, rrd=False)
+
+
+@pytest.mark.sim
+def test_build_recorded_metaworld_demo(tmp_path: Path) -> None:
+    from mindvla.demos import record_demos
+
+    demos = tmp_path / "demos"
+    record_demos("metaworld_mt10", ["pick-place-v3"], per_task=1, out_dir=demos, with_depth_seg=True,
+                 image_size=64, max_attempts=3, progress=False)
+    with DemoFile(demos / "pick-place-v3.hdf5") as f:
+        assert "agentview_seg" in f.keys("demo_0")
+    audit = build_supervision(demos, tmp_path / "sup", reconstruct="sim-mesh", progress=False, rrd=False)
+    a = audit["tasks"]["pick-place-v3"]
+    assert a["phrases"] == ["puck"] and a["instances"] == ["obj"]
+    assert audit["summary"]["phase_ok"] == 1
+    store = SupervisionStore(tmp_path / "sup")
+    tid = store.targets("pick-place-v3")[0]
+    assert store.index["targets"][tid]["method"] == "sim-mesh" and store.index["targets"][tid]["faces"] > 10
+
+
+@pytest.mark.sim
+@pytest.mark.skipif(os.environ.get("MINDVLA_SLOW_TESTS") != "1", reason="records LIBERO demos (2-9 min each); "
+                    "set MINDVLA_SLOW_TESTS=1")
+@pytest.mark.parametrize("suite,task,n_targets", [
+    ("libero_object", "pick_up_the_alphabet_soup_and_place_it_in_the_basket", 1),
+    ("libero_10", "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket", 2)])
+def test_build_recorded_libero_demo(tmp_path: Path, suite: str, task: str, n_targets: int) -> None:
+    os.environ.setdefault("LIBERO_CONFIG_PATH", str(tmp_path / "libero_config"))
+    from mindvla.demos import record_demos
+
+    demos = tmp_path / "demos"
+    record_demos(suite, [task], per_task=1, out_dir=demos, with_depth_seg=True, image_size=64, max_attempts=2,
+                 progress=False)
+    audit = build_supervision(demos, tmp_path / "sup", reconstruct="sim-mesh", progress=False, rrd=False)
+    a = audit["tasks"][task]
+    assert len(a["instances"]) == n_targets and a["goal_match"] is True
+    assert audit["summary"]["phase_ok"] == 1
