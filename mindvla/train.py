@@ -201,11 +201,14 @@ def _loss_row(losses: dict[str, torch.Tensor]) -> dict[str, float]:
 
 
 def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: str | Path | None = None,
-          resume: bool = False, *, stop_at: int | None = None, device: str | None = None) -> Path:
+          resume: bool = False, *, stop_at: int | None = None, device: str | None = None,
+          init: str | Path | None = None) -> Path:
     """Train ``cfg`` on ``demos`` (+ ``supervision``) into ``run_dir``; returns the last checkpoint dir.
 
     ``stop_at`` ends the run after that step (checkpointed), as a time-limited job would; continue it
     with ``resume=True``. ``device`` defaults to cuda (LOCAL_RANK under torchrun) when available.
+    ``init`` (a checkpoint dir, or a run dir = its last checkpoint) gives the weights a fresh run starts
+    from (every key must fit); a resumed run takes its weights from its own checkpoint instead.
     """
     run_dir = Path(run_dir)
     t = cfg.train
@@ -232,6 +235,8 @@ def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: st
     opt, sched = make_optimizer(model, cfg)
     start = 0
     ckpt = runs.latest_checkpoint(run_dir) if resume else None
+    if init is not None and ckpt is None:
+        _load_init(model, Path(init))
     if ckpt is not None:
         tensors, state, optim = runs.load_checkpoint(ckpt, with_optim=True)
         model.load_trainable_state_dict(tensors, source=str(ckpt / "model.safetensors"))
@@ -254,6 +259,15 @@ def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: st
     finally:
         if world > 1 and dist.is_initialized():
             dist.destroy_process_group()
+
+
+def _load_init(model: nn.Module, init: Path) -> None:
+    """Load the initial weights of a fresh run from a checkpoint dir or a run dir's last checkpoint."""
+    path = init
+    if not (path / "model.safetensors").exists() and (path / "last").exists():
+        path = runs.latest_checkpoint(path)
+    tensors, _, _ = runs.load_checkpoint(path)
+    model.load_trainable_state_dict(tensors, source=str(path / "model.safetensors"))
 
 
 def _write_run_files(cfg: C.Config, data: WindowDataset, run_dir: Path, demos: str | Path,
