@@ -239,3 +239,16 @@ def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
     ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, jobs=2, **kw)
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
     assert [json.loads(x) for x in open(a6 / "eval" / "metaworld_mt10" / "episodes.jsonl")] == ep["A6"]
+
+
+def test_init_checkpoint_is_where_every_variant_starts(demo_dir, sup_dir, test_overrides, tmp_path):
+    from mindvla.runs import latest_checkpoint, load_checkpoint
+
+    base = ablate.variant_config("A0", "tiny", test_overrides + ["train.steps=2"])
+    ablate.train_cell(base, demo_dir, None, tmp_path / "init_run")
+    # lr = 0: the run keeps the weights it started from, so they must be the init checkpoint's
+    cfg = ablate.variant_config("A6", "tiny", test_overrides + ["train.steps=1", "train.lr=0"])
+    ablate.train_cell(cfg, demo_dir, sup_dir, tmp_path / "A6", init=str(tmp_path / "init_run"))
+    a, _, _ = load_checkpoint(latest_checkpoint(tmp_path / "init_run"))
+    b, _, _ = load_checkpoint(latest_checkpoint(tmp_path / "A6"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
