@@ -98,3 +98,14 @@ def test_dynamic_masks_follow_a_moving_square() -> None:
     assert dyn.shape == (T, 24, 24) and dyn.dtype == np.uint8
     assert dyn[2, 5:10].any()  # the square's rows (10-20 px → 5-10 at half size)
     assert not dyn[2, 15:].any()  # static background stays 0
+
+
+def test_settling_after_release_extends_the_grasp() -> None:
+    closed, pos, ee = _two_target_demo()
+    a_pos = pos[7]
+    a_pos[33:37] += np.linspace((0, 0, 0), (0, 0, -0.05), 4)  # drops into the basket after release
+    a_pos[37:] = a_pos[36]
+    ee[31:40] = a_pos[31:40] + (0, 0, 0.02)
+    a = assign(100, [7, 9], closed, pos, ee)
+    assert a.phase_ok, a.reasons
+    assert len(a.stages) == 2 and a.stages[0].end == 36 and a.m[36] == 0 and a.m[37] == 1

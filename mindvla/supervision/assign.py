@@ -4,7 +4,8 @@
    steps; runs separated by at most ``MAX_GAP`` open steps are one stage (re-grips).
 2. **Push stages** (needed when the gripper does not close: pushes, drawers, buttons): runs of open-gripper
    steps where one of the chosen instances moves faster than ``PUSH_SPEED`` (world m/step, or image
-   heights/step without depth) while the end effector is near it.
+   heights/step without depth) while the end effector is near it. A push of the object just released
+   (within ``SETTLE`` steps) is that grasp's object settling and extends the grasp stage.
 3. Each stage's **mover** is the chosen instance that travelled farthest during it (None if none moved
    more than ``MOVE_MIN``).
 4. Stages are **matched in order** to the targets: a stage whose mover is the current target's instance
@@ -28,6 +29,7 @@ MAX_GAP = 2  # open steps bridged inside one grasp
 PUSH_SPEED = 0.004  # m/step (~8 cm/s at 20 Hz)
 MOVE_MIN = 0.02  # m: an instance "moved" during a stage
 NEAR_M = 0.15
+SETTLE = 10  # steps: an object still moving this soon after its release is settling, not a new stage
 
 
 @dataclass
@@ -122,11 +124,13 @@ def assign(T: int, target_instances: list[int | None], closed: np.ndarray,
         if not grasped[p.start:p.end + 1].any():
             stages.append(p)
     stages.sort(key=lambda s: s.start)
-    # merge overlapping/adjacent push stages of one mover
+    # merge adjacent push stages of one mover, and a push right after a release of the same object
+    # (it settles, e.g. falls into the basket) into that stage
     merged: list[Stage] = []
     for s in stages:
-        if (merged and s.kind == merged[-1].kind == "push" and s.mover == merged[-1].mover
-                and s.start <= merged[-1].end + MAX_GAP + 1):
+        if merged and s.kind == "push" and s.mover == merged[-1].mover and (
+                (merged[-1].kind == "push" and s.start <= merged[-1].end + MAX_GAP + 1)
+                or (merged[-1].kind == "grasp" and s.start <= merged[-1].end + SETTLE)):
             merged[-1].end = max(merged[-1].end, s.end)
         else:
             merged.append(s)
