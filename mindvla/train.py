@@ -228,17 +228,18 @@ def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: st
     stats = load_stats(run_dir / "stats.json") if resume else None
     tokenizer = _load_tokenizer(cfg, run_dir) if resume else None
     data = build_dataset(cfg, demos, supervision, stats=stats, tokenizer=tokenizer)
+    ckpt = runs.latest_checkpoint(run_dir) if resume else None
+    if ckpt is not None:  # read (and so validate) the checkpoint before building the model
+        tensors, state, optim = runs.load_checkpoint(ckpt, with_optim=True)
     torch.manual_seed(t.seed)
     np.random.seed(t.seed)
     random.seed(t.seed)
     model = build_model(cfg, data.action_dim, data.state_dim, vocab_size(data.tokenizer)).to(dev)
     opt, sched = make_optimizer(model, cfg)
     start = 0
-    ckpt = runs.latest_checkpoint(run_dir) if resume else None
     if init is not None and ckpt is None:
         _load_init(model, Path(init))
     if ckpt is not None:
-        tensors, state, optim = runs.load_checkpoint(ckpt, with_optim=True)
         model.load_trainable_state_dict(tensors, source=str(ckpt / "model.safetensors"))
         try:
             opt.load_state_dict(optimizer_state_dict(optim, state["optimizer"]))
