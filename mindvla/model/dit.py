@@ -105,12 +105,11 @@ class DiTActionHead(nn.Module):
         sched = DDIMScheduler.from_config(self.infer_scheduler.config)
         sched.set_timesteps(self.infer_steps, device=cond.device)
         gen_device = generator.device if generator is not None else cond.device
-        x = torch.randn(N, self.chunk, self.action_dim, generator=generator, device=gen_device)
-        x = x.to(cond.device, cond.dtype)
+        x = torch.randn(N, self.chunk, self.action_dim, generator=generator, device=gen_device).to(cond.device)
         both = torch.cat([cond, self.null_cond.to(cond.dtype).expand_as(cond)], dim=0) if s != 1.0 else cond
         for t in sched.timesteps:
             tt = t.expand(both.shape[0]).to(cond.device)
-            eps = self(torch.cat([x, x], 0) if s != 1.0 else x, tt, both)
+            eps = self(torch.cat([x, x], 0) if s != 1.0 else x, tt, both).float()  # the chain stays fp32
             if s != 1.0:
                 eps_c, eps_u = eps.chunk(2)
                 eps = eps_u + s * (eps_c - eps_u)

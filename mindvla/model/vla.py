@@ -97,7 +97,9 @@ def attention_mask(cfg: ModelConfig, T: int, valid: torch.Tensor | None = None) 
 class MindVLA(nn.Module):
     """The VLA over a window of observations; see the module docstring for tokens and mask."""
 
-    def __init__(self, cfg: ModelConfig, action_dim: int, state_dim: int, vocab_size: int | None):
+    def __init__(self, cfg: ModelConfig, action_dim: int, state_dim: int, vocab_size: int | None, *,
+                 pretrained: bool = True):
+        """``pretrained=False`` skips the GPT-2 init from ``model.gpt2_path`` (weights come from a checkpoint)."""
         super().__init__()
         self.cfg, self.action_dim, self.state_dim = cfg, action_dim, state_dim
         E = cfg.n_embd
@@ -125,7 +127,7 @@ class MindVLA(nn.Module):
         self.action_queries = nn.Parameter(torch.randn(cfg.n_action_queries, E) * 0.02)
         # --- backbone ---
         self.backbone = GPTBackbone(cfg.n_layer, cfg.n_head, E, cfg.dropout)
-        if cfg.gpt2_path:
+        if cfg.gpt2_path and pretrained:
             load_hf_gpt2(self.backbone, cfg.gpt2_path)
         # --- heads ---
         self.latent_head = LatentHead(cfg.n_object_queries, E, cfg.latent_shape, hidden) if cfg.object_queries else None
