@@ -161,3 +161,87 @@ def test_dimension_mismatch_is_one_line(tmp_path: Path) -> None:
     msg = str(e.value)
     assert "\n" not in msg and "abc123" in msg
     assert "action_dim 7" in msg and "action_dim 4" in msg and "state_dim 8" in msg and "state_dim 4" in msg
+
+
+class _ScriptedLiberoGoal:
+    """The real LIBERO-Goal scene; after policy step 2 it turns the stove on, after step 4 it opens the
+    middle drawer (joint positions set directly), so chain 0's first two subtasks succeed on cue."""
+
+    def __init__(self, suite: str, task: str, **kw: object) -> None:
+        from mindvla.sims import make_env
+
+        self.env = make_env(suite, task, **{**kw, "cameras": False})
+        self.n = 0
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.env, name)
+
+    def close(self) -> None:  # the test closes the env itself after more checks
+        pass
+
+    def reset(self, init_state: int = 0, seed: int = 0) -> dict:
+        self.n = 0
+        return self.env.reset(init_state, seed)
+
+    def _set_joint(self, name: str, value: float) -> None:
+        sim = self.env.sim
+        sim.data.qpos[sim.model.get_joint_qpos_addr(name)] = value
+        sim.forward()
+
+    def step(self, action: np.ndarray) -> tuple:
+        out = self.env.step(action)
+        self.n += 1
+        wait = P.protocol_for("chains").wait_steps
+        if self.n == wait + 2:
+            self._set_joint("flat_stove_1_button", 1.0)
+        if self.n == wait + 4:
+            self._set_joint("wooden_cabinet_1_middle_level", -0.15)
+        return out
+
+
+class _Zero(ExpertPolicy):
+    needs_expert = False
+    action_dim, checkpoint_hash = 7, "zero"
+
+    def __init__(self) -> None:
+        self.languages: list[str] = []
+        self.resets = 0
+
+    def reset_env(self, i: int) -> None:
+        self.resets += 1
+
+    def act(self, obs_batch: list[dict]) -> np.ndarray:
+        self.languages.append(obs_batch[0]["language"])
+        a = np.zeros((len(obs_batch), 7), np.float32)
+        a[:, -1] = -1.0
+        return a
+
+
+def test_chain_progress_in_the_libero_goal_scene(tmp_path: Path) -> None:
+    from mindvla.sims.libero import task_language
+
+    plan = P.build_plan("chains", chains=1)
+    entry = {**plan[0], "max_steps": 3}
+    assert entry["subtasks"][:2] == ["turn_on_the_stove", "open_the_middle_drawer_of_the_cabinet"]
+    policy = _Zero()
+    made: list[_ScriptedLiberoGoal] = []
+
+    def factory(*a: object, **kw: object) -> _ScriptedLiberoGoal:
+        made.append(_ScriptedLiberoGoal(*a, **kw))  # type: ignore[arg-type]
+        return made[-1]
+
+    rec = run_plan(policy, "chains", [entry], tmp_path, plan_hash="h", workers=0, progress=False,
+                   env_factory=factory)[0]
+    assert (rec["completed"], rec["subtask_steps"], rec["success"], rec["steps"]) == (2, [2, 2], False, 7)
+    langs = [task_language("libero_goal", t) for t in entry["subtasks"][:3]]
+    assert policy.languages == [langs[0]] * 2 + [langs[1]] * 2 + [langs[2]] * 3
+    assert policy.resets == 3  # episode start + two subtask switches
+    # in every LIBERO-Goal init state each predicate the task graph tests has its symbolic start value,
+    # and no subtask's goal holds yet
+    env = made[0].env
+    preds = {pred for t in P.CHAIN_TASKS.values() for _, pred in t.pre}
+    for s in range(P.N_INIT_STATES):
+        env.reset(s, 0)
+        assert {p: env.eval_predicate(list(p)) for p in preds} == {p: p in P.CHAIN_INIT for p in preds}
+        assert not any(env.check_predicates(P.goal_of(t)) for t in P.CHAIN_TASKS)
+    env.close()

@@ -25,7 +25,10 @@ The LIBERO-Goal task graph (``CHAIN_TASKS``)
     objects of interest). Each subtask has a precondition (BDDL literals that must hold before it
     starts) and an effect (its BDDL goal, read from the libero package, plus explicit extra
     facts). Placing an object ("On"/"In" of a movable object) removes the object's previous
-    placement. The symbolic start state is the BDDL ``:init`` (drawers closed, stove off).
+    placement. The symbolic start state is the BDDL ``:init`` (drawers closed, stove off). Its
+    placement facts name 2 cm sampling regions that LIBERO's init states only approximately meet, so
+    they are never tested: every predicate a precondition tests is false in all 50 init states
+    (checked in tests/test_evaluation_rollout.py), as it is symbolically.
 
     subtask                                       precondition (all must hold)                 effect
     open_the_middle_drawer_of_the_cabinet         not Open(middle)                             goal
