@@ -96,3 +96,39 @@ def test_recorded_candidates_and_motion_from_segmentation() -> None:
     assert isinstance(cands[0], Candidate)
     mot = candidate_motion(view, cands)
     assert mot[1] == 1.0 and mot[0] == 0.0
+
+
+class _SegmentationOracle:
+    """Answers like SAM 3 (masks, score, prompt) from a known segmentation; frame k is marked in pixel (0, 0)."""
+
+    def __init__(self, seg: np.ndarray, ids: list[int]):
+        self.seg, self.ids, self.calls = seg, ids, []
+
+    def segment(self, frame, prompts, threshold):
+        k = int(frame[0, 0, 0])
+        self.calls.append((k, tuple(prompts), threshold))
+        return [(self.seg[k] == i, 0.6, prompts[0]) for i in self.ids if (self.seg[k] == i).any()]
+
+
+def test_sam3_candidates_link_masks_and_motion_picks_the_moved_one() -> None:
+    from mindvla.supervision.candidates import sam3_candidates
+
+    F, H, W = 12, 32, 32
+    seg = np.zeros((F, H, W), np.int32)
+    rgb = np.zeros((F, H, W, 3), np.uint8)
+    for k in range(F):
+        seg[k, 4:8, 4:8] = 2
+        seg[k, 20:24, 20 - k:24 - k] = 3
+        rgb[k, 0, 0, 0] = k
+    view = DemoView(path=None, name="demo_0", T=F, frames=np.arange(F), rgb=rgb, depth=None, seg=None,  # type: ignore[arg-type]
+                    ee=None, closed=np.ones(F, bool), poses={}, K=None, T_world=None, instance_names={})
+    oracle = _SegmentationOracle(seg, [2, 3])
+    cands = sam3_candidates(view, oracle, "black bowl", n_key=F)
+    assert len(cands) == 2 and all(c.source == "sam3" and abs(c.seg_score - 0.6) < 1e-6 for c in cands)
+    assert oracle.calls[0][1] == ("black bowl",) and oracle.calls[0][2] <= 0.2
+    moving = [c for c in cands if c.masks[5, 20:24, 15:19].all()]
+    assert len(moving) == 1
+    mot = candidate_motion(view, cands)
+    r = rank(["black bowl"], [0], [c.name for c in cands], [c.instance for c in cands],
+             np.array([c.seg_score for c in cands]), mot)[0]
+    assert r.chosen == moving[0].instance

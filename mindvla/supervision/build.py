@@ -99,7 +99,7 @@ def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: An
         cands = cand_mod.recorded_candidates(view)
     sem = None
     if clip is not None and cands:
-        sem = np.asarray(clip.similarity(cand_mod.crops(view, cands), phrases), np.float64).T  # [P, C]
+        sem = np.asarray(clip.similarity(list(cand_mod.crops(view, cands)), phrases), np.float64).T  # [P, C]
     return cands, sem
 
 

@@ -5,8 +5,8 @@ Backends:
 * ``recorded`` (default): the instance segmentation the demo recorded (``obs/agentview_seg``) and the
   instance names of its ``env_args`` (``instance_names``: id → name). Every visible instance that is not
   robot, table, arena or background is a candidate, with segmentation confidence 1.
-* ``sam3``: SAM 3 (``teachers.sam3.segment``) on key frames with a low threshold, prompted with the phrase
-  and its head noun (generic category); masks are linked across key frames by IoU. Official LIBERO files
+* ``sam3``: SAM 3 (``teachers.sam3.segment``) on key frames with a low threshold (0.1), prompted with the
+  phrase and its generic category prompt; masks are linked across key frames by IoU. Official LIBERO files
   (no depth, no segmentation) need this backend.
 
 For each candidate the module measures where it is per frame (world points from depth + camera matrices,
@@ -194,11 +194,11 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / u) if u else 0.0
 
 
-def sam3_candidates(view: DemoView, sam3: Any, phrase: str, threshold: float = 0.2,
+def sam3_candidates(view: DemoView, sam3: Any, phrase: str, threshold: float = 0.1,
                     n_key: int = 8, start_id: int = 1000) -> list[Candidate]:
-    """SAM 3 masks for ``phrase`` (and its head noun) on ``n_key`` key frames, linked by IoU."""
-    head = phrase.split()[-1]
-    prompts = list(dict.fromkeys([phrase, head]))
+    """SAM 3 masks for ``phrase`` (the segmenter adds its generic category prompt) on ``n_key`` key frames,
+    linked across key frames by IoU > 0.3 into candidates (score = mean detection score)."""
+    prompts = [phrase]
     F = len(view.frames)
     keys = np.unique(np.linspace(0, F - 1, min(n_key, F)).round().astype(int))
     tracks: list[dict] = []
