@@ -8,7 +8,8 @@
   sim-mesh (the scene rebuilt from env_args).
 * LIBERO (libero_object, libero_10) demos recorded the same way cost 2-9 minutes each on this machine's
   CPUs (the LIBERO scene build alone is ~45 s), beyond the test budget: they run only with
-  MINDVLA_SLOW_TESTS=1.
+  MINDVLA_SLOW_TESTS=1 (recorded in the test), or with MINDVLA_TEST_DEMOS=DIR holding
+  DIR/<suite>/<task>.hdf5 recorded earlier by ``mindvla demos --with-depth-seg``.
 """
 
 from __future__ import annotations
@@ -207,11 +208,36 @@ def test_build_recorded_metaworld_demo(tmp_path: Path) -> None:
     store = SupervisionStore(tmp_path / "sup")
     tid = store.targets("pick-place-v3")[0]
     assert store.index["targets"][tid]["method"] == "sim-mesh" and store.index["targets"][tid]["faces"] > 10
+    # the SAM 3 backend path (as for official LIBERO files): candidates from a segmenter, the mesh from the
+    # rebuilt scene's instance that matches the phrase; same geometry -> same target id
+    from mindvla.teachers.registry import load_teachers
+
+    with DemoFile(demos / "pick-place-v3.hdf5") as f:
+        rgb, seg = f.data["demo_0/obs/agentview_rgb"][:], f.data["demo_0/obs/agentview_seg"][:]
+    ts = load_teachers()
+    ts.sam3 = _FrameOracle(rgb, seg, instance=33)
+    audit = build_supervision(demos, tmp_path / "sup_sam3", teachers=ts, reconstruct="sim-mesh", progress=False,
+                              rrd=False)
+    assert ts.sam3.calls > 0 and audit["summary"]["phase_ok"] == 1
+    assert SupervisionStore(tmp_path / "sup_sam3").targets("pick-place-v3") == [tid]
+
+
+class _FrameOracle:
+    """A segmenter with SAM 3's interface that answers from the demo's recorded segmentation."""
+
+    def __init__(self, rgb: np.ndarray, seg: np.ndarray, instance: int):
+        self.index = {rgb[t].tobytes(): t for t in range(len(rgb))}
+        self.seg, self.instance, self.calls = seg, instance, 0
+
+    def segment(self, frame, prompts, threshold):
+        self.calls += 1
+        m = self.seg[self.index[np.ascontiguousarray(frame).tobytes()]] == self.instance
+        return [(m, 0.5, prompts[0])] if m.any() else []
 
 
 @pytest.mark.sim
-@pytest.mark.skipif(os.environ.get("MINDVLA_SLOW_TESTS") != "1", reason="records LIBERO demos (2-9 min each); "
-                    "set MINDVLA_SLOW_TESTS=1")
+@pytest.mark.skipif(os.environ.get("MINDVLA_SLOW_TESTS") != "1" and not os.environ.get("MINDVLA_TEST_DEMOS"),
+                    reason="records LIBERO demos (2-9 min each); set MINDVLA_SLOW_TESTS=1 or MINDVLA_TEST_DEMOS")
 @pytest.mark.parametrize("suite,task,n_targets", [
     ("libero_object", "pick_up_the_alphabet_soup_and_place_it_in_the_basket", 1),
     ("libero_10", "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket", 2)])
@@ -220,8 +246,13 @@ def test_build_recorded_libero_demo(tmp_path: Path, suite: str, task: str, n_tar
     from mindvla.demos import record_demos
 
     demos = tmp_path / "demos"
-    record_demos(suite, [task], per_task=1, out_dir=demos, with_depth_seg=True, image_size=64, max_attempts=2,
-                 progress=False)
+    given = Path(os.environ.get("MINDVLA_TEST_DEMOS", "/nonexistent")) / suite / f"{task}.hdf5"
+    if given.exists():
+        demos.mkdir()
+        os.symlink(given, demos / given.name)
+    else:
+        record_demos(suite, [task], per_task=1, out_dir=demos, with_depth_seg=True, image_size=64, max_attempts=2,
+                     progress=False)
     audit = build_supervision(demos, tmp_path / "sup", reconstruct="sim-mesh", progress=False, rrd=False)
     a = audit["tasks"][task]
     assert len(a["instances"]) == n_targets and a["goal_match"] is True

@@ -44,7 +44,13 @@ from mindvla.supervision.canonical import canonical_views
 from mindvla.supervision.dynamic import dynamic_masks
 from mindvla.supervision.parse import parse
 from mindvla.supervision.rank import rank
-from mindvla.supervision.reconstruct import METHODS, ReconstructError, SceneModels, rgbd_fusion, sim_mesh
+from mindvla.supervision.reconstruct import (
+    METHODS,
+    SceneModels,
+    match_scene_instance,
+    rgbd_fusion,
+    sim_mesh,
+)
 from mindvla.supervision.store import SupervisionWriter
 
 BUILD_VERSION = 1
@@ -139,7 +145,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
         for j, c in enumerate(chosen):
             if c is not None:
-                votes[j][c.name if sam3 is None else f"#{j}"] += 1
+                votes[j][c.name if sam3 is None else f"{phrases[j]}#{j}"] += 1
         if not first_ranking:
             first_ranking = [{"phrase": r.phrase, "candidates": r.scores[:6], "why": r.why} for r in ranked]
         per_demo[name] = {"view": view, "cands": cands, "chosen": chosen, "ranked": ranked}
@@ -156,8 +162,11 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
                     and (sam3 is not None or pd["chosen"][j].name == inst_name)), None)
         pd = per_demo[src]
         cand = pd["chosen"][j]
-        if reconstruct == "sim-mesh" and cand.source == "recorded":
-            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(f.require(src, "states")[0]), cand.name)
+        label = inst_name
+        if reconstruct == "sim-mesh":
+            label = cand.name if cand.source == "recorded" else match_scene_instance(
+                scenes, f.path, f.env_args, f.bddl, phrases[j])
+            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(f.require(src, "states")[0]), label)
         else:
             tm = rgbd_fusion(pd["view"], cand)
         mesh = tm.trimesh()
@@ -165,7 +174,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         world = tm.vertices @ tm.to_world[:3, :3].T + tm.to_world[:3, 3]
         meshes[inst_name] = {"hash": tm.geometry_hash(), "views": {"rgb": views["rgb"], "depth": views["depth"],
                                                                    "mask": views["mask"].astype(np.uint8)},
-                             "frame": frame.to_dict(), "method": tm.method, "source_demo": src,
+                             "frame": frame.to_dict(), "method": tm.method, "source_demo": src, "label": label,
                              "cloud": tm.points if tm.points is not None else world, "n_faces": int(len(tm.faces))}
     # per demo: assignment, phase check, dynamic masks, geo key frames
     demos_out: dict[str, dict[str, Any]] = {}
@@ -306,8 +315,6 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
                     _finish(res, writer, teachers, recorder)
                     _write_audit(out, writer)
                     bar.update(1)
-    except ReconstructError:
-        raise
     finally:
         bar.close()
         if recorder is not None:
@@ -320,13 +327,13 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
     task = res["task"]
     tids: dict[str, str] = {}
     for inst, mesh in res["meshes"].items():
-        tid = f"{re.sub(r'[^A-Za-z0-9_]+', '_', inst)}-{mesh['hash'][:8]}"
+        tid = f"{re.sub(r'[^A-Za-z0-9_]+', '_', mesh['label']).strip('_')}-{mesh['hash'][:8]}"
         tids[inst] = tid
         v = mesh["views"]
         if not writer.has_target(tid):
             tri = np.asarray(teachers.vae.encode_views(v["rgb"], v["mask"].astype(bool)), np.float32)
             geo = np.asarray(teachers.vggt.canonical(v["rgb"], v["depth"], v["mask"].astype(bool)), np.float32)
-            writer.add_target(tid, {"instance": inst, "geometry_hash": mesh["hash"], "method": mesh["method"],
+            writer.add_target(tid, {"instance": mesh["label"], "geometry_hash": mesh["hash"], "method": mesh["method"],
                                     "frame": mesh["frame"], "faces": mesh["n_faces"], "tasks": [task]},
                               tri, geo, views=v)
             writer.index["latent_shape"] = list(tri.shape)

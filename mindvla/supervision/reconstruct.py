@@ -6,7 +6,9 @@ files' BDDL file name), metaworld through ``mindvla.sims.metaworld.MetaworldEnv(
 demo's first state (``states[0]``). Visual geoms are used when the instance has any (LIBERO's group-1
 meshes), else all its geoms. Mesh, box, sphere, cylinder, capsule and ellipsoid geoms become triangles;
 colours come from the 2D texture sampled at the mesh's texture coordinates, else the material or geom
-RGBA. The mesh is returned in the instance's root-body frame (``to_world`` maps it back).
+RGBA. The mesh is returned in the instance's root-body frame (``to_world`` maps it back). SAM 3 candidates
+carry no simulator name: they take the rebuilt scene's instance whose name matches the phrase best
+(``match_scene_instance``), which is how official LIBERO files (no depth, no segmentation) get meshes.
 
 ``rgbd-fusion``: the instance's masked depth on the key frames *before contact* (before the gripper
 first comes within ``NEAR_M`` of it, at most ``MAX_FUSION_FRAMES`` frames) is back-projected with the
@@ -263,6 +265,32 @@ def instance_geoms(env: Any, name: str) -> tuple[list[int], int]:
         return [], 0
     geoms = [g for g in range(m.ngeom) if int(m.body_rootid[m.geom_bodyid[g]]) == root]
     return geoms, root
+
+
+def scene_instances(env: Any) -> list[str]:
+    """Object instance names of a rebuilt env (robot, table and arena excluded)."""
+    from mindvla.supervision.candidates import is_object_name
+
+    if hasattr(env, "env") and hasattr(env.env, "model") and hasattr(env.env.model, "geom_ids_to_instances"):
+        names = list(dict.fromkeys(env.env.model.geom_ids_to_instances.values()))
+    else:
+        names = list(getattr(env, "instance_names", {}).values())
+    return [n for n in names if is_object_name(n)]
+
+
+def match_scene_instance(scenes: SceneModels, path: Any, env_args: dict, bddl: str | None, phrase: str) -> str:
+    """The rebuilt scene's instance whose name best matches ``phrase`` (for SAM 3 candidates, which have no
+    simulator name; identical distractors share their mesh, so the choice among them does not matter)."""
+    from mindvla.supervision.rank import lexical_similarity
+
+    names = scene_instances(scenes.env(path, env_args, bddl))
+    if not names:
+        raise ReconstructError(f"{path}: the rebuilt scene has no object instances")
+    scores = [lexical_similarity(phrase, n) for n in names]
+    if max(scores) <= 0:
+        raise ReconstructError(f"{path}: no instance of the rebuilt scene matches {phrase!r} "
+                               f"({', '.join(names)}); use --reconstruct rgbd-fusion")
+    return names[int(np.argmax(scores))]
 
 
 def sim_mesh(scenes: SceneModels, path: Any, env_args: dict, bddl: str | None, state: np.ndarray,
