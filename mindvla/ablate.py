@@ -30,7 +30,6 @@ number of completed subtasks (95% normal interval) and stay out of ``Avg``; thei
 from __future__ import annotations
 
 import csv
-import inspect
 import io
 import json
 import math
@@ -178,12 +177,7 @@ def train_cell(cfg: C.Config, demos: Path, supervision: Path | None, run_dir: Pa
                               "use another --out")
         return latest_checkpoint(run_dir)
     resume = (run_dir / "config.json").exists()
-    kwargs: dict[str, Any] = {}
-    if init is not None:
-        if "init" not in inspect.signature(train).parameters:
-            raise AblateError("--init: this build's mindvla.train.train has no init checkpoint support")
-        kwargs["init"] = init
-    return train(cfg, demos, run_dir, supervision=supervision, resume=resume, **kwargs)
+    return train(cfg, demos, run_dir, supervision=supervision, resume=resume, init=init)
 
 
 def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
@@ -339,22 +333,33 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
         for s, v, d, sup in cells:
             run_cell(asdict(spec), s, v, d, sup, str(out), workers)
     else:
-        import multiprocessing as mp
-
         threads = max(1, (os.cpu_count() or 1) // n)
-        with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
-            futs = {pool.submit(run_cell, asdict(spec), s, v, d, sup, str(out), workers, threads): (s, v)
-                    for s, v, d, sup in cells}
-            errors = []
-            for fut in as_completed(futs):
-                try:
-                    fut.result()
-                except UserError as e:
-                    s, v = futs[fut]
-                    errors.append(f"{v} on {s}: {e}")
-            if errors:
-                raise AblateError("; ".join(errors))
+        run_parallel(run_cell, [(asdict(spec), s, v, d, sup, str(out), workers, threads) for s, v, d, sup in cells],
+                     [f"{v} on {s}" for s, v, _, _ in cells], n)
     return write_tables(out, spec)
+
+
+def run_parallel(fn: Any, calls: Sequence[tuple[Any, ...]], labels: Sequence[str], n: int) -> list[Any]:
+    """``fn(*call)`` for every call in ``n`` spawned processes; the results in call order.
+
+    Every call runs even when one fails; user errors are then reported together as one AblateError
+    (``label: message``), other exceptions are re-raised.
+    """
+    import multiprocessing as mp
+
+    results: list[Any] = [None] * len(calls)
+    errors = []
+    with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(fn, *call): i for i, call in enumerate(calls)}
+        for fut in as_completed(futs):
+            i = futs[fut]
+            try:
+                results[i] = fut.result()
+            except UserError as e:
+                errors.append((i, f"{labels[i]}: {e}"))
+    if errors:
+        raise AblateError("; ".join(msg for _, msg in sorted(errors)))
+    return results
 
 
 def tables_only(out: str | Path) -> dict[str, Path]:

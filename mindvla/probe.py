@@ -9,8 +9,8 @@ Protocol, per run and per layer (each model frozen, eval mode):
   task's first target (``target="first"``; ``"active"`` uses every frame's active target); each frame's
   feature is the mean of the visual (image) tokens of the current step at that layer's output;
 - target descriptor: the target's geometric teacher feature ``geo/<target>`` ``[J, D]`` from the
-  supervision cache, each teacher layer L2-normalised, flattened to ``[J * D]``; targets with the same
-  object name are one object (their descriptors averaged);
+  supervision cache, each teacher layer L2-normalised, flattened to ``[J * D]``; one target id is one
+  object (ids are geometry hashes, so tasks naming the same object share it);
 - K-fold leave-one-object-out over the K target objects: a ridge probe (closed form) fitted on the
   frames of K-1 objects predicts the descriptor of the held-out object's frames. The ridge strength is
   ``lambda = alpha * trace(G) / d`` (``G`` the centred Gram matrix of the training features) with
@@ -293,11 +293,8 @@ class ProbeSamples:
 
 
 def object_name(store: Any, target_id: str) -> str:
-    """The object a target is (targets of several tasks naming one instance are one object)."""
-    info = store.index["targets"].get(target_id, {})
-    for key in ("object", "name", "instance_name", "instance"):
-        if isinstance(info.get(key), str) and info[key]:
-            return info[key]
+    """The probe's object identity of a target: its id (supervision ids are content hashes of the target's
+    geometry, so one object named by several tasks, or identical instances, share one id)."""
     return target_id
 
 
@@ -317,7 +314,7 @@ def collect_samples(demo_dir: str | Path, supervision: str | Path, cameras: Sequ
 
     Demos that fail the phase-consistency check (or lack an assignment) are skipped. Frames are every
     ``stride``-th step; an object with more than ``max_frames_per_object`` frames keeps an evenly
-    spaced subset. Each object's descriptor is the mean of its targets' ``descriptor(geo)``.
+    spaced subset. Each object's descriptor is ``descriptor(geo_canonical(target))``.
     """
     from mindvla.data.dataset import resize_images
     from mindvla.data.hdf5 import STATE_KEYS, DemoFile, list_demo_files

@@ -92,6 +92,14 @@ def test_parse_variants():
         ablate.parse_variants("A0,A0")
 
 
+def test_parallel_cells_run_in_processes_and_report_every_error():
+    out = ablate.run_parallel(ablate.parse_variants, [("A0,A6",), ("TC",)], ["a", "b"], 2)
+    assert out == [["A0", "A6"], ["TC"]]
+    with pytest.raises(ablate.AblateError) as e:
+        ablate.run_parallel(ablate.parse_variants, [("A9",), ("A0",), ("B1",)], ["x", "y", "z"], 2)
+    assert str(e.value).startswith("x: unknown variant(s) A9") and "; z: unknown variant(s) B1" in str(e.value)
+
+
 def test_jobs_are_capped_by_cells_and_memory():
     gib = 1 << 30
     assert ablate.plan_jobs(4, 8, 2 * gib, 100 * gib) == 4
@@ -205,23 +213,37 @@ TASK = "drawer-close-v3"
 
 @pytest.fixture(scope="module")
 def mw_data(tmp_path_factory):
-    """Two scripted drawer-close demos (32 px) and a supervision dir for them."""
-    from conftest import write_supervision_dir
-
+    """Two scripted drawer-close demos (32 px, with depth and segmentation) and their supervision, built by
+    ``build_supervision`` with the default teachers."""
     from mindvla.demos import record_demos
+    from mindvla.supervision.build import build_supervision
 
     root = tmp_path_factory.mktemp("mw")
-    record_demos("metaworld_mt10", [TASK], 2, root / "demos", image_size=32, progress=False)
-    write_supervision_dir(root / "sup", root / "demos")
+    record_demos("metaworld_mt10", [TASK], 2, root / "demos", image_size=32, with_depth_seg=True, progress=False)
+    build_supervision(root / "demos", root / "sup", progress=False, rrd=False)
     return root
+
+
+def _fit_supervision(sup: Path, overrides: list[str]) -> list[str]:
+    """The test model's overrides, with the teacher shapes of the supervision dir (latent pooled 4x)."""
+    from mindvla.supervision.store import SupervisionStore
+
+    store = SupervisionStore(sup)
+    v, c, h, w = store.latent_shape
+    J = len(store.teacher_layers)
+    D = store.geo_canonical(store.targets(TASK)[0]).shape[-1]
+    return overrides + [f"model.latent_shape={v},{c},{h // 4},{w // 4}",
+                        "model.teacher_layers=" + ",".join(map(str, store.teacher_layers)),
+                        f"model.teacher_dim={D}", "model.align_layers=" + ",".join(map(str, range(J)))]
 
 
 @pytest.mark.sim
 def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
     out = tmp_path / "grid"
-    kw = dict(supervision=mw_data / "sup", overrides=test_overrides + ["train.steps=2"], tasks=[TASK],
-              rollouts_per_task=1, workers=0, image_size=32)
-    paths = ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, jobs=1, **kw)
+    overrides = _fit_supervision(mw_data / "sup", test_overrides + ["train.steps=2"])
+    kw = dict(supervision=mw_data / "sup", overrides=overrides, tasks=[TASK], rollouts_per_task=1, workers=0,
+              image_size=32)
+    paths = ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, **kw)
     rows = {r["id"]: r for r in csv.DictReader(open(paths["csv"]))}
     assert set(rows) == {"A0", "A6"}
     assert all(int(r["metaworld_mt10_n"]) == 1 for r in rows.values())
@@ -234,9 +256,9 @@ def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
           (("A0", a0), ("A6", a6))}
     assert [e["key"] for e in ep["A0"]] == [e["key"] for e in ep["A6"]] == [f"metaworld_mt10/{TASK}/0"]
     assert ep["A0"][0]["seed"] == ep["A6"][0]["seed"]  # identical plan
-    # resumed, in two spawned processes (--jobs 2): nothing is retrained or re-run
+    # resumed: nothing is retrained or re-run
     stamp = {p: p.stat().st_mtime_ns for p in (a0 / "last", a6 / "last")}
-    ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, jobs=2, **kw)
+    ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, **kw)
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
     assert [json.loads(x) for x in open(a6 / "eval" / "metaworld_mt10" / "episodes.jsonl")] == ep["A6"]
 

@@ -152,7 +152,7 @@ def test_samples_follow_the_assignment(probe_data):
     from mindvla.probe import collect_samples
 
     s = collect_samples(probe_data / "demos", probe_data / "sup", ("agentview_rgb", "eye_in_hand_rgb"), 32, stride=1)
-    assert s.objects == sorted(o.replace(" ", "_") + "_1" for o in OBJECTS)
+    assert s.objects == [f"task_{k}__t0" for k in range(4)]
     assert s.descriptors.shape == (4, 32)
     assert len(s.episodes) == 7  # task_0/demo_1 failed the phase check
     for ep in s.episodes:
