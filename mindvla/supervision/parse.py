@@ -23,7 +23,10 @@ Grammar handled:
   ``them`` after "stack A on B" is A and B;
 * counts: "both moka pots" / "two bowls" give the singular phrase repeated ("moka pot", "moka pot");
   "both the soup and the sauce" is plain coordination;
-* adjective coordination: "the yellow and white mug" is one phrase.
+* adjective coordination: "the yellow and white mug" is one phrase;
+* means and instruments: "lock the door by turning the lock" → ["lock"] (the object the gripper turns);
+  "use the stick to push the bottle" → ["stick"] (the gripper touches the tool only); the robot's own
+  body is never a target ("put the hand into the hole" → []).
 
 Phrase convention: determiners (the, a, both, its...) are dropped; the pre-head modifiers are kept
 (colours, materials, positions: "black bowl", "top drawer", "middle black bowl", "yellow and white
@@ -65,6 +68,8 @@ VERBS: dict[str, str] = {
     "slide closed": "articulate", "push closed": "articulate", "pull closed": "articulate",
     "turn on": "articulate", "switch on": "articulate", "turn off": "articulate", "switch off": "articulate",
     "power on": "articulate", "power off": "articulate", "activate": "articulate", "start": "articulate",
+    "lock": "articulate", "unlock": "articulate", "kick": "transport", "hammer": "transport",
+    "use": "grasp", "throw": "transport", "toss": "transport", "pour": "transport", "wipe": "transport",
     "reach": "none", "reach to": "none", "go to": "none", "move to": "none", "wait": "none", "look at": "none",
 }
 # verb + particle after the object: "turn the stove on" = "turn on"
@@ -91,7 +96,10 @@ BOUNDARIES = ["and then", "and after that", "and finally", "and also", "after th
               ",", ";", "."]
 FILLERS = {"please", "gently", "carefully", "slowly", "quickly", "again", "now", "robot", "just",
            "back", "away", "together", "securely", "fully", "completely", "all the way", "kindly",
-           "there", "up", "down", "it's", "firmly"}
+           "there", "up", "down", "it's", "firmly", "sideways", "forward", "forwards", "backward",
+           "backwards", "aside", "straight", "upright"}
+# the robot's own body is never a target ("put the hand into the hole")
+NOT_OBJECTS = {"hand", "gripper", "arm", "robot", "end effector", "fingers", "claw"}
 ADJ_COORD = {"black", "white", "red", "green", "blue", "yellow", "orange", "purple", "pink", "brown",
              "grey", "gray", "silver", "gold", "golden", "wooden", "metal", "plastic", "glass", "dark",
              "light", "striped", "plaid"}
@@ -364,7 +372,14 @@ class InstructionParser:
                 self.i += 1
         if verb in PARTICLE_ONLY:
             verb = verb + " on" if verb in ("turn", "switch") else verb
+        objs = [o for o in objs if not (isinstance(o, _NP) and o.phrase in NOT_OBJECTS)]
         clause = _Clause(verb, objs)  # type: ignore[arg-type]
+        if verb == "use" and self._peek() == "to" and self._at_verb(self.i + 1):
+            # "use the stick to push the bottle": the gripper touches the tool only
+            while self.i < len(self.toks) and not (self._at_boundary() and self._at_verb(
+                    self.i + len(self._at_boundary().split()))):
+                self.i += 1
+            return clause
         # destinations / references: any number of prepositional phrases
         while self.i < len(self.toks):
             self._skip_fillers()
@@ -372,6 +387,16 @@ class InstructionParser:
             if prep is None:
                 break
             self.i += len(prep.split())
+            if prep == "by" and (self._peek() or "").endswith("ing"):
+                # "lock the door by turning the lock": the object touched is the gerund's object
+                self.i += 1
+                if self._peek() in _PARTICLES:
+                    self.i += 1
+                means, _ = self._np_list()
+                if means:
+                    clause.dests.extend(o for o in clause.objects if isinstance(o, _NP))
+                    clause.objects = means
+                continue
             dests, _ = self._np_list(gapped=bool(clause.objects))
             if prep.split()[-1] == "of" and clause.dests and dests and clause.dests[-1].phrase in REGION_NOUNS:
                 clause.dests.pop()
