@@ -276,6 +276,18 @@ class LiberoExpert:
     def _R_yaw(self, yaw: float) -> np.ndarray:
         return _rz(yaw) @ self.R0
 
+    def _frame_with(self, closing: np.ndarray, approach: np.ndarray) -> np.ndarray:
+        """Gripper orientation whose closing axis is ``closing`` and approach (fingers) ``approach``."""
+        a0 = self.R0.T @ np.array([0, 0, -1.0])  # approach axis in the gripper frame (points down at start)
+        c0 = self.c0 - a0 * (self.c0 @ a0)
+        c0 /= np.linalg.norm(c0)
+        b0 = np.cross(a0, c0)
+        cw = closing / np.linalg.norm(closing)
+        aw = approach - cw * (approach @ cw)
+        aw /= np.linalg.norm(aw)
+        bw = np.cross(aw, cw)
+        return np.stack([cw, aw, bw], 1) @ np.stack([c0, a0, b0], 1).T
+
     def yaw_for_axis(self, axis: np.ndarray) -> float:
         """Yaw (about world z) that aligns the closing axis with horizontal ``axis`` (mod pi, smallest)."""
         c = self.R0 @ self.c0
@@ -297,9 +309,10 @@ class LiberoExpert:
         a[:6] += self.rng.normal(0, self.cfg.act_noise, 6) * (n > 0.3)
         return np.clip(a, -1, 1)
 
-    def move(self, target: np.ndarray, yaw: float, tol: float = 0.008, max_steps: int = 80,
+    def move(self, target: np.ndarray, yaw: float | np.ndarray, tol: float = 0.008, max_steps: int = 80,
              speed: float | None = None, until: Any = None) -> Iterator[np.ndarray]:
-        R = self._R_yaw(yaw)
+        """Go to ``target`` with gripper yaw ``yaw`` (top-down) or orientation matrix ``yaw`` [3, 3]."""
+        R = yaw if isinstance(yaw, np.ndarray) else self._R_yaw(yaw)
         for _ in range(max_steps):
             if until is not None and until():
                 return
@@ -473,7 +486,7 @@ class LiberoExpert:
         j = s.joint_of(body)
         jb = int(s.m.jnt_bodyid[j])
         axis = s.d.xmat[jb].reshape(3, 3) @ s.m.jnt_axis[j]
-        obj = s.env.env.get_object(region.rsplit("_", 2)[0] if region.endswith("_region") else region)
+        obj = s.env.env.get_object(self._fixture_of(region))
         rng = obj.object_properties["articulation"]["default_open_ranges"]
         sign = 1.0 if min(rng) >= 0 and max(rng) > 0 else -1.0  # open qpos sign
         pull = axis * sign
@@ -496,18 +509,26 @@ class LiberoExpert:
             h, pull, size, _ = self._drawer_geometry(region)
             side = np.array([-pull[1], pull[0], 0])  # horizontal, along the face
             if open_:
-                yaw = self.yaw_for_axis(pull)  # fingers straddle the handle bar front / back
-                grasp = h + self.jitter(0.5) * np.array([1, 1, 0])
-                grasp[2] = h[2] + 0.005
+                # gripper horizontal, pointing into the drawer face, fingers closing vertically on the bar
+                x_w = np.array([0.0, 0.0, 1.0]) * np.sign((self.R0 @ self.c0)[2] or 1.0)
+                z_w = -pull
+                R_h = np.stack([np.array([0, 0, 1.0]), np.cross(z_w, np.array([0, 0, 1.0])), z_w], axis=1)
+                # map the gripper's own closing axis (c0, local) onto world z
+                R_h = self._frame_with(closing=np.array([0, 0, 1.0]), approach=z_w)
+                del x_w
+                grasp = h + self.jitter(0.3) * np.abs(side) + pull * 0.002
                 self.grip = OPEN
-                yield from self.move(grasp + pull * 0.0 + np.array([0, 0, 0.1]), yaw, tol=0.012, max_steps=120)
-                yield from self.move(grasp, yaw, tol=0.006, max_steps=60, speed=0.4)
+                pre = grasp + pull * 0.13
+                yield from self.move(pre + np.array([0, 0, 0.06]), R_h, tol=0.02, max_steps=140)
+                yield from self.move(pre, R_h, tol=0.01, max_steps=60, speed=0.5)
+                yield from self.move(grasp, R_h, tol=0.006, max_steps=80, speed=0.3)
                 yield from self.gripper(CLOSE, 10)
                 dest = s.eef() + pull * 0.2
-                yield from self.move(dest, yaw, tol=0.01, max_steps=100, speed=0.4,
+                yield from self.move(dest, R_h, tol=0.01, max_steps=100, speed=0.4,
                                      until=lambda: s.pred(pred, region) and self._joint_margin(region))
                 yield from self.gripper(OPEN, 8)
-                yield from self.move(s.eef() + pull * 0.03 + np.array([0, 0, 0.1]), yaw, tol=0.02, max_steps=30)
+                yield from self.move(s.eef() + pull * 0.08, R_h, tol=0.02, max_steps=30)
+                yield from self.move(s.eef() + np.array([0, 0, 0.12]), 0.0, tol=0.03, max_steps=60)
             else:
                 yaw = self.yaw_for_axis(side)
                 self.grip = CLOSE
@@ -522,12 +543,20 @@ class LiberoExpert:
                 return
         self.failed = not s.pred(pred, region)
 
+    def _fixture_of(self, region: str) -> str:
+        _, _, body = self.s.site(region)
+        root = int(self.s.m.body_rootid[body])
+        for n, b in self.s.env.env.obj_body_id.items():
+            if int(self.s.m.body_rootid[b]) == root:
+                return n
+        return region
+
     def _joint_margin(self, region: str) -> bool:
         """A little past the open threshold, so the drawer stays open after release."""
         s = self.s
         _, _, body = s.site(region)
         j = s.joint_of(body)
-        obj = s.env.env.get_object(region.rsplit("_", 2)[0])
+        obj = s.env.env.get_object(self._fixture_of(region))
         rng = obj.object_properties["articulation"]["default_open_ranges"]
         q = float(s.d.qpos[s.m.jnt_qposadr[j]])
         return q < min(rng) + 0.005 if max(rng) <= 0 else q > max(rng) - 0.005
@@ -649,7 +678,7 @@ def run_episode(env: Any, expert: LiberoExpert, init_state: int, seed: int,
             # a few steps more so the state is stable, then stop
             return True, t + 1
         if expert.done or expert.failed:
-            break
+            return bool(env.success()), t + 1
     return bool(env.success()), cap
 
 

@@ -1,0 +1,131 @@
+"""LIBERO env and scripted expert: real simulator, one env per suite used, short rollouts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero")
+
+from mindvla.sims.base import SimError  # noqa: E402
+from mindvla.sims.experts import LiberoExpert, run_episode  # noqa: E402
+from mindvla.sims.libero import (  # noqa: E402
+    CHAIN_SCENE_TASK,
+    LiberoEnv,
+    goal_predicates,
+    resolve_task,
+    task_names,
+)
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def obj_env():
+    env = LiberoEnv("libero_object", 0, image_size=64, cameras=True, depth_seg=True)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def goal_env():
+    env = LiberoEnv("libero_goal", CHAIN_SCENE_TASK, cameras=False)
+    yield env
+    env.close()
+
+
+def test_tasks_by_index_and_name():
+    names = task_names("libero_object")
+    assert len(names) == 10
+    assert resolve_task("libero_object", names[3]) == 3
+    assert resolve_task("libero_object", "3") == 3
+    assert len(task_names("libero_90")) == 90
+
+
+def test_unknown_task_and_suite_list_what_exists():
+    with pytest.raises(SimError) as e:
+        resolve_task("libero_object", "pick_up_the_unicorn")
+    msg = str(e.value)
+    assert "pick_up_the_alphabet_soup_and_place_it_in_the_basket" in msg and "\n" not in msg
+    with pytest.raises(SimError, match="libero_spatial"):
+        task_names("libero_100")
+    with pytest.raises(SimError):
+        resolve_task("libero_goal", 10)
+
+
+def test_observation_layout_and_step(obj_env):
+    obs = obj_env.reset(0)
+    assert obj_env.language == "pick up the alphabet soup and place it in the basket"
+    assert obs["agentview_rgb"].shape == (64, 64, 3) and obs["agentview_rgb"].dtype == np.uint8
+    assert obs["eye_in_hand_rgb"].shape == (64, 64, 3)
+    assert obs["ee_states"].shape == (6,) and obs["gripper_states"].shape == (2,)
+    assert obs["joint_states"].shape == (7,)
+    assert obs["state"].dtype == np.float32 and obs["state"].shape == (8,)
+    assert obs["agentview_depth"].shape == (64, 64) and obs["agentview_depth"].dtype == np.float32
+    assert obs["camera_K"].shape == (3, 3) and obs["camera_T_world"].shape == (4, 4)
+    a = np.zeros(7)
+    a[2] = 0.5  # move up
+    z0 = obs["ee_states"][2]
+    for _ in range(5):
+        obs, _, ok, _ = obj_env.step(a)
+    assert obs["ee_states"][2] > z0 + 0.02 and not ok
+
+
+def test_images_upright_and_segmentation_names(obj_env):
+    obs = obj_env.reset(0)
+    seg = obs["agentview_seg"]
+    ids = {n: i for i, n in obj_env.instance_names.items()}
+    assert "alphabet_soup_1" in ids and "basket_1" in ids
+    H = seg.shape[0]
+    # the floor/arena fills the bottom rows of agentview, the robot sits in the upper half
+    robot = [i for n, i in ids.items() if "Panda" in n and "Gripper" not in n]
+    rows = np.nonzero(np.isin(seg, robot))[0]
+    assert rows.size and rows.mean() < H / 2
+    assert np.isin(seg[-3:], [ids.get("arena", -9), ids.get("table", -9)]).mean() > 0.5
+    # projecting an object's world position with camera_K / camera_T_world lands on its mask
+    p = obs["object_poses"]["basket_1"][:3]
+    pc = obs["camera_T_world"] @ np.append(p, 1.0)
+    u, v = (obs["camera_K"] @ pc[:3])[:2] / pc[2]
+    win = seg[max(int(v) - 3, 0):int(v) + 4, max(int(u) - 3, 0):int(u) + 4]
+    assert (win == ids["basket_1"]).any()
+    d = obs["agentview_depth"][seg == ids["basket_1"]]
+    assert abs(float(np.median(d)) - pc[2]) < 0.15
+
+
+def test_expert_demo_succeeds_with_cameras_off(obj_env):
+    obj_env.cameras, obj_env.depth_seg = False, False  # fast stepping; renderer kept
+    try:
+        ex = LiberoExpert(obj_env, seed=0)
+        ok, steps = run_episode(obj_env, ex, init_state=0, seed=0)
+        assert ok, ex.stage
+        assert steps < obj_env.max_steps
+        assert obj_env.success()
+    finally:
+        obj_env.cameras, obj_env.depth_seg = True, True
+    frame = obj_env.observe()["agentview_rgb"]  # one rendered frame of the final state
+    assert frame.std() > 5
+
+
+def test_goal_predicates_of_every_libero_goal_task_in_one_scene(goal_env):
+    goal_env.reset(0)
+    for t in task_names("libero_goal"):
+        preds = goal_predicates("libero_goal", t)
+        assert preds
+        assert goal_env.check_predicates(preds) is False, t  # nothing done yet
+    env = goal_env.env
+    sim = env.sim
+    # open the middle drawer / turn the stove knob by setting their joints: predicates follow
+    preds = goal_predicates("libero_goal", "open_the_middle_drawer_of_the_cabinet")
+    assert preds == [["open", "wooden_cabinet_1_middle_region"]]
+    sim.data.set_joint_qpos("wooden_cabinet_1_middle_level", -0.15)
+    sim.data.set_joint_qpos("flat_stove_1_button", 1.0)
+    sim.forward()
+    assert goal_env.check_predicates(preds)
+    assert goal_env.eval_predicate(["Turnon", "flat_stove_1"])
+    assert not goal_env.eval_predicate(["open", "wooden_cabinet_1_top_region"])
+    with pytest.raises(SimError):
+        goal_env.eval_predicate(["on", "unicorn_1", "plate_1"])
+    goal_env.set_language("turn on the stove")
+    assert goal_env.observe()["language"] == "turn on the stove"
+    goal_env.reset(0)
+    assert not goal_env.eval_predicate(["Turnon", "flat_stove_1"])
