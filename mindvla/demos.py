@@ -55,6 +55,7 @@ class TaskReport:
     mean_length: float = float("nan")  # mean steps of the successful episodes
     contacts: int = 0  # episodes with arm-occluder contact (occlusion only)
     mean_occluded: float = float("nan")  # mean measured hidden fraction (occlusion only)
+    worst_occluded: float = float("nan")  # the measured fraction farthest from the request
     seconds: float = 0.0
     skipped: bool = False  # finished earlier; row read back from the file
     file: str = ""
@@ -248,7 +249,9 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
             bar.close()
         env.close()
     row.mean_length = float(np.mean(lengths)) if lengths else float("nan")
-    row.mean_occluded = float(np.mean(fractions)) if fractions else float("nan")
+    if fractions:
+        row.mean_occluded = float(np.mean(fractions))
+        row.worst_occluded = max(fractions, key=lambda f: abs(f - occlusion))
     row.seconds = time.perf_counter() - t0
     return row
 
@@ -314,7 +317,7 @@ def report_markdown(suite: str, rows: list[TaskReport], command: str = "") -> st
     head = "| task | attempts | successes | success rate | mean length |"
     sep = "|---|---:|---:|---:|---:|"
     if occl:
-        head += " occluded fraction | arm-occluder contacts |"
+        head += " occluded fraction (mean, worst) | arm-occluder contacts |"
         sep += "---:|---:|"
     lines = [f"# Scripted experts: {suite}", ""]
     if command:
@@ -325,7 +328,7 @@ def report_markdown(suite: str, rows: list[TaskReport], command: str = "") -> st
         ml = "-" if np.isnan(r.mean_length) else f"{r.mean_length:.1f}"
         line = f"| {r.task} | {r.attempts} | {r.successes} | {100 * r.success_rate:.0f}% | {ml} |"
         if occl:
-            of = "-" if np.isnan(r.mean_occluded) else f"{r.mean_occluded:.3f}"
+            of = "-" if np.isnan(r.mean_occluded) else f"{r.mean_occluded:.3f}, {r.worst_occluded:.3f}"
             line += f" {of} | {r.contacts} |"
         lines.append(line)
         tot_a += r.attempts
@@ -343,7 +346,7 @@ def write_report(report: DemoReport, out_dir: str | Path, command: str = "") -> 
     atomic_write_text(md, report.to_markdown(command))
     buf = io.StringIO()
     cols = ["suite", "task", "attempts", "successes", "success_rate", "kept", "mean_length", "contacts",
-            "mean_occluded", "seconds", "skipped", "file"]
+            "mean_occluded", "worst_occluded", "seconds", "skipped", "file"]
     w = csv.DictWriter(buf, fieldnames=cols)
     w.writeheader()
     for r in report.rows:

@@ -103,11 +103,12 @@ def test_interrupted_task_leaves_no_file(tmp_path, monkeypatch):
 
     real, calls = demos.run_episode, []
 
-    def flaky(*a, **k):
+    def flaky(*a, **k):  # a short "successful" first episode (opens the writer), then an interrupt
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return real(*a, **k)
+        _, steps, arrays, info = real(*a, **dict(k, max_steps=3))
+        return True, steps, arrays, info
 
     monkeypatch.setattr(demos, "run_episode", flaky)
     (tmp_path / f".{TASK}.hdf5.999.tmp").write_bytes(b"stale")

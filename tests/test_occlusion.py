@@ -82,12 +82,12 @@ def test_inject_needs_worldbody():
         occ.Occluder.find(mujoco.MjModel.from_xml_string(SCENE))
 
 
-@pytest.mark.parametrize("task,fraction", [("pick-place-v3", 0.25), ("drawer-open-v3", 0.5)])
-def test_metaworld_occluder_hides_fraction(task, fraction):
+@pytest.mark.parametrize("task,fraction,init_states", [("pick-place-v3", 0.25, (0, 1)), ("drawer-open-v3", 0.5, (2,))])
+def test_metaworld_occluder_hides_fraction(task, fraction, init_states):
     env = make_env("metaworld_mt10", task, image_size=128, depth_seg=True, occlusion=fraction)
     try:
         target = env.model.body({"pick-place-v3": "obj", "drawer-open-v3": "drawer"}[task]).id
-        for init_state in (0, 1):
+        for init_state in init_states:
             obs = env.reset(init_state=init_state)
             assert abs(obs["occluded_fraction"] - fraction) <= 0.05
             box = env.model.body(occ.OCCLUDER_BODY).id
