@@ -226,6 +226,9 @@ def test_gpt2_local_weights_init(tmp_path):
     assert torch.allclose(want, got, atol=1e-5)
     with pytest.raises(GPT2LoadError, match="layers"):
         build(tiny_cfg(gpt2_path=str(tmp_path / "gpt2"), n_layer=5, align_layers=(1, 3)))
+    with pytest.raises(GPT2LoadError, match="not a directory"):
+        build(tiny_cfg(gpt2_path=str(tmp_path / "nowhere")))
+    MindVLA(tiny_cfg(gpt2_path=str(tmp_path / "nowhere")), A, S_DIM, VOCAB, pretrained=False)  # from a checkpoint
 
 
 def _tiny_clip_and_mae(root):

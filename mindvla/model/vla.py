@@ -19,7 +19,8 @@ queries are learned vectors per group. The 2-D attention mask (``attention_mask`
   sees only itself, so its output is defined but is never read by a valid token.
 
 ``object_queries=False`` gives the DreamVLA base model: no object-query tokens, parameters or head.
-Layer j of ``align_layers`` is the output of block j (0-indexed), i.e. ``hidden_states[j + 1]``.
+Layer j of ``align_layers`` is the output of block j (0-indexed), i.e. ``hidden_states[j + 1]``; its
+"visual tokens" are every camera's resampler latents and CLS token of the step (mean-pooled for phi_j).
 Frozen encoders (CLIP text, ViTMAE) load from their local paths and are left out of
 :meth:`MindVLA.trainable_state_dict`.
 """
