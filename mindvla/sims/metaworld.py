@@ -205,6 +205,8 @@ class MetaworldEnv(SimEnv):
 
     # -- episode ---------------------------------------------------------------------------------
     def reset(self, init_state: int = 0, seed: int = 0) -> dict[str, Any]:
+        if self._occluder is not None:  # out of the way while metaworld settles the new scene
+            occ.park_occluder(self.model, self.data, self._occluder)
         self._env.set_task(self._tasks[init_state % len(self._tasks)])
         obs, _ = self._env.reset(seed=seed)
         self.sim_state = np.asarray(obs, np.float64)
