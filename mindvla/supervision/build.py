@@ -190,7 +190,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         for c in chosen:
             if c is None or c.instance in positions:
                 continue
-            pose = view.poses.get(c.name)
+            pose = view.poses.get(c.pose_name) if c.pose_name else None
             positions[c.instance] = (np.asarray(pose[:, :3], float) if pose is not None and len(pose) == view.T
                                      else assign_mod.interpolate_positions(view.frames, c.position, c.valid, view.T))
         world = all(c is None or c.world for c in chosen)

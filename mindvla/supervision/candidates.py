@@ -159,6 +159,8 @@ class Candidate:
     position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [F, 3]
     valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [F]
     world: bool = False  # positions in metres (world frame)
+    pose_name: str | None = None  # the recorded pose that ``position`` follows (None: from the masks)
+    ee_dist: np.ndarray | None = None  # [F] distance (m) of the end effector to the instance's nearest point
 
     def first_visible(self) -> int:
         area = self.masks.reshape(len(self.masks), -1).sum(1)
@@ -184,9 +186,46 @@ def recorded_candidates(view: DemoView) -> list[Candidate]:
         if masks.reshape(len(masks), -1).sum(1).max() < MIN_PIXELS:
             continue
         out.append(Candidate(int(i), name, masks, 1.0, "recorded"))
+    parts = pose_owners(view, {c.instance: c.name for c in out})
     for c in out:
-        locate(view, c)
+        locate(view, c, parts.get(c.instance, []))
     return out
+
+
+def pose_owners(view: DemoView, names: dict[int, str]) -> dict[int, list[str]]:
+    """Recorded poses of each instance's moving parts (metaworld's "drawer_link", "button", ...).
+
+    A pose named like the instance belongs to it; any other pose is projected into the key frames with the
+    camera matrices and belongs to the instance its pixel shows most often (needs a recorded segmentation);
+    without camera matrices a name that starts with the instance's name decides.
+    """
+    owners: dict[int, list[str]] = {}
+    by_name = {n: i for i, n in names.items()}
+    for pname, pose in view.poses.items():
+        if pname in by_name:
+            continue
+        inst = None
+        if view.seg is not None and view.K is not None and view.T_world is not None and len(pose) == view.T:
+            from collections import Counter
+
+            votes: Counter = Counter()
+            H, W = view.hw
+            for k, t in enumerate(view.frames):
+                p = view.T_world[:3, :3] @ np.asarray(pose[t, :3], float) + view.T_world[:3, 3]
+                if p[2] <= 0:
+                    continue
+                u, v = (view.K @ p)[:2] / p[2]
+                if 0 <= int(v) < H and 0 <= int(u) < W:
+                    i = int(view.seg[k, int(v), int(u)])
+                    if i in names:
+                        votes[i] += 1
+            inst = votes.most_common(1)[0][0] if votes else None
+        if inst is None:
+            inst = next((i for n, i in sorted(by_name.items(), key=lambda x: -len(x[0])) if pname.startswith(n)),
+                        None)
+        if inst is not None:
+            owners.setdefault(inst, []).append(pname)
+    return owners
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -226,33 +265,50 @@ def sam3_candidates(view: DemoView, sam3: Any, phrase: str, threshold: float = 0
     return out
 
 
-def locate(view: DemoView, c: Candidate) -> None:
-    """Fill ``c.position`` [F, 3]: recorded pose, else median world point, else pixel centroid (pixels/H)."""
+def locate(view: DemoView, c: Candidate, parts: list[str] | None = None) -> None:
+    """Fill ``c.position`` [F, 3] with the series that moves most among: the instance's recorded pose, the
+    poses of its parts, the median of its world points (depth + camera); pixel centroids (in image heights)
+    when none of those exists."""
     F = len(view.frames)
-    pose = view.poses.get(c.name)
-    if pose is not None and len(pose) == view.T:
-        c.position = np.asarray(pose[view.frames, :3], float)
-        c.valid = np.ones(F, bool)
-        c.world = True
-        return
-    pos = np.zeros((F, 3))
-    valid = np.zeros(F, bool)
+    series: list[tuple[np.ndarray, np.ndarray, str | None]] = []  # (position, valid, pose name)
+    for pname in [c.name] + list(parts or []):
+        pose = view.poses.get(pname)
+        if pose is not None and len(pose) == view.T:
+            series.append((np.asarray(pose[view.frames, :3], float), np.ones(F, bool), pname))
     world = view.depth is not None and view.K is not None and view.T_world is not None
-    H = view.hw[0]
-    for k in range(F):
-        m = c.masks[k]
-        if m.sum() < MIN_PIXELS:
-            continue
-        if world:
-            pts = view.world_points(k, m)
-            if pts is None or len(pts) == 0:
+    if world or not series:  # depth-based (metres) or, with neither depth nor poses, pixel centroids
+        pos = np.zeros((F, 3))
+        valid = np.zeros(F, bool)
+        H = view.hw[0]
+        for k in range(F):
+            m = c.masks[k]
+            if m.sum() < MIN_PIXELS:
                 continue
-            pos[k] = np.median(pts, 0)
-        else:
-            ys, xs = np.nonzero(m)
-            pos[k] = (xs.mean() / H, ys.mean() / H, 0.0)
-        valid[k] = True
-    c.position, c.valid, c.world = pos, valid, world
+            if world:
+                pts = view.world_points(k, m)
+                if pts is None or len(pts) == 0:
+                    continue
+                pos[k] = np.median(pts, 0)
+            else:
+                ys, xs = np.nonzero(m)
+                pos[k] = (xs.mean() / H, ys.mean() / H, 0.0)
+            valid[k] = True
+        series.append((pos, valid, None))
+
+    def travel(sv: tuple) -> float:
+        p, ok, _ = sv
+        return float(np.linalg.norm(p[ok] - p[ok][0], axis=1).max()) if ok.any() else -1.0
+
+    c.position, c.valid, c.pose_name = max(series, key=travel)
+    c.world = world or c.pose_name is not None
+    if world and view.ee is not None:  # nearest visible point: a drawer handle is far from the cabinet origin
+        d = np.full(F, np.inf)
+        for k in range(F):
+            if c.masks[k].sum() >= MIN_PIXELS:
+                pts = view.world_points(k, c.masks[k])
+                if pts is not None and len(pts):
+                    d[k] = np.linalg.norm(pts - view.ee[view.frames[k]], axis=1).min()
+        c.ee_dist = d
 
 
 def candidate_motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
@@ -266,7 +322,14 @@ def candidate_motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
     world = all(c.world for c in cands)
     ee = view.ee[view.frames] if (world and view.ee is not None) else None
     closed = view.closed[view.frames]
-    return motion_scores(pos, valid, ee, closed)
+    near = None
+    if ee is not None:
+        from mindvla.supervision.rank import NEAR_M
+
+        near = np.stack([np.linalg.norm(c.position - ee, axis=1) < NEAR_M if c.ee_dist is None
+                         else (c.ee_dist < NEAR_M) | (np.linalg.norm(c.position - ee, axis=1) < NEAR_M)
+                         for c in cands])
+    return motion_scores(pos, valid, ee, closed, near=near)
 
 
 def crops(view: DemoView, cands: list[Candidate], size: int = 224) -> np.ndarray:

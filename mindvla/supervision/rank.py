@@ -92,12 +92,13 @@ def lexical_similarity(phrase: str, name: str) -> float:
 
 
 def motion_scores(positions: np.ndarray, valid: np.ndarray, ee: np.ndarray | None,
-                  closed: np.ndarray | None, near_m: float = NEAR_M) -> np.ndarray:
+                  closed: np.ndarray | None, near_m: float = NEAR_M, near: np.ndarray | None = None) -> np.ndarray:
     """Per-candidate motion cue in [0, 1].
 
     positions [C, T, 3] candidate positions per frame (world metres, or any common unit when ``ee`` is None),
     valid [C, T] where the position is known, ee [T, 3] end-effector positions (None: no proximity gate),
-    closed [T] bool gripper closed (None: all steps count fully).
+    closed [T] bool gripper closed (None: all steps count fully), near [C, T] bool: the end effector is near
+    the candidate (overrides the distance of ``ee`` to ``positions``).
     """
     C, T = positions.shape[:2]
     raw = np.zeros(C)
@@ -108,7 +109,9 @@ def motion_scores(positions: np.ndarray, valid: np.ndarray, ee: np.ndarray | Non
         ok = valid[c, 1:] & valid[c, :-1]
         step = np.linalg.norm(positions[c, 1:] - positions[c, :-1], axis=-1)
         gate = np.ones(T - 1, bool)
-        if ee is not None:
+        if near is not None:
+            gate = near[c, 1:] | near[c, :-1]
+        elif ee is not None:
             gate = np.linalg.norm(positions[c, 1:] - ee[1:], axis=-1) < near_m
             gate |= np.linalg.norm(positions[c, :-1] - ee[:-1], axis=-1) < near_m
         raw[c] = float((step * w * gate * ok).sum())
