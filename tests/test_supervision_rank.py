@@ -132,3 +132,23 @@ def test_sam3_candidates_link_masks_and_motion_picks_the_moved_one() -> None:
     r = rank(["black bowl"], [0], [c.name for c in cands], [c.instance for c in cands],
              np.array([c.seg_score for c in cands]), mot)[0]
     assert r.chosen == moving[0].instance
+
+
+def test_part_poses_are_mapped_to_their_instance_through_the_segmentation() -> None:
+    """A recorded pose of a moving part ("drawer_link") belongs to the instance its projection shows."""
+    from mindvla.supervision.candidates import pose_owners
+
+    F, H, W = 4, 32, 32
+    K = np.array([[32.0, 0, 16], [0, 32.0, 16], [0, 0, 1]])
+    Tw = np.eye(4)  # camera at the origin looking along +z
+    seg = np.zeros((F, H, W), np.int32)
+    seg[:, :, :16] = 5  # "cabinet" on the left half, "obj" on the right
+    seg[:, :, 16:] = 6
+    poses = {"drawer_link": np.tile([-0.2, 0.0, 1.0, 1, 0, 0, 0], (F, 1)),  # projects to u = 9.6: left
+             "thing": np.tile([0.2, 0.0, 1.0, 1, 0, 0, 0], (F, 1))}
+    view = DemoView(path=None, name="d", T=F, frames=np.arange(F), rgb=np.zeros((F, H, W, 3), np.uint8),  # type: ignore[arg-type]
+                    depth=None, seg=seg, ee=None, closed=np.zeros(F, bool), poses=poses, K=K, T_world=Tw,
+                    instance_names={5: "cabinet_1", 6: "obj"})
+    assert pose_owners(view, {5: "cabinet_1", 6: "obj"}) == {5: ["drawer_link"], 6: ["thing"]}
+    view.K = None  # without camera matrices only name prefixes decide
+    assert pose_owners(view, {5: "drawer", 6: "obj"}) == {5: ["drawer_link"]}

@@ -365,6 +365,7 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         "goal_match": None if goal is None else bool(chosen) and set(chosen) <= set(goal),
         "goal_missing": None if goal is None else [g for g in goal if g not in chosen],
         "phase_ok": sum(v["phase_ok"] for v in demos_info.values()), "demos": len(demos_info),
+        "phase_failures": {d: v["reasons"] for d, v in demos_info.items() if not v["phase_ok"]},
     }
     info = {"language": res["language"], "phrases": res["phrases"], "targets": [t for t in targets if t],
             "target_slots": targets, "demos": demos_info, "audit": audit, **res["env_args"]}
@@ -409,6 +410,13 @@ def audit_markdown(audit: dict[str, Any]) -> str:
             for c in r["candidates"]:
                 lines.append(f"  - {c['name']}: {c['score']:.3f} (semantic {c['semantic']:.2f}, "
                              f"segmentation {c['segmentation']:.2f}, motion {c['motion']:.2f})")
+        if a.get("goal_missing"):
+            lines.append(f"- goal objects no target chose: {', '.join(a['goal_missing'])}")
+        fails = a.get("phase_failures", {})
+        if fails:
+            lines.append(f"- phase check failed in {len(fails)} demo(s) (kept out of L_tri/L_geo):")
+            for d, why in list(fails.items())[:20]:
+                lines.append(f"  - {d}: {'; '.join(why) or 'no chosen instance'}")
         lines.append("")
     return "\n".join(lines) + "\n"
 
