@@ -64,7 +64,8 @@ def write_demo_dir(root: str | Path, n_tasks: int = 2, n_demos: int = 2, T: int 
 
 
 def write_supervision_dir(root: str | Path, demo_dir: str | Path, latent_shape=(3, 2, 8, 8), J: int = 2,
-                          D: int = 16, seed: int = 0, phase_fail: tuple[str, str] | None = None) -> Path:
+                          D: int = 16, seed: int = 0, phase_fail: tuple[str, str] | None = None,
+                          teacher_layers: tuple[int, ...] = (4, 11)) -> Path:
     """A supervision dir for every task of ``demo_dir``: two targets per task, m_t = 0 for the first
     half of each demo and 1 for the second, -1 on the first step; ``phase_fail`` = (task, demo) that fails."""
     from mindvla.data.hdf5 import DemoFile, list_demo_files
@@ -72,7 +73,7 @@ def write_supervision_dir(root: str | Path, demo_dir: str | Path, latent_shape=(
 
     rng = np.random.default_rng(seed)
     w = SupervisionWriter(root, teachers={"vae": "test:random", "vggt": "test:random"},
-                          latent_shape=latent_shape, teacher_layers=(4, 11))
+                          latent_shape=latent_shape, teacher_layers=teacher_layers)
     for path in list_demo_files(demo_dir):
         task = path.stem
         tids = [f"{task}__t{i}" for i in range(2)]
