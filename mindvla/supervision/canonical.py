@@ -90,20 +90,29 @@ def _raster(v2: np.ndarray, depth: np.ndarray, faces: np.ndarray, size: int
     k = np.arange(fidx.size) - start
     px = lo[fidx, 0] + k % w[fidx]
     py = lo[fidx, 1] + k // w[fidx]
-    p = np.stack([px + 0.5, py + 0.5], -1)
-    a, b, c = tri[fidx, 0], tri[fidx, 1], tri[fidx, 2]
+    # barycentrics as per-face affine functions of the pixel centre: l_i = A_i x + B_i y + C_i
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-    ok = np.abs(den) > 1e-12
-    den = np.where(ok, den, 1.0)
-    l1 = ((b[:, 1] - c[:, 1]) * (p[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (p[:, 1] - c[:, 1])) / den
-    l2 = ((c[:, 1] - a[:, 1]) * (p[:, 0] - c[:, 0]) + (a[:, 0] - c[:, 0]) * (p[:, 1] - c[:, 1])) / den
+    ok_f = np.abs(den) > 1e-12
+    den = np.where(ok_f, den, 1.0)
+    A1, B1 = (b[:, 1] - c[:, 1]) / den, (c[:, 0] - b[:, 0]) / den
+    A2, B2 = (c[:, 1] - a[:, 1]) / den, (a[:, 0] - c[:, 0]) / den
+    C1, C2 = -A1 * c[:, 0] - B1 * c[:, 1], -A2 * c[:, 0] - B2 * c[:, 1]
+    coef = np.stack([A1, B1, C1, A2, B2, C2], 1).astype(np.float32)[fidx]  # [N, 6]
+    x = (px + 0.5).astype(np.float32)
+    y = (py + 0.5).astype(np.float32)
+    l1 = coef[:, 0] * x + coef[:, 1] * y + coef[:, 2]
+    l2 = coef[:, 3] * x + coef[:, 4] * y + coef[:, 5]
     l3 = 1 - l1 - l2
-    eps = -1e-9
-    inside = ok & (l1 >= eps) & (l2 >= eps) & (l3 >= eps)
-    fidx, px, py, bary = fidx[inside], px[inside], py[inside], np.stack([l1, l2, l3], -1)[inside]
+    eps = -1e-5
+    inside = ok_f[fidx] & (l1 >= eps) & (l2 >= eps) & (l3 >= eps)
+    fidx, px, py = fidx[inside], px[inside], py[inside]
+    bary = np.stack([l1[inside], l2[inside], l3[inside]], -1).astype(np.float64)
     z = (bary * depth[faces[fidx]]).sum(1)
     pix = py * size + px
-    order = np.lexsort((z, pix))  # by pixel, then nearest first
+    zmin, zmax = float(z.min(initial=0.0)), float(z.max(initial=1.0))
+    key = pix + (z - zmin) / (zmax - zmin + 1e-9) * 0.999  # one sort: by pixel, then nearest first
+    order = np.argsort(key, kind="stable")
     pix, z, fidx, bary = pix[order], z[order], fidx[order], bary[order]
     first = np.ones(pix.size, bool)
     first[1:] = pix[1:] != pix[:-1]
