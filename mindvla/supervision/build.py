@@ -16,7 +16,8 @@ Per task (one demo file), in this order:
    the store expands them to every step);
 5. the task's record and arrays go to ``SupervisionWriter`` (atomic; a finished task is skipped on rerun),
    the audit (``audit.md``, ``audit.json``) is rewritten after each task; ``supervision.rrd`` (rerun) gets
-   frames, segmentation, candidate scores, clouds / meshes and canonical views.
+   frames, segmentation, candidate scores, clouds / meshes and canonical views (a resumed run that builds
+   more tasks writes ``supervision-2.rrd``, ... next to it; open them together in the viewer).
 
 Where the demo carries its BDDL, the audit checks that the chosen instances are goal objects (the first
 argument of each goal predicate, regions mapped to their object) and lists goal objects no target chose.
@@ -293,7 +294,18 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
         writer.index["latent_shape"] = json.loads(old.read_text()).get("latent_shape", [])
     todo = [p for p in files if not (p.stem in writer.index["tasks"]
                                      and (out / "assignment" / f"{p.stem}.safetensors").exists())]
-    recorder = _Recorder(out / "supervision.rrd") if rrd else None
+    if workers > 1 and len(todo) > 1:
+        for k in ("clip", "sam3", "parser"):
+            if getattr(teachers, k, None) is not None and not paths.get(k):
+                raise BuildError(f"workers > 1 load the {k} teacher in each worker: pass its path in "
+                                 f"teacher_paths['{k}'] (or use workers=1)")
+    recorder = None
+    if rrd and todo:  # a resumed run records its own tasks next to the earlier recording
+        rrd_path, n = out / "supervision.rrd", 1
+        while rrd_path.exists():
+            n += 1
+            rrd_path = out / f"supervision-{n}.rrd"
+        recorder = _Recorder(rrd_path)
     bar = tqdm(total=len(todo), desc="supervise", unit="task", disable=None if progress is None else not progress)
     try:
         if workers <= 1 or len(todo) <= 1:
