@@ -1,0 +1,340 @@
+"""The whole chain at a named scale: demos → supervision → train → eval → tables (``mindvla bench``).
+
+    mindvla bench --scale quick --out results/quick          # CPU, embedded teachers, ~30 min on 2 cores
+    mindvla bench --scale paper --out results/paper --demos-root /data/libero   # many GPUs (see README)
+
+``quick`` records scripted metaworld demos, builds their supervision with the embedded teacher defaults,
+trains the tiny Mind-VLA (A6) and the tiny base (A0) with the same budget, evaluates both and an
+open-loop baseline (a training demo's actions replayed blind) on the identical seeded episodes, then runs
+short LIBERO legs (one libero_object task and a few CALVIN-style chains) so those paths run for real.
+Heavy artefacts (demos, supervision, run dirs) go to ``--work`` (default ``<out>/work``); ``<out>`` gets
+the tables, the per-stage timings and a README stating scale, seeds, hardware, teachers and wall time.
+Every stage is resumable: rerunning the command skips what is finished.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mindvla.errors import UsageError
+from mindvla.runs import atomic_write_json, atomic_write_text, git_sha, package_versions
+
+
+@dataclass
+class Scale:
+    """What one scale runs. Fields a user most likely changes: train_steps, rollouts, demos_per_task."""
+
+    name: str
+    preset: str  # model preset of every run
+    metaworld_tasks: list[str]  # metaworld_mt10 tasks (the learning check); empty = none
+    demos_per_task: int  # scripted demos per metaworld task
+    image_size: int  # rendered camera size for demos and evaluation
+    train_steps: int  # optimiser steps of each variant (same budget for A0 and A6)
+    batch_size: int  # training batch
+    variants: list[str]  # trained and evaluated on the identical plan
+    rollouts: int  # seeded rollouts per metaworld task
+    libero_suite: str | None  # the short LIBERO leg (None: skipped)
+    libero_tasks: list[str]  # its tasks (names or indices)
+    libero_demos: int  # scripted demos per LIBERO task
+    libero_train_steps: int  # steps of the LIBERO policy
+    libero_rollouts: int  # rollouts per LIBERO task
+    chains: int  # CALVIN-style chains evaluated (first N of the fixed 1000); 0 = none
+    overrides: list[str] = field(default_factory=list)  # --set applied to every training run
+    jobs: int = 2  # variants trained in parallel processes
+    workers: int = 2  # simulator worker processes in evaluation
+
+
+SCALES: dict[str, Scale] = {
+    "quick": Scale(
+        name="quick", preset="tiny",
+        metaworld_tasks=["drawer-close-v3", "button-press-topdown-v3", "window-close-v3", "reach-v3",
+                         "pick-place-v3"],
+        demos_per_task=40, image_size=64, train_steps=1500, batch_size=32, variants=["A0", "A6"], rollouts=20,
+        libero_suite="libero_object", libero_tasks=["0"], libero_demos=4, libero_train_steps=100,
+        libero_rollouts=2, chains=2,
+        overrides=["train.warmup_steps=100", "train.checkpoint_every=500", "train.log_every=25",
+                   "model.image_size=64"],
+    ),
+    "paper": Scale(
+        name="paper", preset="paper", metaworld_tasks=[], demos_per_task=50, image_size=128,
+        train_steps=100_000, batch_size=8, variants=["A0", "A1", "A2", "A3", "A4", "A5", "A6"], rollouts=20,
+        libero_suite=None, libero_tasks=[], libero_demos=50, libero_train_steps=30_000, libero_rollouts=20,
+        chains=1000, jobs=1, workers=8,
+    ),
+}
+
+PAPER_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+
+
+class Stopwatch:
+    """Wall time per stage, written to ``timings.json`` as stages finish."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.stages: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
+
+    def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        t = time.perf_counter()
+        print(f"[bench] {name} ...", flush=True)
+        out = fn(*args, **kwargs)
+        self.stages[name] = round(self.stages.get(name, 0.0) + time.perf_counter() - t, 1)
+        atomic_write_json(self.path, self.stages)
+        print(f"[bench] {name} done in {time.perf_counter() - t:.0f} s", flush=True)
+        return out
+
+
+def hardware() -> dict[str, Any]:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import torch
+
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    return {"cpu": cpu, "cores": os.cpu_count(), "gpu": gpu, "platform": platform.platform()}
+
+
+# ---------------------------------------------------------------- stages
+
+
+def _demos(suite: str, tasks: list[str], per_task: int, out: Path, image_size: int, seed: int, workers: int) -> Path:
+    from mindvla.demos import record_demos
+
+    record_demos(suite, tasks, per_task, out, seed=seed, workers=workers, with_depth_seg=True,
+                 image_size=image_size, command=f"mindvla bench ({suite})")
+    return out
+
+
+def _supervise(demos: Path, out: Path, workers: int) -> dict[str, Any]:
+    from mindvla.supervision.build import build_supervision
+
+    return build_supervision(demos, out, workers=workers, rrd=False)
+
+
+def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, workers: int, image_size: int) -> Path:
+    from mindvla.evaluation import protocols
+    from mindvla.evaluation.rollout import ReplayPolicy, read_episodes, run_plan
+    from mindvla.evaluation.tables import write_tables
+
+    run_plan(ReplayPolicy(demos), suite, plan, out, plan_hash=protocols.plan_hash(plan), full_plan=plan,
+             workers=workers, image_size=image_size, extra={"policy": "replay"})
+    write_tables(out, read_episodes(out))
+    return out
+
+
+def _train_and_eval(scale: Scale, demos: Path, sup: Path, run_dir: Path, suite: str, plan: list[dict[str, Any]],
+                    steps: int, seed: int) -> Path:
+    from mindvla.ablate import evaluate_cell, train_cell, variant_config
+
+    overrides = scale.overrides + [f"train.steps={steps}", f"train.batch_size={scale.batch_size}",
+                                   f"train.seed={seed}", f"train.checkpoint_every={steps}"]
+    cfg = variant_config("A6", scale.preset, overrides)
+    train_cell(cfg, demos, sup, run_dir)
+    return evaluate_cell(run_dir, suite, plan, workers=scale.workers, image_size=scale.image_size)
+
+
+# ---------------------------------------------------------------- tables
+
+
+def _summary(eval_dir: Path) -> dict[str, Any]:
+    return json.loads((eval_dir / "summary.json").read_text())
+
+
+def _cell(summ: dict[str, Any], task: str | None = None) -> str:
+    from mindvla.evaluation.tables import wilson
+
+    tasks = summ.get("tasks", {})
+    if task is None:
+        k = sum(int(t["successes"]) for t in tasks.values())
+        n = sum(int(t["n"]) for t in tasks.values())
+    else:
+        k, n = int(tasks[task]["successes"]), int(tasks[task]["n"])
+    if n == 0:
+        return "–"
+    lo, hi = wilson(k, n)
+    return f"{100 * k / n:.0f}% ({k}/{n}, {100 * lo:.0f}–{100 * hi:.0f})"
+
+
+def learning_table(rows: list[tuple[str, dict[str, Any]]], tasks: list[str]) -> tuple[str, str]:
+    """Per-task success (n, Wilson 95%) of each policy on the identical episodes: CSV and Markdown."""
+    header = ["policy"] + tasks + ["all"]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label, summ in rows:
+        cells = [_cell(summ, t) for t in tasks] + [_cell(summ)]
+        w.writerow([label] + cells)
+        md.append("| " + " | ".join([label] + cells) + " |")
+    return buf.getvalue(), "\n".join(md) + "\n"
+
+
+def _teachers(sup: Path) -> dict[str, str]:
+    from mindvla.supervision.store import SupervisionStore
+
+    try:
+        return SupervisionStore(sup).teachers
+    except Exception:  # noqa: BLE001 - the README says "unknown" rather than failing at the end
+        return {}
+
+
+def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[str, str], seed: int,
+            sections: list[tuple[str, str]], wall: float) -> str:
+    hw = hardware()
+    lines = [
+        f"# mindvla bench — scale `{scale.name}`", "",
+        "Produced by `mindvla bench --scale " + scale.name + f" --out {out}` (every figure below comes from "
+        "the episodes.jsonl files this run wrote; rerun the command to reproduce).", "",
+        f"- git SHA: `{git_sha()}`; seed: {seed}; preset: `{scale.preset}`",
+        f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
+        f"- versions: {', '.join(f'{k} {v}' for k, v in package_versions().items() if v)}",
+        f"- teachers: {', '.join(f'{k} = `{v}`' for k, v in teachers.items()) or 'unknown'}",
+        f"- wall time: {wall / 60:.1f} min in all; per stage: "
+        + ", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items()),
+        f"- scale: {json.dumps(asdict(scale))}", "",
+    ]
+    for title, body in sections:
+        lines += [f"## {title}", "", body, ""]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- the quick scale
+
+
+def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, Any]:
+    from mindvla.ablate import run_ablation
+    from mindvla.evaluation import protocols
+    from mindvla.evaluation.rollout import read_episodes
+    from mindvla.evaluation.tables import write_tables
+
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    clock = Stopwatch(out / "timings.json")
+    sections: list[tuple[str, str]] = []
+    suite = "metaworld_mt10"
+    demos = work / "demos" / suite
+    sup = work / "supervision" / suite
+    teachers: dict[str, str] = {}
+    if scale.metaworld_tasks:
+        clock.run("demos (metaworld)", _demos, suite, scale.metaworld_tasks, scale.demos_per_task, demos,
+                  scale.image_size, seed, scale.workers)
+        clock.run("supervision (metaworld)", _supervise, demos, sup, scale.workers)
+        teachers = _teachers(sup)
+        overrides = scale.overrides + [f"train.steps={scale.train_steps}", f"train.batch_size={scale.batch_size}",
+                                       f"train.seed={seed}"]
+        grid = work / "grid"
+        clock.run("train + eval A0, A6 (metaworld)", run_ablation, [suite], scale.variants, demos, grid,
+                  supervision=sup, preset=scale.preset, overrides=overrides, tasks=scale.metaworld_tasks,
+                  rollouts_per_task=scale.rollouts, seed=seed, image_size=scale.image_size, jobs=scale.jobs,
+                  workers=scale.workers)
+        plan = protocols.build_plan(suite, tasks=scale.metaworld_tasks, rollouts_per_task=scale.rollouts, seed=seed)
+        replay_dir = work / "replay" / "eval" / suite
+        clock.run("open-loop replay baseline", _replay, demos, suite, plan, replay_dir, scale.workers,
+                  scale.image_size)
+        rows = [("open-loop replay (blind)", _summary(replay_dir))]
+        for v in scale.variants:
+            eval_dir = work / "grid" / "runs" / v / "eval" / suite
+            write_tables(eval_dir, read_episodes(eval_dir))
+            rows.append((f"{v} (tiny, {scale.train_steps} steps)", _summary(eval_dir)))
+        csv_text, md = learning_table(rows, scale.metaworld_tasks)
+        atomic_write_text(out / "metaworld.csv", csv_text)
+        atomic_write_text(out / "metaworld.md", md)
+        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task; n, Wilson 95%)", md))
+        for name in ("ablation.md", "ablation_paired.csv"):
+            if (grid / name).exists():
+                atomic_write_text(out / name, (grid / name).read_text())
+        if (grid / "ablation.md").exists():
+            sections.append(("A0 vs A6 (ablation layout)", (grid / "ablation.md").read_text()))
+
+    if scale.libero_suite:
+        ls = scale.libero_suite
+        ldemos = work / "demos" / ls
+        lsup = work / "supervision" / ls
+        clock.run(f"demos ({ls})", _demos, ls, scale.libero_tasks, scale.libero_demos, ldemos, scale.image_size,
+                  seed, 1)
+        clock.run(f"supervision ({ls})", _supervise, ldemos, lsup, 1)
+        teachers = teachers or _teachers(lsup)
+        from mindvla.sims import resolve_tasks
+
+        lt = resolve_tasks(ls, scale.libero_tasks)
+        lplan = protocols.build_plan(ls, tasks=lt, rollouts_per_task=scale.libero_rollouts, seed=seed)
+        run_dir = work / "libero_run"
+        ldir = clock.run(f"train + eval A6 ({ls})", _train_and_eval, scale, ldemos, lsup, run_dir, ls, lplan,
+                         scale.libero_train_steps, seed)
+        rows = [(f"A6 (tiny, {scale.libero_train_steps} steps)", _summary(ldir))]
+        csv_text, md = learning_table(rows, lt)
+        atomic_write_text(out / f"{ls}.md", md)
+        sections.append((f"{ls}: {scale.libero_rollouts} rollouts per task (path check, not a result)", md))
+        if scale.chains:
+            from mindvla.ablate import evaluate_cell
+
+            cplan = protocols.build_plan("chains", chains=scale.chains, seed=seed)
+            cdir = clock.run("eval chains", evaluate_cell, run_dir, "chains", cplan, workers=1,
+                             image_size=scale.image_size)
+            table = (cdir / "table.md").read_text() if (cdir / "table.md").exists() else ""
+            atomic_write_text(out / "chains.md", table)
+            sections.append((f"CALVIN-style chains: first {scale.chains} of the fixed 1000 (path check)", table))
+
+    wall = sum(clock.stages.values())
+    readme = _readme(scale, out, clock.stages, teachers, seed, sections, wall)
+    atomic_write_text(out / "README.md", readme)
+    return {"out": str(out), "stages": clock.stages, "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed: int = 0) -> dict[str, Any]:
+    """The seed's protocol: LIBERO-90 pretraining, per-suite finetuning, 20 rollouts per task on the four
+    suites, 1000 chains, the A0–A6 grid. Meant for a multi-GPU machine: launch the same command under
+    ``torchrun --nproc-per-node N -m mindvla_cli bench --scale paper ...``; every stage resumes."""
+    from mindvla.ablate import run_ablation, train_cell, variant_config
+
+    if demos_root is None:
+        raise UsageError("--scale paper needs --demos-root DIR holding <suite>/*.hdf5 "
+                         "(official LIBERO files or `mindvla demos` output) for libero_90 and the four suites")
+    clock = Stopwatch(out / "timings.json")
+    overrides = scale.overrides + [f"train.seed={seed}"]
+    pre_sup = work / "supervision" / "libero_90"
+    clock.run("supervision (libero_90)", _supervise, demos_root / "libero_90", pre_sup, scale.workers)
+    pre_run = work / "pretrain_libero_90"
+    cfg = variant_config("A6", scale.preset, overrides + [f"train.steps={scale.train_steps}"])
+    clock.run("pretrain (libero_90)", train_cell, cfg, demos_root / "libero_90", pre_sup, pre_run)
+    sections = []
+    for suite in PAPER_SUITES:
+        sup = work / "supervision" / suite
+        clock.run(f"supervision ({suite})", _supervise, demos_root / suite, sup, scale.workers)
+    grid = work / "grid"
+    clock.run("A0-A6 grid (finetune + eval, four suites)", run_ablation, list(PAPER_SUITES), scale.variants,
+              demos_root, grid, supervision=work / "supervision", preset=scale.preset,
+              overrides=overrides + [f"train.steps={scale.libero_train_steps}"], init=str(pre_run),
+              rollouts_per_task=scale.rollouts, seed=seed, image_size=scale.image_size, jobs=scale.jobs,
+              workers=scale.workers)
+    if (grid / "ablation.md").exists():
+        sections.append(("Ablation (Table III layout)", (grid / "ablation.md").read_text()))
+    wall = sum(clock.stages.values())
+    atomic_write_text(out / "README.md", _readme(scale, out, clock.stages, {}, seed, sections, wall))
+    return {"out": str(out), "stages": clock.stages}
+
+
+def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, seed: int = 0,
+              demos_root: str | Path | None = None, overrides: list[str] | None = None) -> dict[str, Any]:
+    if scale_name not in SCALES:
+        raise UsageError(f"unknown scale {scale_name!r}; valid: {', '.join(SCALES)}")
+    scale = SCALES[scale_name]
+    if overrides:
+        scale = Scale(**{**asdict(scale), "overrides": scale.overrides + list(overrides)})
+    out = Path(out)
+    work = Path(work) if work else out / "work"
+    if scale_name == "quick":
+        return run_quick(scale, out, work, seed)
+    return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed)

@@ -1,0 +1,51 @@
+"""mindvla bench: the whole chain at a named scale, or one performance benchmark.
+
+    mindvla bench --scale quick --out results/quick              # demos -> supervision -> train -> eval -> tables
+    mindvla bench --scale paper --out results/paper --demos-root /data/libero
+    mindvla bench latency [--presets tiny,paper] [--json]          # base vs Mind-VLA action-chunk latency
+    mindvla bench train-overhead [--json]                          # L_tri + L_geo vs base vs online VGGT
+    mindvla bench eval-throughput [--json]                         # harness vs serial loop
+    mindvla bench gpu-throughput [--json]                          # paper preset bf16 step throughput and MFU (GPU)
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHMARKS = {
+    "latency": "benchmarks.latency",
+    "train-overhead": "benchmarks.train_overhead",
+    "eval-throughput": "benchmarks.eval_throughput",
+    "gpu-throughput": "benchmarks.gpu_throughput",
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("benchmark", nargs="?", choices=sorted(BENCHMARKS), help="a performance benchmark to run "
+                   "(its own --help lists its options); omit it to run --scale")
+    p.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    p.add_argument("--scale", choices=["quick", "paper"], help="run the whole chain at this scale")
+    p.add_argument("--out", default=None, help="results folder (default results/<scale>)")
+    p.add_argument("--work", default=None, help="folder for demos, supervision and runs (default <out>/work)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demos-root", default=None, help="paper scale: folder with <suite>/*.hdf5 demos")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override applied to every training run")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mindvla.errors import UsageError
+
+    if args.benchmark:
+        mod = importlib.import_module(BENCHMARKS[args.benchmark])
+        return int(mod.main(args.args) or 0)
+    if not args.scale:
+        raise UsageError("give --scale quick|paper or a benchmark name (" + ", ".join(sorted(BENCHMARKS)) + ")")
+    from mindvla.bench import run_bench
+
+    out = args.out or f"results/{args.scale}"
+    res = run_bench(args.scale, out, work=args.work, seed=args.seed, demos_root=args.demos_root,
+                    overrides=args.overrides)
+    print(f"wrote {res['out']}/README.md")
+    return 0
