@@ -14,8 +14,10 @@ Protocol, per run and per layer (each model frozen, eval mode):
 - K-fold leave-one-object-out over the K target objects: a ridge probe (closed form) fitted on the
   frames of K-1 objects predicts the descriptor of the held-out object's frames. The ridge strength is
   ``lambda = alpha * trace(G) / d`` (``G`` the centred Gram matrix of the training features) with
-  ``alpha`` picked from ``ALPHAS`` by an inner leave-one-object-out over the K-1 training objects
-  (criterion: the inner decodability), or fixed with ``alpha=``;
+  ``alpha`` picked from ``ALPHAS`` by an inner cross-validation on the K-1 training objects only
+  (``INNER_FOLDS`` = 3 held-out groups of objects; criterion: the inner decodability), or fixed with
+  ``alpha=``. The linear algebra runs in torch float64 on ``device`` (one eigendecomposition of the
+  d x d Gram matrix per fit; at d = 1024 about 90 s per layer on one busy CPU core, seconds on a GPU);
 - geometry decodability: cosine between prediction and the held-out descriptor, both centred by the
   mean descriptor of the K-1 training objects, averaged over the held-out frames;
 - target association: K-way top-1 retrieval among all K (centred) descriptors, chance 1/K;
@@ -47,6 +49,7 @@ from mindvla.errors import UserError
 
 # Ridge strengths, relative to trace(G)/d of the training features (inner CV picks one per fold).
 ALPHAS: tuple[float, ...] = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+INNER_FOLDS = 3  # held-out groups of training objects in the inner CV that picks alpha
 CONTROL_PHRASE = "the object"
 CONDITIONS = ("instruction", "control")
 
@@ -72,74 +75,89 @@ def leave_one_object_out(n_objects: int) -> list[Fold]:
 
 
 # ---------------------------------------------------------------- ridge over object groups
+#
+# The regression target is constant per object (every frame of object k has descriptor y_k), so with
+# per-object feature sums s_k and Gram matrices, the centred cross-covariance is C_xy = A @ Y_obj with
+# A = [s_k - n_k mu] (d x K_tr), and a ridge prediction is B @ Y_obj + mean_y with B = X_c (G + lam)^-1 A.
+# Centred by the training objects' mean c, it is Bt @ (Y_tr - c) with Bt = B + (w - 1/K_tr), w_k = n_k / n
+# (rows of B sum to 0). Every cosine then needs only the K x K descriptor Gram matrix: no D-sized product.
 
 
 class _GroupStats:
-    """Per-object sufficient statistics of one layer's features: counts, sums and Gram matrices."""
+    """Per-object sufficient statistics of one layer's features (torch float64 on ``device``)."""
 
-    def __init__(self, X: np.ndarray, labels: np.ndarray, n_objects: int):
-        X = np.asarray(X, np.float64)  # [N, d]
-        self.d = X.shape[1]
-        self.n = np.bincount(labels, minlength=n_objects).astype(np.float64)  # [K]
-        self.s = np.zeros((n_objects, self.d))  # [K, d] feature sums
-        self.g = np.zeros((n_objects, self.d, self.d))  # [K, d, d] uncentred Gram
-        for k in range(n_objects):
-            Xk = X[labels == k]
-            self.s[k] = Xk.sum(0)
-            self.g[k] = Xk.T @ Xk
+    def __init__(self, X: Any, labels: np.ndarray, n_objects: int, device: Any = "cpu"):
+        import torch
+
+        X = torch.as_tensor(np.asarray(X), dtype=torch.float64, device=device)  # [N, d]
+        lab = torch.as_tensor(labels, device=device)
+        self.X, self.labels, self.d = X, labels, X.shape[1]
+        self.n = torch.bincount(lab, minlength=n_objects).to(torch.float64)  # [K]
+        self.s = torch.zeros(n_objects, self.d, dtype=torch.float64, device=device).index_add_(0, lab, X)  # [K, d]
+        self.g = torch.stack([X[lab == k].T @ X[lab == k] for k in range(n_objects)])  # [K, d, d]
 
     def solver(self, objects: Sequence[int]) -> _RidgeSolver:
         idx = list(objects)
         n = self.n[idx].sum()
         mu = self.s[idx].sum(0) / n  # [d]
-        G = self.g[idx].sum(0) - n * np.outer(mu, mu)  # centred Gram [d, d]
-        A = (self.s[idx] - self.n[idx, None] * mu).T  # [d, K_tr]: C_xy = A @ Y_obj
-        return _RidgeSolver(G, A, mu)
+        G = self.g[idx].sum(0) - n * torch_outer(mu, mu)  # centred Gram [d, d]
+        A = (self.s[idx] - self.n[idx, None] * mu).T  # [d, K_tr]
+        return _RidgeSolver(G, A, mu, self.n[idx] / n)
+
+
+def torch_outer(a: Any, b: Any) -> Any:
+    return a[:, None] * b[None, :]
 
 
 class _RidgeSolver:
-    """Closed-form ridge for targets that are constant per object: W = (G + lam I)^-1 A Y_obj."""
+    """Closed-form ridge (targets constant per object) for every alpha from one eigendecomposition."""
 
-    def __init__(self, G: np.ndarray, A: np.ndarray, mu: np.ndarray):
-        evals, V = np.linalg.eigh(G)
-        self.evals = np.clip(evals, 0.0, None)  # [d]
+    def __init__(self, G: Any, A: Any, mu: Any, weights: Any):
+        import torch
+
+        evals, V = torch.linalg.eigh(G)
+        self.evals = evals.clamp(min=0.0)  # [d]
         self.V = V  # [d, d]
         self.VtA = V.T @ A  # [d, K_tr]
         self.mu = mu
+        self.weights = weights  # [K_tr] frame share of each training object
         self.scale = max(float(self.evals.sum()) / len(self.evals), 1e-12)  # trace(G)/d
 
-    def object_weights(self, X: np.ndarray, alpha: float) -> np.ndarray:
-        """``[N, K_tr]`` coefficients B so that the prediction is ``B @ Y_obj + mean_y``."""
-        Z = (np.asarray(X, np.float64) - self.mu) @ self.V  # [N, d]
-        return (Z / (self.evals + alpha * self.scale)) @ self.VtA
+    def centred_coefs(self, X: Any, alphas: Sequence[float]) -> list[Any]:
+        """Per alpha ``[N, K_tr]`` coefficients Bt: the prediction centred by c is ``Bt @ (Y_tr - c)``."""
+        Z = (X - self.mu) @ self.V  # [N, d]
+        shift = self.weights - 1.0 / len(self.weights)
+        return [(Z / (self.evals + a * self.scale)) @ self.VtA + shift for a in alphas]
 
 
-def _predict(solver: _RidgeSolver, stats: _GroupStats, objects: Sequence[int], X: np.ndarray,
-             Y: np.ndarray, alpha: float) -> np.ndarray:
-    """Ridge prediction ``[N, D]`` of the descriptors for features ``X`` (fitted on ``objects``)."""
-    idx = list(objects)
-    mean_y = (stats.n[idx, None] * Y[idx]).sum(0) / stats.n[idx].sum()  # frame-weighted intercept
-    return solver.object_weights(X, alpha) @ Y[idx] + mean_y
+def _centred_gram(YY: Any, train_objects: Sequence[int]) -> Any:
+    """``(Y - c)(Y - c)^T`` [K, K] from ``YY = Y Y^T``, c = mean of the training objects' descriptors."""
+    tr = list(train_objects)
+    yc = YY[:, tr].mean(1)  # [K] = Y c
+    return YY - yc[:, None] - yc[None, :] + YY[tr][:, tr].mean()
 
 
-def _cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cosine of ``a [N, D]`` against ``b [M, D]`` -> ``[N, M]`` (0 where a norm is 0)."""
-    na = np.linalg.norm(a, axis=1, keepdims=True)
-    nb = np.linalg.norm(b, axis=1, keepdims=True)
-    return (a @ b.T) / np.maximum(na * nb.T, 1e-12)
+def _cosines(Bt: Any, M: Any, train_objects: Sequence[int]) -> Any:
+    """``[N, K]`` cosines of the centred predictions ``Bt @ (Y_tr - c)`` with every centred descriptor."""
+    import torch
+
+    tr = list(train_objects)
+    num = Bt @ M[tr]  # [N, K]
+    pn = ((Bt @ M[tr][:, tr]) * Bt).sum(1).clamp(min=0).sqrt()  # [N]
+    yn = torch.diagonal(M).clamp(min=0).sqrt()  # [K]
+    return num / (pn[:, None] * yn[None, :]).clamp(min=1e-12)
 
 
 def score_fold(pred: np.ndarray, Y: np.ndarray, held_out: int, train_objects: Sequence[int]) -> tuple[float, float]:
-    """(decodability, retrieval accuracy) of one fold's predictions ``pred [N, D]`` of object ``held_out``.
+    """(decodability, retrieval accuracy) of explicit predictions ``pred [N, D]`` of object ``held_out``.
 
     Descriptors and predictions are centred by the unweighted mean of the training objects' descriptors;
-    retrieval is top-1 among all K rows of ``Y``.
+    retrieval is top-1 among all K rows of ``Y``. (The probe itself computes the same in K-space.)
     """
     c = Y[list(train_objects)].mean(0)
-    sims = _cos(pred - c, Y - c)  # [N, K]
-    decod = float(sims[:, held_out].mean())
-    retr = float((sims.argmax(1) == held_out).mean())
-    return decod, retr
+    a, b = pred - c, Y - c
+    sims = (a @ b.T) / np.maximum(np.linalg.norm(a, axis=1, keepdims=True) * np.linalg.norm(b, axis=1)[None], 1e-12)
+    return float(sims[:, held_out].mean()), float((sims.argmax(1) == held_out).mean())
 
 
 def decodability_ceiling(Y: np.ndarray, held_out: int, train_objects: Sequence[int]) -> float:
@@ -179,14 +197,24 @@ def _sem(x: Sequence[float]) -> float:
     return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
 
 
+def inner_groups(train_objects: Sequence[int], n_groups: int) -> list[list[int]]:
+    """Training objects split round-robin into ``min(n_groups, K_tr)`` held-out groups for the inner CV."""
+    g = max(1, min(n_groups, len(train_objects)))
+    return [list(train_objects[i::g]) for i in range(g)]
+
+
 def probe_layer(X: np.ndarray, labels: np.ndarray, Y: np.ndarray, layer: int = 0,
-                alphas: Sequence[float] = ALPHAS, alpha: float | None = None) -> LayerProbe:
+                alphas: Sequence[float] = ALPHAS, alpha: float | None = None, inner_folds: int = INNER_FOLDS,
+                device: Any = "cpu") -> LayerProbe:
     """Leave-one-object-out ridge probe of descriptors ``Y [K, D]`` from features ``X [N, d]``.
 
     ``labels [N]`` gives each frame's object index in ``0..K-1``. ``alpha`` fixes the ridge strength;
-    otherwise it is chosen per fold by inner leave-one-object-out over the training objects.
+    otherwise it is chosen per fold by an inner cross-validation over the K-1 training objects, split
+    into ``inner_folds`` held-out groups (``inner_folds >= K-1``: inner leave-one-object-out).
     """
-    X = np.asarray(X, np.float64)
+    import torch
+
+    X = np.asarray(X)
     Y = np.asarray(Y, np.float64)
     labels = np.asarray(labels, np.int64)
     K = Y.shape[0]
@@ -195,15 +223,22 @@ def probe_layer(X: np.ndarray, labels: np.ndarray, Y: np.ndarray, layer: int = 0
     missing = sorted(set(range(K)) - set(labels.tolist()))
     if missing:
         raise ProbeError(f"objects {missing} have no frames")
-    stats = _GroupStats(X, labels, K)
+    stats = _GroupStats(X, labels, K, device)
+    Yt = torch.as_tensor(Y, dtype=torch.float64, device=stats.X.device)
+    YY = Yt @ Yt.T  # [K, K]
     rows = []
     for fold in leave_one_object_out(K):
-        a = alpha if alpha is not None else _inner_alpha(stats, X, labels, Y, fold.train_objects, alphas)
-        solver = stats.solver(fold.train_objects)
-        test = labels == fold.held_out
-        pred = _predict(solver, stats, fold.train_objects, X[test], Y, a)
-        d, r = score_fold(pred, Y, fold.held_out, fold.train_objects)
-        rows.append({"held_out": fold.held_out, "decodability": d, "retrieval": r, "alpha": a,
+        if alpha is not None:
+            a = float(alpha)
+        elif len(alphas) == 1:
+            a = float(alphas[0])
+        else:
+            a = _inner_alpha(stats, YY, fold.train_objects, alphas, inner_folds)
+        test = torch.as_tensor(labels == fold.held_out, device=stats.X.device)
+        Bt = stats.solver(fold.train_objects).centred_coefs(stats.X[test], [a])[0]
+        sims = _cosines(Bt, _centred_gram(YY, fold.train_objects), fold.train_objects)  # [n, K]
+        rows.append({"held_out": fold.held_out, "decodability": float(sims[:, fold.held_out].mean()),
+                     "retrieval": float((sims.argmax(1) == fold.held_out).double().mean()), "alpha": a,
                      "ceiling": decodability_ceiling(Y, fold.held_out, fold.train_objects)})
     dec = [r["decodability"] for r in rows]
     ret = [r["retrieval"] for r in rows]
@@ -213,30 +248,34 @@ def probe_layer(X: np.ndarray, labels: np.ndarray, Y: np.ndarray, layer: int = 0
                       ceiling=float(np.mean([r["ceiling"] for r in rows])), folds=rows)
 
 
-def _inner_alpha(stats: _GroupStats, X: np.ndarray, labels: np.ndarray, Y: np.ndarray,
-                 train_objects: Sequence[int], alphas: Sequence[float]) -> float:
-    """The alpha with the best mean decodability over an inner leave-one-object-out on ``train_objects``."""
-    if len(alphas) == 1:
-        return float(alphas[0])
+def _inner_alpha(stats: _GroupStats, YY: Any, train_objects: Sequence[int], alphas: Sequence[float],
+                 inner_folds: int) -> float:
+    """The alpha with the best mean inner decodability (over held-out objects) on ``train_objects``."""
+    import torch
+
     scores = np.zeros(len(alphas))
-    for held in train_objects:
-        inner = [j for j in train_objects if j != held]
-        solver = stats.solver(inner)
-        test = labels == held
-        for i, a in enumerate(alphas):
-            pred = _predict(solver, stats, inner, X[test], Y, a)
-            c = Y[inner].mean(0)
-            scores[i] += float(_cos(pred - c, (Y[held] - c)[None])[:, 0].mean())
+    for group in inner_groups(list(train_objects), inner_folds):
+        inner = [j for j in train_objects if j not in group]
+        if len(inner) < 2:
+            continue
+        M = _centred_gram(YY, inner)
+        test = torch.as_tensor(np.isin(stats.labels, group), device=stats.X.device)
+        lab = torch.as_tensor(stats.labels, device=stats.X.device)[test]
+        for i, Bt in enumerate(stats.solver(inner).centred_coefs(stats.X[test], alphas)):
+            sims = _cosines(Bt, M, inner)
+            scores[i] += sum(float(sims[lab == k, k].mean()) for k in group)
     return float(alphas[int(np.argmax(scores))])
 
 
 def probe_layers(feats: np.ndarray, labels: np.ndarray, Y: np.ndarray, layers: Sequence[int] | None = None,
-                 alphas: Sequence[float] = ALPHAS, alpha: float | None = None) -> list[LayerProbe]:
+                 alphas: Sequence[float] = ALPHAS, alpha: float | None = None, inner_folds: int = INNER_FOLDS,
+                 device: Any = "cpu") -> list[LayerProbe]:
     """``probe_layer`` for each layer of ``feats [N, L, d]`` (layer numbers default to 0..L-1)."""
     from tqdm import tqdm
 
     layers = list(range(feats.shape[1])) if layers is None else list(layers)
-    return [probe_layer(feats[:, i], labels, Y, layer=lay, alphas=alphas, alpha=alpha)
+    return [probe_layer(feats[:, i], labels, Y, layer=lay, alphas=alphas, alpha=alpha, inner_folds=inner_folds,
+                        device=device)
             for i, lay in enumerate(tqdm(layers, desc="probe layers", disable=None, leave=False))]
 
 
@@ -470,7 +509,7 @@ def probe_run(run_dir: str | Path, demos: str | Path, supervision: str | Path, *
     rows, folds = [], []
     for condition in CONDITIONS:
         feats = extract_features(policy, samples, control=condition == "control", batch_size=batch_size)
-        for r in probe_layers(feats, labels, samples.descriptors, alpha=alpha):
+        for r in probe_layers(feats, labels, samples.descriptors, alpha=alpha, device=device):
             rows.append({"run": label, "condition": condition, "layer": r.layer, "aligned": int(r.layer in aligned),
                          "decodability": r.decodability, "decodability_sem": r.decodability_sem,
                          "retrieval": r.retrieval, "retrieval_sem": r.retrieval_sem, "chance": r.chance,

@@ -8,10 +8,12 @@ import pytest
 from mindvla.probe import (
     ProbeError,
     descriptor,
+    inner_groups,
     leave_one_object_out,
     mask_target_phrase,
     probe_layer,
     probe_layers,
+    score_fold,
 )
 
 
@@ -30,6 +32,33 @@ def test_each_object_is_left_out_exactly_once(K):
     for f in folds:
         assert f.held_out not in f.train_objects
         assert sorted(f.train_objects + (f.held_out,)) == list(range(K))
+
+
+def test_inner_groups_partition_the_training_objects():
+    train = [0, 1, 2, 4, 5, 6, 7, 8, 9]
+    groups = inner_groups(train, 3)
+    assert len(groups) == 3 and sorted(sum(groups, [])) == train
+    assert inner_groups([1, 2], 3) == [[1], [2]]
+
+
+def test_object_space_scores_equal_an_explicit_ridge():
+    """The probe scores in K-space; an explicit D-dimensional ridge prediction must score the same."""
+    rng = np.random.default_rng(5)
+    K, d, D, lam_rel = 6, 8, 40, 0.3
+    Y = rng.normal(size=(K, D))
+    labels = np.repeat(np.arange(K), [5, 7, 6, 9, 4, 8])
+    X = rng.normal(size=(len(labels), d)) + rng.normal(size=(K, d))[labels]
+    r = probe_layer(X, labels, Y, alpha=lam_rel)
+    for fold, row in zip(leave_one_object_out(K), r.folds):
+        tr = np.isin(labels, fold.train_objects)
+        Xt, Yt = X[tr], Y[labels[tr]]
+        mx, my = Xt.mean(0), Yt.mean(0)
+        G = (Xt - mx).T @ (Xt - mx)
+        W = np.linalg.solve(G + lam_rel * np.trace(G) / d * np.eye(d), (Xt - mx).T @ (Yt - my))
+        pred = (X[labels == fold.held_out] - mx) @ W + my
+        dec, ret = score_fold(pred, Y, fold.held_out, fold.train_objects)
+        assert row["decodability"] == pytest.approx(dec, abs=1e-8)
+        assert row["retrieval"] == pytest.approx(ret, abs=1e-12)
 
 
 def test_too_few_objects_is_an_error():
