@@ -12,7 +12,8 @@ Generic over any MuJoCo model (metaworld here, LIBERO/robosuite in libero.py)::
 The occluder is a body without joints (welded to the world, so it never collides with the table or
 other static geoms), carrying one box geom. Placement, at each reset: the box faces the camera, sits
 ``distance`` metres in front of the target on the camera-target ray, is sized to cover the whole target,
-and is slid sideways in the image plane (bisection) until the hidden fraction of the target's pixels,
+and is slid sideways and up in the image plane (bisection, 30 degrees off the horizontal so that
+its edge crosses the pixel grid diagonally) until the hidden fraction of the target's pixels,
 measured from the segmentation, is within ``tol`` of the request. Hidden fraction = 1 - (target pixels
 visible with the box) / (target pixels visible without it). When it is not used it is parked far away.
 The box collides with dynamic bodies (the arm, free objects); ``occluder_contact`` reports arm contact.
@@ -34,6 +35,7 @@ OCCLUDER_GEOM = "mindvla_occluder_box"
 OCCLUDER_RGBA = (0.45, 0.45, 0.5, 1.0)
 PARKED = (0.0, 0.0, 50.0)  # where the box waits when it is not placed
 _INIT_HALF = (0.05, 0.05, 0.01)  # compile-time half sizes; placement resizes the box
+SLIDE_ANGLE = 30.0  # degrees between the slide direction and the image's horizontal
 
 
 class OcclusionError(UserError):
@@ -154,7 +156,11 @@ def place_occluder(model: mujoco.MjModel, data: mujoco.MjData, occ: Occluder, ca
         raise OcclusionError(f"the target is not visible from camera '{camera}'; cannot occlude it")
     cam = model.camera(camera).id
     p_cam = data.cam_xpos[cam].copy()
-    cam_right = data.cam_xmat[cam].reshape(3, 3)[:, 0].copy()
+    cam_xmat = data.cam_xmat[cam].reshape(3, 3)
+    # Slide direction: the camera's right axis turned by SLIDE_ANGLE towards its up axis, so the box's
+    # leading edge crosses the pixel grid diagonally and uncovers the target about one pixel at a time.
+    a = np.deg2rad(SLIDE_ANGLE)
+    cam_right = np.cos(a) * cam_xmat[:, 0] + np.sin(a) * cam_xmat[:, 1]
     centre, _ = _target_extent(model, data, target_geoms)
     ray = centre - p_cam
     d_t = float(np.linalg.norm(ray))
@@ -181,7 +187,7 @@ def place_occluder(model: mujoco.MjModel, data: mujoco.MjData, occ: Occluder, ca
 
     best_t, best_f = t_lo, hidden(t_lo)
     for _ in range(iters):
-        if abs(best_f - fraction) <= tol / 2:
+        if abs(best_f - fraction) <= tol / 4:  # well inside the tolerance
             break
         t = 0.5 * (t_lo + t_hi)
         f = hidden(t)
