@@ -57,6 +57,19 @@ def test_init_states_deterministic_and_distinct(env):
     assert np.linalg.norm(a[:3] - c[:3]) > 1e-3
 
 
+def test_state_round_trip(env):
+    env.reset(init_state=0)
+    for _ in range(3):
+        env.step(np.array([0.0, 1.0, 0.0, 1.0]))
+    saved = env.get_state()
+    poses = env.object_poses()
+    for _ in range(3):
+        env.step(np.array([1.0, 0.0, -1.0, -1.0]))
+    env.set_state(saved)
+    np.testing.assert_allclose(env.get_state(), saved)
+    np.testing.assert_allclose(env.object_poses()["obj"], poses["obj"], atol=1e-6)
+
+
 def test_images_upright(env):
     obs = env.reset(init_state=0)
     seg = obs["agentview_seg"]

@@ -244,6 +244,19 @@ class MetaworldEnv(SimEnv):
         d = self.data
         return np.concatenate([[d.time], d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()])
 
+    def set_state(self, flat_state: np.ndarray) -> None:
+        """Load a ``get_state()`` row (e.g. an HDF5 ``states`` row) into the simulator."""
+        m, d = self.model, self.data
+        s = np.asarray(flat_state, np.float64)
+        sizes = [1, m.nq, m.nv, 3 * m.nmocap, 4 * m.nmocap]
+        if s.shape != (sum(sizes),):
+            raise SimError(f"{self.task}: state must have {sum(sizes)} values, got {s.size}")
+        t, qpos, qvel, mpos, mquat = np.split(s, np.cumsum(sizes)[:-1])
+        d.time = float(t[0])
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        d.mocap_pos[:], d.mocap_quat[:] = mpos.reshape(-1, 3), mquat.reshape(-1, 4)
+        mujoco.mj_forward(m, d)
+
     def object_poses(self) -> dict[str, np.ndarray]:
         d = self.data
         return {n: np.concatenate([d.xpos[b], d.xquat[b]]).astype(np.float32)
