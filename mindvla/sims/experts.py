@@ -191,6 +191,7 @@ class LiberoExpert:
         self.failed = False
         self.stage = ""
         self._gen: Iterator[np.ndarray] | None = None
+        self.push_plates = True  # plates to table regions are pushed (picking by the low rim slips)
 
     # -- episode -----------------------------------------------------------------------------
     def reset(self, obs: dict[str, Any] | None = None, seed: int | None = None) -> None:
@@ -234,8 +235,7 @@ class LiberoExpert:
                     yield from self.open_(target)
                 if self._is_door(target) and not self.s.pred("open", self._door_of(target)):
                     yield from self.open_(self._door_of(target))
-                if "plate" in obj and not self.s.is_site(target) or "plate" in obj and target.startswith(
-                        ("main_table", "kitchen_table", "living_room_table", "study_table", "floor")):
+                if self.push_plates and "plate" in obj and self.s.is_site(target) and "table" in target:
                     yield from self.push(obj, target)
                 else:
                     ok = yield from self.pick(obj)
@@ -343,13 +343,13 @@ class LiberoExpert:
         R, half = s.local_extent(obj)
         size = hi - lo
         wide = min(size[0], size[1]) > 0.075  # wider than the open gripper: grasp the rim / wall
-        if wide and any(k in obj for k in ("bowl", "mug", "basket", "pot", "ramekin", "cup")):
+        if wide and any(k in obj for k in ("bowl", "mug", "basket", "pot", "ramekin", "cup", "plate")):
             eef_xy = s.eef()[:2]
             r_dir = np.append(eef_xy - center[:2], 0)  # rim point on the robot side
             r_dir /= max(np.linalg.norm(r_dir), 1e-9)
             radius = min(size[0], size[1]) / 2
             p = center + r_dir * (radius - 0.012)
-            p[2] = hi[2] - 0.025
+            p[2] = hi[2] - 0.025 if size[2] > 0.04 else lo[2] + 0.014  # flat (plate): pinch the low rim
             return p, self.yaw_for_axis(r_dir)
         # close across the shorter horizontal side of the object's own box
         axes = [R[:, 0], R[:, 1], R[:, 2]]
@@ -443,11 +443,18 @@ class LiberoExpert:
             u = np.append(d / dist, 0)
             radius = max(hi[0] - lo[0], hi[1] - lo[1]) / 2
             yaw = self.yaw_for_axis(np.array([-u[1], u[0], 0]))
-            start = np.append(ctr[:2] - u[:2] * (radius + 0.03), hi[2] + 0.08)
-            yield from self.move(start + self.jitter(), yaw, tol=0.015, max_steps=100)
-            start[2] = lo[2] + 0.012
+            if "plate" in obj:  # fingertips inside the plate by its leading rim: push the rim from within
+                lead = radius - 0.03
+                start = np.append(ctr[:2] + u[:2] * lead, hi[2] + 0.08)
+                low_z = lo[2] + 0.0175
+            else:  # from behind the object
+                lead = -(radius + 0.03)
+                start = np.append(ctr[:2] + u[:2] * lead, hi[2] + 0.08)
+                low_z = lo[2] + 0.012
+            yield from self.move(start + self.jitter(), yaw, tol=0.012, max_steps=100)
+            start[2] = low_z
             yield from self.move(start, yaw, tol=0.01, max_steps=50, speed=0.4)
-            end = np.append(spot[:2] - u[:2] * (radius + 0.01), start[2])
+            end = np.append(spot[:2] + u[:2] * (lead + 0.01 * np.sign(lead)), start[2])
             yield from self.move(end, yaw, tol=0.008, max_steps=120, speed=0.3,
                                  until=lambda: s.pred("on", obj, target))
             yield from self.move(s.eef() - u * 0.03 + np.array([0, 0, 0.08]), yaw, tol=0.02, max_steps=30)
