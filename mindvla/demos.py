@@ -124,16 +124,15 @@ def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
     return success, len(actions), arrays, ep_info
 
 
-def _env_args(env: Any, suite: str, task: str, image_size: int, obs: dict[str, Any],
-              occlusion: float | None) -> dict[str, Any]:
+def _env_args(env: Any, suite: str, task: str, obs: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
+    image_size = settings["image_size"]
     # env_name / type / env_kwargs: the keys robomimic-style readers expect (type 1 = robosuite, 2 = gym)
     args: dict[str, Any] = {
         "env_name": task, "type": 2 if suite.startswith("metaworld") else 1,
         "env_kwargs": {"suite": suite, "task": task, "camera_heights": image_size, "camera_widths": image_size},
-        "suite": suite, "task": task, "image_size": image_size,
+        "suite": suite, "task": task, **settings,
         "camera_names": getattr(env, "camera_names", {}), "action_dim": int(env.action_dim),
         "max_steps": int(env.max_steps), "instance_names": {str(k): v for k, v in env.instance_names.items()},
-        "occlusion": occlusion,
     }
     if "camera_K" in obs:
         args["camera_K"] = np.asarray(obs["camera_K"]).tolist()
@@ -150,8 +149,10 @@ def task_path(out_dir: str | Path, task: str) -> Path:
     return Path(out_dir) / f"{task}.hdf5"
 
 
-def _finished(path: Path, per_task: int) -> TaskReport | None:
-    """The report row of a finished task file, or None when it must be (re)recorded."""
+def _finished(path: Path, per_task: int, settings: dict[str, Any]) -> TaskReport | None:
+    """The report row of a finished task file, or None when it must be (re)recorded.
+
+    A file recorded with other ``settings`` (image size, depth/segmentation, occlusion) is an error."""
     if not path.exists():
         return None
     try:
@@ -161,6 +162,11 @@ def _finished(path: Path, per_task: int) -> TaskReport | None:
             lengths = [f.length(d) for d in f.demo_names()]
     except DemoFileError:
         return None
+    for key, want in settings.items():
+        have = env_args.get(key, want)
+        if have != want:
+            raise UsageError(f"{path}: recorded with {key}={have}, this run asks for {key}={want}; "
+                             f"use another --out directory or remove the file")
     attempts = int(attrs.get("mindvla_attempts", n))
     done = n >= per_task or attempts >= int(attrs.get("mindvla_max_attempts", attempts + 1))
     if not done:
@@ -176,13 +182,15 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
                 noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
                 max_steps: int | None = None, progress: bool | None = None, queue: Any = None) -> TaskReport:
     """Record one task (see the module docstring); ``queue`` receives one item per finished attempt."""
-    from mindvla.sims import make_env, make_expert
+    from mindvla.sims import make_env, make_expert, resolve_task
 
     t0 = time.perf_counter()
+    task = resolve_task(suite, task)
     table_mode = not cameras
     path = task_path(out_dir, task) if out_dir is not None and not table_mode else None
+    settings = {"image_size": image_size, "with_depth_seg": bool(with_depth_seg), "occlusion": occlusion}
     if path is not None:
-        row = _finished(path, per_task)
+        row = _finished(path, per_task, settings)
         if row is not None:
             if queue is not None:
                 queue.put(("skip", task))
@@ -215,8 +223,7 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
             if keep and path is not None:
                 if writer is None:
                     writer = DemoWriter(path, language=env.language, problem_name=env.task,
-                                        env_args=_env_args(env, suite, env.task, image_size, info["first_obs"],
-                                                           occlusion),
+                                        env_args=_env_args(env, suite, env.task, info["first_obs"], settings),
                                         bddl=_bddl(env))
                 demo_attrs: dict[str, Any] = {"init_state": attempt, "seed": ep_seed}
                 if info["occluded_fraction"] is not None:

@@ -11,6 +11,7 @@ import pytest
 
 from mindvla.data.hdf5 import DemoFile
 from mindvla.demos import record_demos, task_path
+from mindvla.errors import UsageError
 
 pytestmark = pytest.mark.sim
 TASK = "drawer-close-v3"
@@ -63,8 +64,13 @@ def test_second_run_skips_finished_task(recorded):
     out, _ = recorded
     path = task_path(out, TASK)
     mtime = path.stat().st_mtime_ns
-    report = record_demos("metaworld_mt10", TASK, per_task=2, out_dir=out, image_size=48, progress=False)
+    report = record_demos("metaworld_mt10", TASK, per_task=2, out_dir=out, image_size=48, with_depth_seg=True,
+                          progress=False)
     assert report.rows[0].skipped and report.rows[0].kept == 2
+    assert path.stat().st_mtime_ns == mtime
+    with pytest.raises(UsageError, match="image_size=48"):  # same dir, other settings: refused
+        record_demos("metaworld_mt10", TASK, per_task=2, out_dir=out, image_size=64, with_depth_seg=True,
+                     progress=False)
     assert path.stat().st_mtime_ns == mtime
 
 
