@@ -125,12 +125,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     if args.checkpoint and not args.run:
         raise UsageError("--checkpoint needs --run")
-    if args.run and args.checkpoint:
-        from mindvla.policy import load_policy
-
-        policy = load_policy(args.run, device=args.device, checkpoint=args.checkpoint, seed=args.seed)
-    else:
-        policy = make_policy(args.run, args.policy, device=args.device)
+    policy = make_policy(args.run, args.policy, device=args.device, checkpoint=args.checkpoint, seed=args.seed)
     out = Path(args.out) if args.out else _default_out(args)
     run_plan(policy, args.suite, part, out, plan_hash=phash, full_plan=plan, shard=(i, n),
              workers=args.workers, videos=args.videos, rrd=args.rrd, image_size=args.image_size,

@@ -128,8 +128,9 @@ class ReplayPolicy:
         return out
 
 
-def make_policy(run: str | None = None, policy: str | None = None, device: str = "cpu") -> Any:
-    """The policy named on the command line: ``--run RUN_DIR``, ``expert`` or ``replay:FILE``."""
+def make_policy(run: str | None = None, policy: str | None = None, device: str = "cpu",
+                checkpoint: str | None = None, seed: int = 0) -> Any:
+    """The policy named on the command line: ``--run RUN_DIR [--checkpoint C]``, ``expert`` or ``replay:FILE``."""
     if (run is None) == (policy is None):
         raise UsageError("give exactly one of --run RUN_DIR or --policy expert|replay:FILE")
     if policy == "expert":
@@ -140,10 +141,7 @@ def make_policy(run: str | None = None, policy: str | None = None, device: str =
         return ReplayPolicy(policy[len("replay:"):])
     from mindvla.policy import load_policy
 
-    try:
-        return load_policy(run, device=device)
-    except TypeError:
-        return load_policy(run)
+    return load_policy(run, device=device, checkpoint=checkpoint, seed=seed)
 
 
 # ---------------------------------------------------------------- episodes.jsonl
@@ -558,7 +556,8 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
         part = out_dir / EPISODES
 
     ckpt = str(getattr(policy, "checkpoint_hash", None))
-    done = {r["key"]: r for r in read_episodes(out_dir, repair=(world == 1))} if out_dir.exists() else {}
+    _read_jsonl(part, repair=True)  # cut a half-written last line before appending to this file
+    done = {r["key"]: r for r in read_episodes(out_dir)}
     todo, finished = [], []
     for e in entries:
         r = done.get(entry_key(e))
