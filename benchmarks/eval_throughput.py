@@ -8,7 +8,9 @@ The serial loop is how the public LIBERO evaluation scripts do it: one env, rebu
 one policy call per step with batch 1, rendering every step. Both run the same plan entries (same init
 states and seeds) in one invocation, so the ratio is measured on the same machine at the same time.
 Cameras are rendered in both even for the expert (``needs_images``), so the simulator work is the same.
-"Policy share" is the fraction of wall time spent inside ``policy.act`` (for the expert: the expert's
+The speed-up is per simulated step (a stochastic policy samples differently in batch 1 and batched,
+so episodes may end at other steps); the wall-time ratio is reported too. "Policy share" is the
+fraction of wall time spent inside ``policy.act`` (for the expert: the expert's
 action; in the harness the expert runs inside the workers, so its share there is the main-process side).
 """
 
@@ -141,7 +143,10 @@ def main(argv: list[str] | None = None) -> int:
     out = {
         "suite": args.suite, "tasks": args.tasks, "episodes": len(entries), "workers": args.workers,
         "policy": args.run or "expert", "image_size": args.image_size,
-        "serial": figures(s), "harness": figures(h), "speedup": round(s["wall_s"] / h["wall_s"], 2),
+        "serial": figures(s), "harness": figures(h),
+        # per simulated step: a stochastic policy may end episodes at other steps in the two runs
+        "speedup": round((h["steps"] / h["wall_s"]) / (s["steps"] / s["wall_s"]), 2),
+        "wall_ratio": round(s["wall_s"] / h["wall_s"], 2),
         "same_outcomes": s["results"] == h["results"],
     }
     if args.json:
@@ -152,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
             r = out[k]
             print(f"  {k:8s} {r['wall_s']:8.2f} s  {r['steps_per_s']:7.1f} steps/s  "
                   f"policy {100 * r['policy_share']:.1f}%")
-        print(f"  speed-up {out['speedup']:.2f}x; same outcomes: {out['same_outcomes']}")
+        print(f"  speed-up {out['speedup']:.2f}x per step ({out['wall_ratio']:.2f}x wall); "
+              f"same outcomes: {out['same_outcomes']}")
     return 0
 
 

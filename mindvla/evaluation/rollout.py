@@ -227,6 +227,16 @@ def _occluded(info: dict[str, Any]) -> float | None:
     return None
 
 
+class _GoalView:
+    """An env seen with another BDDL goal: the LIBERO expert plans from ``env.goal`` (chain subtasks)."""
+
+    def __init__(self, env: Any, goal: list[list[str]]):
+        self._env, self.goal = env, goal
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+
 class EpisodeRunner:
     """Simulator side of the harness: runs episodes step by step for one slot (in a worker or inline)."""
 
@@ -279,16 +289,13 @@ class EpisodeRunner:
         return obs
 
     def _new_expert(self, obs: dict[str, Any]) -> None:
+        """The scripted expert for the episode (chains: for the current subtask's BDDL goal), seeded
+        from the plan entry so that resumed and sharded runs act the same."""
         from mindvla.sims import make_expert
 
-        if self.suite == "chains":
-            try:
-                self.expert = make_expert(self.env, task=self.entry["subtasks"][self.sub])
-            except TypeError:
-                raise UsageError("--policy expert: the LIBERO experts cannot follow chain subtasks") from None
-        else:
-            self.expert = make_expert(self.env)
-        self.expert.reset(obs)
+        env = _GoalView(self.env, goal_of(self.entry["subtasks"][self.sub])) if self.suite == "chains" else self.env
+        self.expert = make_expert(env)
+        self.expert.reset(obs, seed=int(self.entry["seed"]) + self.sub)
 
     # -- episode protocol
     def start(self, entry: dict[str, Any], video: bool = False, rrd: bool = False) -> dict[str, Any]:
