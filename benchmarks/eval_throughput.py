@@ -71,9 +71,11 @@ def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_si
         for _ in range(e["wait_steps"]):
             obs, *_ = env.step(_noop(env.action_dim))
         expert = None
-        if needs_expert:
-            expert = make_expert(env)
-            expert.reset(obs)
+        if needs_expert:  # seeded from the plan entry, as in the harness
+            from mindvla.evaluation.rollout import _GoalView
+
+            expert = make_expert(_GoalView(env, goal_of(e["subtasks"][0])) if suite == "chains" else env)
+            expert.reset(obs, seed=int(e["seed"]))
         policy.reset(1)
         ok, t = False, 0
         sub = 0
