@@ -514,7 +514,10 @@ def _check_dims(policy: Any, suite: str, dims: dict[str, int | None]) -> None:
         if want is not None and have is not None and int(have) != int(want):
             bad.append(f"{name} {have} but {suite} has {name} {want}")
     if bad:
-        raise EvalError(f"checkpoint {getattr(policy, 'checkpoint_hash', '?')}: " + "; ".join(bad))
+        who = f"checkpoint {str(getattr(policy, 'checkpoint_hash', '?'))[:12]}"
+        if getattr(policy, "run_dir", None) is not None:
+            who = f"{policy.run_dir} ({who})"
+        raise EvalError(f"{who}: " + "; ".join(bad) + " (the policy does not fit the suite)")
 
 
 def _rates_text(records: list[dict[str, Any]], suite: str) -> str:
