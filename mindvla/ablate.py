@@ -15,6 +15,8 @@ Layout of ``OUT``::
 
 Every variant is ``make_config(preset, variant, overrides)``: same backbone, object queries, seed,
 base objective (L_act, L_pred, L_dyn) and optimiser; only the switches in ``config.VARIANTS`` differ.
+Every variant, A0 included, reads the same demos and supervision dir (L_dyn's dynamic-region masks
+come from it), so the base objective sees identical targets everywhere.
 With the same ``train.seed`` and one architecture the variants also start from identical weights;
 ``--init CKPT`` starts every one from a given checkpoint instead. Resuming skips trained variants
 (last checkpoint at ``train.steps``) and finished episodes (``episodes.jsonl``); an interrupted run

@@ -538,6 +538,9 @@ def probe_layerwise(runs: Sequence[str | Path], suite: str, demos: str | Path, s
             raise ProbeError("probing several runs needs --out DIR")
         out = Path(runs[0]) / "probe" / suite
     out = Path(out)
+    # a parent dir holding <suite>/ (demos/, supervision/ of several suites) resolves to the suite's dir
+    demos = Path(demos) / suite if (Path(demos) / suite).is_dir() else Path(demos)
+    supervision = Path(supervision) / suite if (Path(supervision) / suite).is_dir() else Path(supervision)
     labels = run_labels(runs)
     rows: list[dict[str, Any]] = []
     folds: list[dict[str, Any]] = []
