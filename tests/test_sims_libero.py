@@ -129,3 +129,24 @@ def test_goal_predicates_of_every_libero_goal_task_in_one_scene(goal_env):
     assert goal_env.observe()["language"] == "turn on the stove"
     goal_env.reset(0)
     assert not goal_env.eval_predicate(["Turnon", "flat_stove_1"])
+
+
+def test_occluder_hides_requested_fraction():
+    env = LiberoEnv("libero_object", 0, cameras=False, occlusion=0.3)
+    try:
+        obs = env.reset(0)
+        assert abs(obs["occluded_fraction"] - 0.3) <= 0.05
+        # independent check from the segmentation: target pixels with / without the box
+        ids = {n: i for i, n in env.instance_names.items()}
+        tgt = ids[env.occlusion_target]
+        assert env.occlusion_target == "alphabet_soup_1"
+        seen = int((env.segmentation() == tgt).sum())
+        n0 = env.occlusion_info.target_pixels
+        assert abs(1 - seen / n0 - 0.3) <= 0.05
+        assert (env.segmentation() == ids["mindvla_occluder"]).any()
+        _, _, _, info = env.step(np.zeros(7))
+        assert info["occluder_contact"] is False
+    finally:
+        env.close()
+    with pytest.raises(SimError, match="single target"):
+        LiberoEnv("libero_10", 0, cameras=False, occlusion=0.3)

@@ -12,7 +12,7 @@ instead of robosuite's camera observables, so ``cameras=False`` renders nothing 
     agentview_depth   [H, W] float32   metric z-depth (m)
     agentview_seg     [H, W] int32     instance id; ``env.instance_names[id]`` is the BDDL name
                                        ("akita_black_bowl_1", "wooden_cabinet_1", ...), robot parts
-                                       robot parts ("OnTheGroundPanda0", "PandaGripper0", ...),
+                                       ("OnTheGroundPanda0", "PandaGripper0", ...),
                                        "table" (the table, also its fixture name in some scenes),
                                        "arena" (floor, walls); 0 = background
     object_poses      name -> [7]      world position + quaternion (w, x, y, z) of every BDDL object
@@ -23,6 +23,13 @@ Chains (CALVIN-style) in the LIBERO-Goal scene: the ten ``libero_goal`` BDDL fil
 fixtures, objects, regions and initial placement (they differ only in language and goal), so one env
 built from ``CHAIN_SCENE_TASK`` evaluates every libero_goal goal: ``env.check_predicates(
 goal_predicates("libero_goal", t))`` and ``env.set_language(...)``.
+
+Occlusion variant (``occlusion=F``, tasks with one target, see ``occlusion_target``): a static box from
+``mindvla.sims.occlusion`` is compiled into the model (robosuite XML processor) and placed at every
+reset so that F +- 0.05 of the target's agentview pixels are hidden (measured from the segmentation);
+obs carry ``occluded_fraction``, step infos ``occluder_contact`` (arm or gripper touches the box).
+
+``env.cameras`` / ``env.depth_seg`` may be switched off after construction for fast stepping.
 """
 
 from __future__ import annotations
@@ -128,6 +135,27 @@ def goal_predicates(suite: str, task: int | str) -> list[list[str]]:
     return [list(p) for p in _parsed(bddl_path(suite, task))["goal_state"]]
 
 
+def occlusion_target(suite: str, task: int | str) -> str:
+    """The single object the instruction is about (occlusion variant); SimError when there is none.
+
+    Tasks whose BDDL goal is one predicate: (On|In obj X) -> obj; (Open|Close|Turnon|Turnoff X) -> the
+    fixture X belongs to.
+    """
+    goal = goal_predicates(suite, task)
+    if len(goal) != 1:
+        raise SimError(f"occlusion needs a task with a single target object; {suite} task "
+                       f"{task_names(suite)[resolve_task(suite, task)]} has {len(goal)} goal predicates")
+    pred = goal[0]
+    parsed = _parsed(bddl_path(suite, task))
+    names = [n for group in ("objects", "fixtures") for v in parsed[group].values() for n in v]
+    if pred[0] in ("on", "in"):
+        return pred[1]
+    for n in sorted(names, key=len, reverse=True):  # region "wooden_cabinet_1_middle_region" -> fixture
+        if pred[1] == n or pred[1].startswith(n + "_"):
+            return n
+    raise SimError(f"cannot tell the target object of goal {pred} in {suite}")
+
+
 class LiberoEnv(SimEnv):
     """One LIBERO task; built once, episodes restart from the benchmark's init states."""
 
@@ -150,7 +178,12 @@ class LiberoEnv(SimEnv):
         from libero.libero.envs import OffScreenRenderEnv  # noqa: F401  (registers problem classes)
         from libero.libero.envs.env_wrapper import ControlEnv
 
-        if cameras or depth_seg:
+        self.occlusion_target = None
+        if occlusion is not None:
+            if not 0.0 < occlusion < 1.0:
+                raise SimError(f"occlusion fraction must be in (0, 1), got {occlusion}")
+            self.occlusion_target = occlusion_target(suite, self.task_index)
+        if cameras or depth_seg or occlusion is not None:
             from mindvla.sims.render import check_gl
 
             check_gl()
@@ -159,7 +192,12 @@ class LiberoEnv(SimEnv):
                                    camera_widths=image_size, ignore_done=True)
         self.env = self._wrapper.env  # the robosuite / BDDL problem env
         self.env.seed(seed)
-        self._wrapper.reset()  # builds the model once
+        self.occlusion_info = None
+        if occlusion is not None:
+            from mindvla.sims import occlusion as occ
+
+            self.env.set_xml_processor(occ.inject_occluder)  # applied when the model is (re)compiled
+        self._wrapper.reset()  # builds the model once (with the occluder if requested)
         self.env.hard_reset = False  # later resets keep the compiled model
         self._renderer = None
         self._setup_render()
@@ -189,10 +227,21 @@ class LiberoEnv(SimEnv):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-        if self.cameras or self.depth_seg:
+        if self.cameras or self.depth_seg or self.occlusion is not None:
             from mindvla.sims.render import CameraRenderer
 
             self._renderer = CameraRenderer(mj_model, self.image_size, self.image_size)
+        self._occluder = None
+        if self.occlusion is not None:
+            from mindvla.sims import occlusion as occ
+
+            self._occluder = occ.Occluder.find(mj_model)
+            body_names = [mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_BODY, int(b)) or ""
+                          for b in mj_model.geom_bodyid]
+            self._arm_geoms = np.array([g for g, n in enumerate(body_names)
+                                        if n.startswith(("robot0_", "gripper0_"))], int)
+            root = int(mj_model.body_rootid[self.env.obj_body_id[self.occlusion_target]])
+            self._target_geoms = np.flatnonzero(mj_model.body_rootid[mj_model.geom_bodyid] == root)
 
     def object_names(self) -> list[str]:
         """BDDL objects and fixtures (with a body) of this task."""
@@ -204,6 +253,13 @@ class LiberoEnv(SimEnv):
         self.env.seed(seed)
         self._wrapper.reset()
         self.set_state(self._init_states[init_state % len(self._init_states)])
+        if self._occluder is not None:
+            from mindvla.sims import occlusion as occ
+
+            m, d = self.sim.model._model, self.sim.data._data
+            self.occlusion_info = occ.place_occluder(m, d, self._occluder, "agentview", self._target_geoms,
+                                                     self.occlusion, self._renderer)
+            self.sim.forward()
         self.t = 0
         return self.observe()
 
@@ -219,7 +275,13 @@ class LiberoEnv(SimEnv):
         _, reward, _, info = self.env.step(a)
         self.t += 1
         ok = self.success()
-        return self.observe(), float(reward), ok, dict(info, t=self.t)
+        info = dict(info, t=self.t)
+        if self._occluder is not None:
+            from mindvla.sims import occlusion as occ
+
+            info["occluder_contact"] = occ.occluder_contact(self.sim.model._model, self.sim.data._data,
+                                                            self._occluder.geom_ids, self._arm_geoms)
+        return self.observe(), float(reward), ok, info
 
     def success(self) -> bool:
         return bool(self.env._check_success())
@@ -266,6 +328,8 @@ class LiberoEnv(SimEnv):
         obs: dict[str, Any] = self.robot_state()
         obs["state"] = np.concatenate([obs["ee_states"], obs["gripper_states"]]).astype(np.float32)
         obs["language"] = self.language
+        if self.occlusion_info is not None:
+            obs["occluded_fraction"] = self.occlusion_info.fraction
         data = self.sim.data._data
         if self.cameras:
             obs["agentview_rgb"] = self._renderer.rgb(data, "agentview")
