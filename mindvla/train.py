@@ -22,6 +22,7 @@ import math
 import os
 import random
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -311,14 +312,35 @@ def _loop(cfg: C.Config, data: WindowDataset, model: nn.Module, opt: torch.optim
         metrics = runs.MetricsWriter(run_dir / "metrics.csv")
         metrics.truncate_after(start)
     end = min(t.steps, stop_at) if stop_at is not None else t.steps
-    use_bf16 = t.bf16 and dev.type == "cuda"
     model.train()
     last = runs.latest_checkpoint(run_dir) if rank == 0 else None
     bar = tqdm(range(start, end), initial=start, total=t.steps, desc="train", unit="step",
                disable=None if rank == 0 else True, dynamic_ncols=True)
+    # batches are a pure function of the step, so threads can build the next ones while this one trains
+    ahead = max(1, t.num_workers)
+    pool = ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="batches")
+    pending = {s: pool.submit(data.batch_for_step, s, t.batch_size, t.seed, rank, world)
+               for s in range(start, min(end, start + ahead))}
+    try:
+        last = _steps(cfg, data, model, objective, opt, sched, run_dir, dev, bar, pool, pending, ahead, end,
+                      rank, world, metrics, last)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    bar.close()
+    return last if last is not None else runs.checkpoint_dir(run_dir, end)
+
+
+def _steps(cfg: C.Config, data: WindowDataset, model: nn.Module, objective: nn.Module,
+           opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LambdaLR, run_dir: Path,
+           dev: torch.device, bar: Any, pool: ThreadPoolExecutor, pending: dict[int, Any], ahead: int, end: int,
+           rank: int, world: int, metrics: runs.MetricsWriter | None, last: Path | None) -> Path | None:
+    t = cfg.train
+    use_bf16 = t.bf16 and dev.type == "cuda"
     for step in bar:
         t0 = time.perf_counter()
-        batch = _to(data.batch_for_step(step, t.batch_size, t.seed, rank, world), dev)
+        batch = _to(pending.pop(step).result(), dev)
+        if step + ahead < end:
+            pending[step + ahead] = pool.submit(data.batch_for_step, step + ahead, t.batch_size, t.seed, rank, world)
         torch.manual_seed(step_seed(t.seed, step, rank))
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=use_bf16):
             losses = objective(batch)
@@ -349,8 +371,7 @@ def _loop(cfg: C.Config, data: WindowDataset, model: nn.Module, opt: torch.optim
                 last = _save(run_dir, done, model, opt, sched, data, t.batch_size, world)
             if world > 1:
                 dist.barrier()
-    bar.close()
-    return last if last is not None else runs.checkpoint_dir(run_dir, end)
+    return last
 
 
 def _save(run_dir: Path, step: int, model: nn.Module, opt: torch.optim.Optimizer,
