@@ -285,7 +285,9 @@ def from_dict(data: dict[str, Any], source: str = "config") -> Config:
     """Inverse of to_dict; unknown keys are an error naming ``source``."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a JSON object")
-    cfg = Config()
+    # keys the file leaves out take the values of its preset (a paper config.json stays paper-sized)
+    preset = data.get("preset", "tiny")
+    cfg = PRESETS[preset]() if isinstance(preset, str) and preset in PRESETS else Config()
     for key, value in data.items():
         if key in ("model", "objective", "train"):
             if not isinstance(value, dict):

@@ -91,3 +91,11 @@ def test_bad_config_files(tmp_path):
     (tmp_path / "key.json").write_text(json.dumps({"model": {"n_layers": 3}}))
     with pytest.raises(C.ConfigError, match=r"key.json: unknown config key 'model.n_layers'"):
         C.load_config(tmp_path / "key.json")
+
+
+def test_missing_keys_take_the_files_preset(tmp_path):
+    data = C.to_dict(C.make_config("paper"))
+    del data["model"]["n_embd"], data["train"]["lr"]
+    (tmp_path / "c.json").write_text(json.dumps(data))
+    back = C.load_config(tmp_path / "c.json")
+    assert back.model.n_embd == 1024 and back.train.lr == C.make_config("paper").train.lr
