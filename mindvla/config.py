@@ -98,7 +98,7 @@ class TrainConfig:
     checkpoint_every: int = 500  # steps between checkpoints (and always at the end)
     log_every: int = 10  # steps between metrics.csv rows
     seed: int = 0  # seeds torch, numpy and the data order
-    num_workers: int = 0  # DataLoader workers
+    num_workers: int = 0  # threads that build the next batches while a step trains (at least 1)
     augment: bool = True  # random-shift augmentation of the images
     bf16: bool = True  # bf16 autocast on GPU (ignored on CPU)
     threads: int = 0  # torch CPU threads (0 = torch default)
