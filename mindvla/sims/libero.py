@@ -356,3 +356,53 @@ class LiberoEnv(SimEnv):
         if getattr(self, "_wrapper", None) is not None:
             self._wrapper.env.close()
             self._wrapper = None
+
+
+def rebuild(env: LiberoEnv) -> None:
+    """Recompile the model (what ``reset()`` of plain LIBERO does every episode); for comparison."""
+    env.env.hard_reset = True
+    env._wrapper.reset()
+    env.env.hard_reset = False
+    env._setup_render()
+
+
+def measure_speed(suite: str = "libero_object", task: int | str = 0, steps: int = 100,
+                  episodes: int = 3) -> dict[str, float]:
+    """Serial steps/s with cameras (two RGB views at 128^2) and without, and the cost of an episode
+    start by ``set_init_state`` reuse vs by rebuilding the model. Wall-clock seconds, one process."""
+    import time
+
+    out: dict[str, float] = {}
+    for cams in (False, True):
+        t0 = time.perf_counter()
+        env = LiberoEnv(suite, task, cameras=cams)
+        out[f"build_s_cameras_{int(cams)}"] = time.perf_counter() - t0
+        env.reset(0)
+        a = np.zeros(7)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            env.step(a)
+        out[f"steps_per_s_cameras_{int(cams)}"] = steps / (time.perf_counter() - t0)
+        if not cams:
+            t0 = time.perf_counter()
+            for k in range(episodes):
+                env.reset(k)
+            out["episode_start_s_reuse"] = (time.perf_counter() - t0) / episodes
+            t0 = time.perf_counter()
+            for k in range(episodes):
+                rebuild(env)
+                env.reset(k)
+            out["episode_start_s_rebuild"] = (time.perf_counter() - t0) / episodes
+        env.close()
+    return out
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    args = sys.argv[1:]
+    res = measure_speed(*(args[:1] or ["libero_object"]), *(args[1:2] or [0]))
+    res["load_average_1min"] = os.getloadavg()[0]
+    res["cpus"] = os.cpu_count() or 0
+    print(json.dumps({k: round(v, 3) for k, v in res.items()}))
