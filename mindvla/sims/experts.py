@@ -26,6 +26,7 @@ import numpy as np
 POS_SCALE = 0.05  # metres per unit OSC position action (controller output_max)
 ROT_SCALE = 0.5  # radians per unit OSC rotation action
 OPEN, CLOSE = -1.0, 1.0
+SETTLE_STEPS = 30  # steps to wait after the plan for the goal to hold (objects settling) before giving up
 
 
 @dataclass
@@ -204,6 +205,7 @@ class LiberoExpert:
         self.c0 = self.R0.T @ self.s.finger_axis()  # closing axis in the gripper frame
         self.grip = OPEN
         self.done = self.failed = False
+        self._idle = 0
         self._gen = self._plan()
 
     def act(self, obs: dict[str, Any] | None = None) -> np.ndarray:
@@ -212,7 +214,10 @@ class LiberoExpert:
         try:
             return next(self._gen)
         except StopIteration:
-            self.done = True
+            self.done = True  # plan finished: hold still; give up if the goal does not hold after SETTLE
+            self._idle += 1
+            if self._idle > SETTLE_STEPS and not self.env.success():
+                self.failed = True
             return self._hold()
 
     def _hold(self) -> np.ndarray:
@@ -684,7 +689,7 @@ def run_episode(env: Any, expert: LiberoExpert, init_state: int, seed: int,
         if ok:
             # a few steps more so the state is stable, then stop
             return True, t + 1
-        if expert.done or expert.failed:
+        if expert.failed:
             return bool(env.success()), t + 1
     return bool(env.success()), cap
 
