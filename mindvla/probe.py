@@ -12,8 +12,9 @@ Protocol, per run and per layer (each model frozen, eval mode):
   supervision cache, each teacher layer L2-normalised, flattened to ``[J * D]``; one target id is one
   object (ids are geometry hashes, so tasks naming the same object share it);
 - K-fold leave-one-object-out over the K target objects: a ridge probe (closed form) fitted on the
-  frames of K-1 objects predicts the descriptor of the held-out object's frames. The ridge strength is
-  ``lambda = alpha * trace(G) / d`` (``G`` the centred Gram matrix of the training features) with
+  frames of K-1 objects (each object weighing the same) predicts the descriptor of the held-out
+  object's frames. The ridge strength is ``lambda = alpha * trace(G) / d`` (``G`` the centred Gram
+  matrix of the training features) with
   ``alpha`` picked from ``ALPHAS`` by an inner cross-validation on the K-1 training objects only
   (``INNER_FOLDS`` = 3 held-out groups of objects; criterion: the inner decodability), or fixed with
   ``alpha=``. The linear algebra runs in torch float64 on ``device`` (one eigendecomposition of the
@@ -76,11 +77,14 @@ def leave_one_object_out(n_objects: int) -> list[Fold]:
 
 # ---------------------------------------------------------------- ridge over object groups
 #
-# The regression target is constant per object (every frame of object k has descriptor y_k), so with
-# per-object feature sums s_k and Gram matrices, the centred cross-covariance is C_xy = A @ Y_obj with
-# A = [s_k - n_k mu] (d x K_tr), and a ridge prediction is B @ Y_obj + mean_y with B = X_c (G + lam)^-1 A.
-# Centred by the training objects' mean c, it is Bt @ (Y_tr - c) with Bt = B + (w - 1/K_tr), w_k = n_k / n
-# (rows of B sum to 0). Every cosine then needs only the K x K descriptor Gram matrix: no D-sized product.
+# Each training object weighs the same in the fit (its frames weighted 1 / n_k), so the intercept is the
+# training objects' mean descriptor c, the centre the scores use, and a probe that ignores its features
+# scores exactly 0. The regression target is constant per object (every frame of object k has
+# descriptor y_k): with per-object feature means m_k and Gram matrices, the centred weighted Gram is
+# G = sum_k X_k^T X_k / n_k - K_tr mu mu^T (mu = mean of the m_k) and the cross-covariance is
+# A @ Y_obj with A = [m_k - mu] (d x K_tr). A centred prediction is B @ (Y_tr - c) with
+# B = (X - mu) (G + lam I)^-1 A (rows of B sum to 0), so every cosine needs only the K x K descriptor
+# Gram matrix: no D-sized product.
 
 
 class _GroupStats:
@@ -92,17 +96,17 @@ class _GroupStats:
         X = torch.as_tensor(np.asarray(X), dtype=torch.float64, device=device)  # [N, d]
         lab = torch.as_tensor(labels, device=device)
         self.X, self.labels, self.d = X, labels, X.shape[1]
-        self.n = torch.bincount(lab, minlength=n_objects).to(torch.float64)  # [K]
-        self.s = torch.zeros(n_objects, self.d, dtype=torch.float64, device=device).index_add_(0, lab, X)  # [K, d]
-        self.g = torch.stack([X[lab == k].T @ X[lab == k] for k in range(n_objects)])  # [K, d, d]
+        n = torch.bincount(lab, minlength=n_objects).to(torch.float64).clamp(min=1)  # [K]
+        s = torch.zeros(n_objects, self.d, dtype=torch.float64, device=device).index_add_(0, lab, X)
+        self.m = s / n[:, None]  # [K, d] per-object feature means
+        self.g = torch.stack([X[lab == k].T @ X[lab == k] / n[k] for k in range(n_objects)])  # [K, d, d]
 
     def solver(self, objects: Sequence[int]) -> _RidgeSolver:
         idx = list(objects)
-        n = self.n[idx].sum()
-        mu = self.s[idx].sum(0) / n  # [d]
-        G = self.g[idx].sum(0) - n * torch_outer(mu, mu)  # centred Gram [d, d]
-        A = (self.s[idx] - self.n[idx, None] * mu).T  # [d, K_tr]
-        return _RidgeSolver(G, A, mu, self.n[idx] / n)
+        mu = self.m[idx].mean(0)  # [d]
+        G = self.g[idx].sum(0) - len(idx) * torch_outer(mu, mu)  # centred, object-weighted Gram [d, d]
+        A = (self.m[idx] - mu).T  # [d, K_tr]
+        return _RidgeSolver(G, A, mu)
 
 
 def torch_outer(a: Any, b: Any) -> Any:
@@ -112,7 +116,7 @@ def torch_outer(a: Any, b: Any) -> Any:
 class _RidgeSolver:
     """Closed-form ridge (targets constant per object) for every alpha from one eigendecomposition."""
 
-    def __init__(self, G: Any, A: Any, mu: Any, weights: Any):
+    def __init__(self, G: Any, A: Any, mu: Any):
         import torch
 
         evals, V = torch.linalg.eigh(G)
@@ -120,14 +124,12 @@ class _RidgeSolver:
         self.V = V  # [d, d]
         self.VtA = V.T @ A  # [d, K_tr]
         self.mu = mu
-        self.weights = weights  # [K_tr] frame share of each training object
         self.scale = max(float(self.evals.sum()) / len(self.evals), 1e-12)  # trace(G)/d
 
     def centred_coefs(self, X: Any, alphas: Sequence[float]) -> list[Any]:
-        """Per alpha ``[N, K_tr]`` coefficients Bt: the prediction centred by c is ``Bt @ (Y_tr - c)``."""
+        """Per alpha ``[N, K_tr]`` coefficients B: the prediction centred by c is ``B @ (Y_tr - c)``."""
         Z = (X - self.mu) @ self.V  # [N, d]
-        shift = self.weights - 1.0 / len(self.weights)
-        return [(Z / (self.evals + a * self.scale)) @ self.VtA + shift for a in alphas]
+        return [(Z / (self.evals + a * self.scale)) @ self.VtA for a in alphas]
 
 
 def _centred_gram(YY: Any, train_objects: Sequence[int]) -> Any:

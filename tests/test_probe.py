@@ -49,16 +49,24 @@ def test_object_space_scores_equal_an_explicit_ridge():
     labels = np.repeat(np.arange(K), [5, 7, 6, 9, 4, 8])
     X = rng.normal(size=(len(labels), d)) + rng.normal(size=(K, d))[labels]
     r = probe_layer(X, labels, Y, alpha=lam_rel)
+    n_k = np.bincount(labels)
     for fold, row in zip(leave_one_object_out(K), r.folds):
         tr = np.isin(labels, fold.train_objects)
-        Xt, Yt = X[tr], Y[labels[tr]]
-        mx, my = Xt.mean(0), Yt.mean(0)
-        G = (Xt - mx).T @ (Xt - mx)
-        W = np.linalg.solve(G + lam_rel * np.trace(G) / d * np.eye(d), (Xt - mx).T @ (Yt - my))
+        Xt, Yt, w = X[tr], Y[labels[tr]], 1.0 / n_k[labels[tr]]  # each object weighs the same
+        mx, my = (w[:, None] * Xt).sum(0) / w.sum(), (w[:, None] * Yt).sum(0) / w.sum()
+        G = (w[:, None] * (Xt - mx)).T @ (Xt - mx)
+        W = np.linalg.solve(G + lam_rel * np.trace(G) / d * np.eye(d), (w[:, None] * (Xt - mx)).T @ (Yt - my))
         pred = (X[labels == fold.held_out] - mx) @ W + my
         dec, ret = score_fold(pred, Y, fold.held_out, fold.train_objects)
         assert row["decodability"] == pytest.approx(dec, abs=1e-8)
         assert row["retrieval"] == pytest.approx(ret, abs=1e-12)
+
+
+def test_features_without_information_score_zero():
+    _, Y, labels, d = _objects(6)
+    labels = np.concatenate([labels, np.zeros(30, int)])  # unequal frame counts
+    r = probe_layer(np.ones((len(labels), d)), labels, Y, alpha=1.0)
+    assert r.decodability == 0.0 and r.retrieval <= 0.1
 
 
 def test_too_few_objects_is_an_error():
