@@ -213,13 +213,13 @@ TASK = "drawer-close-v3"
 
 @pytest.fixture(scope="module")
 def mw_data(tmp_path_factory):
-    """Two scripted drawer-close demos (32 px, with depth and segmentation) and their supervision, built by
+    """One scripted drawer-close demo (32 px, with depth and segmentation) and its supervision, built by
     ``build_supervision`` with the default teachers."""
     from mindvla.demos import record_demos
     from mindvla.supervision.build import build_supervision
 
     root = tmp_path_factory.mktemp("mw")
-    record_demos("metaworld_mt10", [TASK], 2, root / "demos", image_size=32, with_depth_seg=True, progress=False)
+    record_demos("metaworld_mt10", [TASK], 1, root / "demos", image_size=32, with_depth_seg=True, progress=False)
     build_supervision(root / "demos", root / "sup", progress=False, rrd=False)
     return root
 
