@@ -464,21 +464,6 @@ class LiberoExpert:
                                  until=lambda: s.pred("on", obj, target))
             yield from self.move(s.eef() - u * 0.03 + np.array([0, 0, 0.08]), yaw, tol=0.02, max_steps=30)
 
-    def _handle(self, region_or_obj: str) -> tuple[np.ndarray, np.ndarray, int]:
-        """Handle point (world), opening direction (world, unit) and joint id of a drawer / door."""
-        s = self.s
-        if s.is_site(region_or_obj):
-            _, _, body = s.site(region_or_obj)
-        else:
-            body = s.body(region_or_obj)
-        j = s.joint_of(body)
-        jb = int(s.m.jnt_bodyid[j])
-        geoms = s.geoms(jb, subtree=True)
-        names = [s.mj.mj_id2name(s.m, s.mj.mjtObj.mjOBJ_GEOM, g) or "" for g in geoms]
-        lo, hi = s.box(geoms)
-        s.d.xmat[jb].reshape(3, 3) @ s.m.jnt_axis[j]
-        return lo, hi, j if names else j
-
     def open_(self, name: str) -> Iterator[np.ndarray]:
         if "microwave" in name:
             yield from self._door(name, open_=True)
@@ -522,12 +507,7 @@ class LiberoExpert:
             side = np.array([-pull[1], pull[0], 0])  # horizontal, along the face
             if open_:
                 # gripper horizontal, pointing into the drawer face, fingers closing vertically on the bar
-                x_w = np.array([0.0, 0.0, 1.0]) * np.sign((self.R0 @ self.c0)[2] or 1.0)
-                z_w = -pull
-                R_h = np.stack([np.array([0, 0, 1.0]), np.cross(z_w, np.array([0, 0, 1.0])), z_w], axis=1)
-                # map the gripper's own closing axis (c0, local) onto world z
-                R_h = self._frame_with(closing=np.array([0, 0, 1.0]), approach=z_w)
-                del x_w
+                R_h = self._frame_with(closing=np.array([0, 0, 1.0]), approach=-pull)
                 grasp = h + self.jitter(0.3) * np.abs(side) + pull * 0.002
                 self.grip = OPEN
                 pre = grasp + pull * 0.13
