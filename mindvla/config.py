@@ -53,7 +53,7 @@ class ModelConfig:
     dream_dec_depth: int = 1  # future-frame decoder transformer layers
     head_hidden: int = 0  # hidden width of the 2-layer latent / projection heads (0 = n_embd)
     # --- Mind-VLA supervision shapes ---
-    latent_shape: tuple[int, int, int, int] = (3, 4, 7, 7)  # three-view latent [3, C, h, w]; 28² targets are area-pooled
+    latent_shape: tuple[int, int, int, int] = (3, 4, 7, 7)  # three-view latent [3, C, h, w]; targets area-pooled to it
     align_layers: tuple[int, ...] = (3, 6, 9, 11)  # VLA layers whose visual tokens are aligned (L_geo)
     teacher_layers: tuple[int, ...] = (4, 11, 17, 23)  # VGGT layers they are aligned to
     teacher_dim: int = 2048  # VGGT feature width (2 x 1024)
