@@ -236,8 +236,6 @@ class _FrameOracle:
 
 
 @pytest.mark.sim
-@pytest.mark.skipif(os.environ.get("MINDVLA_SLOW_TESTS") != "1" and not os.environ.get("MINDVLA_TEST_DEMOS"),
-                    reason="records LIBERO demos (2-9 min each); set MINDVLA_SLOW_TESTS=1 or MINDVLA_TEST_DEMOS")
 @pytest.mark.parametrize("suite,task,n_targets", [
     ("libero_object", "pick_up_the_alphabet_soup_and_place_it_in_the_basket", 1),
     ("libero_10", "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket", 2)])
