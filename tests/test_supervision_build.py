@@ -6,10 +6,9 @@
   check, BDDL goal match, resume, feature cache, one-line errors.
 * A metaworld demo recorded with ``mindvla.demos.record_demos(..., with_depth_seg=True)``, built with
   sim-mesh (the scene rebuilt from env_args).
-* LIBERO (libero_object, libero_10) demos recorded the same way cost 2-9 minutes each on this machine's
-  CPUs (the LIBERO scene build alone is ~45 s), beyond the test budget: they run only with
-  MINDVLA_SLOW_TESTS=1 (recorded in the test), or with MINDVLA_TEST_DEMOS=DIR holding
-  DIR/<suite>/<task>.hdf5 recorded earlier by ``mindvla demos --with-depth-seg``.
+* LIBERO (libero_object, libero_10) demos recorded the same way, built with sim-mesh (about 2 min for both
+  on 2 idle cores); MINDVLA_TEST_DEMOS=DIR reuses DIR/<suite>/<task>.hdf5 recorded earlier by
+  ``mindvla demos --with-depth-seg``.
 """
 
 from __future__ import annotations
