@@ -350,6 +350,9 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.align_layers {list(m.align_layers)} must lie in [0, {m.n_layer})")
     if len(m.align_layers) != len(m.teacher_layers):
         raise ConfigError("model.align_layers and model.teacher_layers must have the same length")
+    if m.vision == "cnn" and (m.vision_width < 16 or m.vision_width % 16):
+        raise ConfigError(f"model.vision_width must be a positive multiple of 16 (GroupNorm of 8 groups on "
+                          f"width/2), got {m.vision_width}")
     if m.vision not in ("cnn", "mae"):
         raise ConfigError(f"model.vision must be 'cnn' or 'mae', got {m.vision!r}")
     if m.text not in ("small", "clip"):
