@@ -14,8 +14,6 @@ Every stage is resumable: rerunning the command skips what is finished.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 import platform
@@ -152,33 +150,11 @@ def _summary(eval_dir: Path) -> dict[str, Any]:
     return json.loads((eval_dir / "summary.json").read_text())
 
 
-def _cell(summ: dict[str, Any], task: str | None = None) -> str:
-    from mindvla.evaluation.tables import wilson
-
-    tasks = summ.get("tasks", {})
-    if task is None:
-        k = sum(int(t["successes"]) for t in tasks.values())
-        n = sum(int(t["n"]) for t in tasks.values())
-    else:
-        k, n = int(tasks[task]["successes"]), int(tasks[task]["n"])
-    if n == 0:
-        return "–"
-    lo, hi = wilson(k, n)
-    return f"{100 * k / n:.0f}% ({k}/{n}, {100 * lo:.0f}–{100 * hi:.0f})"
-
-
-def learning_table(rows: list[tuple[str, dict[str, Any]]], tasks: list[str]) -> tuple[str, str]:
+def learning_table(rows: list[tuple[str, dict[str, Any]]]) -> tuple[str, str]:
     """Per-task success (n, Wilson 95%) of each policy on the identical episodes: CSV and Markdown."""
-    header = ["policy"] + tasks + ["all"]
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(header)
-    md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for label, summ in rows:
-        cells = [_cell(summ, t) for t in tasks] + [_cell(summ)]
-        w.writerow([label] + cells)
-        md.append("| " + " | ".join([label] + cells) + " |")
-    return buf.getvalue(), "\n".join(md) + "\n"
+    from mindvla.evaluation.tables import layout_tasks, render
+
+    return render(layout_tasks(rows))
 
 
 def _teachers(sup: Path) -> dict[str, str]:
@@ -248,7 +224,7 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
             eval_dir = work / "grid" / "runs" / v / "eval" / suite
             write_tables(eval_dir, read_episodes(eval_dir))
             rows.append((f"{v} (tiny, {scale.train_steps} steps)", _summary(eval_dir)))
-        csv_text, md = learning_table(rows, scale.metaworld_tasks)
+        csv_text, md = learning_table(rows)
         atomic_write_text(out / "metaworld.csv", csv_text)
         atomic_write_text(out / "metaworld.md", md)
         sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task; n, Wilson 95%)", md))
@@ -274,7 +250,7 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         ldir = clock.run(f"train + eval A6 ({ls})", _train_and_eval, scale, ldemos, lsup, run_dir, ls, lplan,
                          scale.libero_train_steps, seed)
         rows = [(f"A6 (tiny, {scale.libero_train_steps} steps)", _summary(ldir))]
-        csv_text, md = learning_table(rows, lt)
+        csv_text, md = learning_table(rows)
         atomic_write_text(out / f"{ls}.md", md)
         sections.append((f"{ls}: {scale.libero_rollouts} rollouts per task (path check, not a result)", md))
         if scale.chains:
