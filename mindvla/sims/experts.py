@@ -57,6 +57,11 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
     return v / n * ang
 
 
+def _proj_max(lo: np.ndarray, hi: np.ndarray, u: np.ndarray) -> float:
+    """Largest projection on direction u of a point of the box [lo, hi]."""
+    return float(np.sum(np.maximum(lo * u, hi * u)))
+
+
 class Scene:
     """Privileged geometry of a LiberoEnv: object boxes, sites, joints, gripper frame."""
 
@@ -229,7 +234,7 @@ class LiberoExpert:
     def _plan(self) -> Iterator[np.ndarray]:
         for _ in range(5):  # let objects settle
             yield self._hold()
-        for pred in self.env.goal:
+        for pred in self._ordered_goal():
             kind, args = pred[0].lower(), pred[1:]
             self.stage = " ".join(pred)
             if kind in ("on", "in"):
@@ -237,6 +242,8 @@ class LiberoExpert:
                 if self.s.pred(kind, obj, target):
                     continue
                 if self._is_drawer(target) and not self.s.pred("open", target):
+                    if self._under_drawer(obj, target):  # the open drawer would cover obj: move it aside first
+                        yield from self.stash(obj, target)
                     yield from self.open_(target)
                 if self._is_door(target) and not self.s.pred("open", self._door_of(target)):
                     yield from self.open_(self._door_of(target))
@@ -263,6 +270,20 @@ class LiberoExpert:
                 self.failed = True
                 return
         self.stage = "done"
+
+    def _ordered_goal(self) -> list[list[str]]:
+        """Goal predicates in execution order: a drawer / door is closed after putting things into it."""
+        goal = [list(p) for p in self.env.goal]
+
+        def into(p: list[str], c: list[str]) -> bool:
+            return len(p) == 3 and p[0].lower() in ("in", "on") and p[2].startswith(c[1])
+
+        late = [c for c in goal if c[0].lower() == "close" and any(into(p, c) for p in goal)]
+        out = [p for p in goal if p not in late]
+        for c in late:
+            last = max(i for i, p in enumerate(out) if into(p, c))
+            out.insert(last + 1, c)
+        return out
 
     def _is_drawer(self, name: str) -> bool:
         if not self.s.is_site(name):
@@ -392,20 +413,22 @@ class LiberoExpert:
         if s.is_site(target):
             pos, size, body = s.site(target)
             xy = pos[:2].copy()
-            if "contain" in target or "heating" in target or self._is_drawer(target):
-                z = pos[2] - size[2] * 0.5 if self._is_drawer(target) else pos[2]
-            else:
-                z = pos[2]
-            return np.append(xy, 0), float(z)
+            if self._is_drawer(target):
+                _, pull, _, _ = self._drawer_geometry(target)
+                mouth = self._drawer_mouth(target)
+                xy = xy + pull[:2] * (mouth - xy @ pull[:2])  # in the open part, not under the cabinet top
+                return np.append(xy, 0), float(pos[2] - size[2] * 0.5)
+            return np.append(xy, 0), float(pos[2])
         lo, hi = s.obj_box(target)
         return np.append((lo[:2] + hi[:2]) / 2, 0), float(hi[2])
 
-    def place(self, obj: str, target: str) -> Iterator[np.ndarray]:
+    def place(self, obj: str, target: str, at: tuple[np.ndarray, float] | None = None) -> Iterator[np.ndarray]:
+        """Carry the held obj over target (or the spot ``at`` = (xy, support z)), lower it and release."""
         s = self.s
         self.stage = f"place {obj} -> {target}"
         yaw = self._held_yaw
-        spot, zs = self._target_spot(obj, target)
-        spot = spot + self.jitter(1.5) * np.array([1, 1, 0])
+        spot, zs = at if at is not None else self._target_spot(obj, target)
+        spot = spot + self.jitter(0.3 if self._is_drawer(target) else 1.5) * np.array([1, 1, 0])
         lo, hi = s.obj_box(obj)
         ctr = (lo + hi) / 2
         off = s.eef() - np.array([ctr[0], ctr[1], lo[2]])  # eef relative to held object's bottom centre
@@ -464,6 +487,69 @@ class LiberoExpert:
                                  until=lambda: s.pred("on", obj, target))
             yield from self.move(s.eef() - u * 0.03 + np.array([0, 0, 0.08]), yaw, tol=0.02, max_steps=30)
 
+    def _drawer_parts(self, region: str) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, float, float]:
+        """Boxes of the drawer body's geoms, pull direction, qpos now and qpos when closed."""
+        s = self.s
+        _, _, body = s.site(region)
+        j = s.joint_of(body)
+        jb = int(s.m.jnt_bodyid[j])
+        _, pull, _, _ = self._drawer_geometry(region)
+        obj = s.env.env.get_object(self._fixture_of(region))
+        closed = float(np.mean(obj.object_properties["articulation"]["default_close_ranges"]))
+        q = float(s.d.qpos[s.m.jnt_qposadr[j]])
+        return [s.box([g]) for g in s.geoms(jb, subtree=False)], pull, q, closed
+
+    def _drawer_mouth(self, region: str) -> float:
+        """Coordinate along the pull direction of the middle of the open part of the drawer (now)."""
+        boxes, pull, q, closed = self._drawer_parts(region)
+        ext = [_proj_max(lo, hi, pull) for lo, hi in boxes]
+        far = max(ext)
+        panel = max([e for e in ext if e < far - 0.012] or [far])  # drawer front panel (the handle sticks out)
+        face = panel - abs(q - closed)  # the cabinet's face: the drawer front when closed
+        return (face + panel - 0.01) / 2
+
+    def _under_drawer(self, obj: str, region: str) -> bool:
+        """Whether obj (with a hand's margin) lies where the drawer of region will be once pulled open."""
+        boxes, pull, q, _ = self._drawer_parts(region)
+        lo = np.min([b[0] for b in boxes], 0)[:2]
+        hi = np.max([b[1] for b in boxes], 0)[:2]
+        travel = pull[:2] * 0.16
+        lo, hi = np.minimum(lo, lo + travel), np.maximum(hi, hi + travel)
+        olo, ohi = self.s.obj_box(obj)
+        m = 0.03
+        return bool(np.all(olo[:2] < hi + m) and np.all(ohi[:2] > lo - m))
+
+    def stash(self, obj: str, region: str) -> Iterator[np.ndarray]:
+        """Move obj to a free table spot clear of the drawer of region (so the drawer can open)."""
+        s = self.s
+        olo, ohi = s.obj_box(obj)
+        ctr = (olo + ohi) / 2
+        r = max(ohi[0] - olo[0], ohi[1] - olo[1]) / 2
+        boxes, pull, _, _ = self._drawer_parts(region)
+        lo = np.min([b[0] for b in boxes], 0)[:2]
+        hi = np.max([b[1] for b in boxes], 0)[:2]
+        lo, hi = np.minimum(lo, lo + pull[:2] * 0.16), np.maximum(hi, hi + pull[:2] * 0.16)
+        exclude = {int(s.m.body_rootid[s.body(obj)])}
+        best = None
+        for dx in np.arange(-0.25, 0.2501, 0.025):
+            for dy in np.arange(-0.25, 0.2501, 0.025):
+                c = ctr[:2] + np.array([dx, dy])
+                gap = np.maximum(np.maximum(lo - c, c - hi), 0)  # distance to the drawer's swept box per axis
+                if np.linalg.norm(gap) < r + 0.11 or c[0] < -0.35 or abs(c[1]) > 0.3:
+                    continue
+                if s.top_z_near(c, r + 0.03, exclude) > olo[2] + 0.01:
+                    continue
+                d = float(np.hypot(dx, dy)) + 0.3 * max(c[0] - ctr[0], 0)  # near; rather towards the robot
+                if best is None or d < best[0]:
+                    best = (d, c)
+        if best is None:
+            return
+        ok = yield from self.pick(obj)
+        if not ok:
+            ok = yield from self.pick(obj)
+        if ok:
+            yield from self.place(obj, "table", at=(np.append(best[1], 0), float(olo[2])))
+
     def open_(self, name: str) -> Iterator[np.ndarray]:
         if "microwave" in name:
             yield from self._door(name, open_=True)
@@ -507,7 +593,7 @@ class LiberoExpert:
             side = np.array([-pull[1], pull[0], 0])  # horizontal, along the face
             if open_:
                 # gripper horizontal, pointing into the drawer face, fingers closing vertically on the bar
-                R_h = self._frame_with(closing=np.array([0, 0, 1.0]), approach=-pull)
+                R_h = self._frame_with(closing=np.array([0, 0, -1.0]), approach=-pull)
                 grasp = h + self.jitter(0.3) * np.abs(side) + pull * 0.002
                 self.grip = OPEN
                 pre = grasp + pull * 0.13
