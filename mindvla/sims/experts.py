@@ -607,16 +607,17 @@ class LiberoExpert:
                 yield from self.gripper(OPEN, 8)
                 yield from self.move(s.eef() + pull * 0.08, R_h, tol=0.02, max_steps=30)
                 yield from self.move(s.eef() + np.array([0, 0, 0.12]), 0.0, tol=0.03, max_steps=60)
-            else:
-                yaw = self.yaw_for_axis(side)
+            else:  # push the handle with the closed fingertips, gripper pitched 25 deg towards the cabinet
+                # (top-down, the wrist hits the cabinet top for low drawers; horizontal, the hand hits the table)
+                R_t = self._frame_with(closing=-side, approach=-0.47 * pull + np.array([0, 0, -1.0]))
                 self.grip = CLOSE
                 start = h + pull * 0.05
-                yield from self.move(start + np.array([0, 0, 0.1]), yaw, tol=0.015, max_steps=120)
-                yield from self.move(start, yaw, tol=0.01, max_steps=60, speed=0.5)
+                yield from self.move(start + pull * 0.04 + np.array([0, 0, 0.1]), R_t, tol=0.015, max_steps=120)
+                yield from self.move(start, R_t, tol=0.01, max_steps=60, speed=0.5)
                 dest = h - pull * 0.25
-                yield from self.move(dest, yaw, tol=0.01, max_steps=100, speed=0.5,
+                yield from self.move(dest, R_t, tol=0.01, max_steps=100, speed=0.5,
                                      until=lambda: s.pred(pred, region))
-                yield from self.move(s.eef() + pull * 0.05 + np.array([0, 0, 0.08]), yaw, tol=0.02, max_steps=30)
+                yield from self.move(s.eef() + pull * 0.05 + np.array([0, 0, 0.08]), R_t, tol=0.02, max_steps=30)
             if s.pred(pred, region):
                 return
         self.failed = not s.pred(pred, region)
