@@ -471,14 +471,12 @@ class LiberoExpert:
             u = np.append(d / dist, 0)
             radius = max(hi[0] - lo[0], hi[1] - lo[1]) / 2
             yaw = self.yaw_for_axis(np.array([-u[1], u[0], 0]))
-            if "plate" in obj:  # fingertips inside the plate by its leading rim: push the rim from within
-                lead = radius - 0.03
-                start = np.append(ctr[:2] + u[:2] * lead, hi[2] + 0.08)
-                low_z = lo[2] + 0.0175
-            else:  # from behind the object
-                lead = -(radius + 0.03)
-                start = np.append(ctr[:2] + u[:2] * lead, hi[2] + 0.08)
-                low_z = lo[2] + 0.012
+            if "plate" in obj:
+                yield from self._drag(obj, target, spot)
+                continue
+            lead = -(radius + 0.03)  # from behind the object
+            start = np.append(ctr[:2] + u[:2] * lead, hi[2] + 0.08)
+            low_z = lo[2] + 0.014
             yield from self.move(start + self.jitter(), yaw, tol=0.012, max_steps=100)
             start[2] = low_z
             yield from self.move(start, yaw, tol=0.01, max_steps=50, speed=0.4)
@@ -486,6 +484,26 @@ class LiberoExpert:
             yield from self.move(end, yaw, tol=0.008, max_steps=120, speed=0.3,
                                  until=lambda: s.pred("on", obj, target))
             yield from self.move(s.eef() - u * 0.03 + np.array([0, 0, 0.08]), yaw, tol=0.02, max_steps=30)
+
+    def _drag(self, obj: str, target: str, spot: np.ndarray) -> Iterator[np.ndarray]:
+        """Pinch a plate's leading rim and slide it over the table onto spot (pushed, fingertips ride over it)."""
+        s = self.s
+        lo, hi = s.obj_box(obj)
+        ctr = (lo + hi) / 2
+        d = spot[:2] - ctr[:2]
+        u = np.append(d / max(np.linalg.norm(d), 1e-9), 0)
+        radius = min(hi[0] - lo[0], hi[1] - lo[1]) / 2
+        p = ctr + u * (radius - 0.012)
+        p[2] = lo[2] + 0.014
+        yaw = self.yaw_for_axis(u)
+        self.grip = OPEN
+        yield from self.move(p + np.array([0, 0, 0.08]) + self.jitter(), yaw, tol=0.012, max_steps=120)
+        yield from self.move(p, yaw, tol=0.006, max_steps=60, speed=0.4)
+        yield from self.gripper(CLOSE, 10)
+        end = np.append(spot[:2] + u[:2] * (radius - 0.012), p[2] + 0.005)
+        yield from self.move(end, yaw, tol=0.008, max_steps=120, speed=0.3, until=lambda: s.pred("on", obj, target))
+        yield from self.gripper(OPEN, 8)
+        yield from self.move(s.eef() + np.array([0, 0, 0.08]), yaw, tol=0.02, max_steps=30)
 
     def _drawer_parts(self, region: str) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, float, float]:
         """Boxes of the drawer body's geoms, pull direction, qpos now and qpos when closed."""
