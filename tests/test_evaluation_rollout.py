@@ -245,3 +245,21 @@ def test_chain_progress_in_the_libero_goal_scene(tmp_path: Path) -> None:
         assert {p: env.eval_predicate(list(p)) for p in preds} == {p: p in P.CHAIN_INIT for p in preds}
         assert not any(env.check_predicates(P.goal_of(t)) for t in P.CHAIN_TASKS)
     env.close()
+
+
+def test_replay_never_replays_the_demo_of_the_episodes_own_init_state(tmp_path: Path) -> None:
+    from mindvla.data.hdf5 import Demo, DemoWriter
+
+    with DemoWriter(tmp_path / "t.hdf5", language="x") as w:
+        for i, s in enumerate((0, 1, 2)):
+            w.add(Demo(f"demo_{i}", np.full((3, 4), float(s), np.float32), {"state": np.zeros((3, 4), np.float32)},
+                       attrs={"init_state": s}))
+    policy = ReplayPolicy(tmp_path / "t.hdf5")
+    for episode in range(6):
+        for init_state in (0, 1, 2):
+            a = policy.demo_for("t", episode, init_state)
+            assert a[0, 0] != init_state  # another init state's demo
+    # episodes on one init state cycle through the other demos
+    assert {float(policy.demo_for("t", e, 1)[0, 0]) for e in range(4)} == {0.0, 2.0}
+    # an init state no demo was recorded on may replay any demo
+    assert {float(policy.demo_for("t", e, 7)[0, 0]) for e in range(3)} == {0.0, 1.0, 2.0}

@@ -20,7 +20,7 @@ Policies (all the same API: ``reset(batch_size)``, ``act(obs_batch) -> [B, A]``)
     --policy expert      the suite's scripted expert; it needs privileged simulator state, so each
                          worker runs it and puts ``expert_action`` into the observation, and
                          ``ExpertPolicy.act`` returns those (same batching path as a network)
-    --policy replay:F    open-loop replay of demo ``episode mod n_demos`` from F (one task's HDF5, or a
+    --policy replay:F    open-loop replay of a demo of another init state from F (one task's HDF5, or a
                          folder of ``<task>.hdf5``); blind, the quick benchmark's floor
 """
 
@@ -73,7 +73,13 @@ class ExpertPolicy:
 
 
 class ReplayPolicy:
-    """Open-loop replay of a demonstration's actions (blind): episode e replays demo e mod n."""
+    """Open-loop replay of a demonstration's actions (blind).
+
+    An episode on init state s replays a demo recorded on another init state (demo attr ``init_state``;
+    demos without it count as other): the k-th of those, k = episode mod their number. Replaying the demo
+    of the very same init state would reproduce it step for step in a deterministic simulator, which says
+    nothing about how much of the task can be done without looking.
+    """
 
     needs_expert = False
     needs_images = False
@@ -90,11 +96,13 @@ class ReplayPolicy:
         if not files:
             raise EvalError(f"{self.path}: folder holds no .hdf5 demo files")
         self.actions: dict[str, list[np.ndarray]] = {}
+        self.init_states: dict[str, list[int | None]] = {}
         h = []
         for f in files:
             with DemoFile(f) as d:
-                self.actions[f.stem] = [np.asarray(d.require(n, "actions")[()], np.float32)
-                                        for n in d.demo_names()]
+                names = d.demo_names()
+                self.actions[f.stem] = [np.asarray(d.require(n, "actions")[()], np.float32) for n in names]
+                self.init_states[f.stem] = [_int_or_none(d.data[n].attrs.get("init_state")) for n in names]
             if not self.actions[f.stem]:
                 raise EvalError(f"{f}: holds no demos")
             h.append(file_sha256(f))
@@ -105,12 +113,19 @@ class ReplayPolicy:
         self.config = {"policy": f"replay:{self.path}"}
         self._t: list[int] = []
 
-    def _demos_for(self, task: str) -> list[np.ndarray]:
+    def _demos_for(self, task: str) -> str:
         if task in self.actions:
-            return self.actions[task]
+            return task
         if len(self.actions) == 1:
-            return next(iter(self.actions.values()))
+            return next(iter(self.actions))
         raise EvalError(f"{self.path}: no demo file for task {task!r} (expected {task}.hdf5)")
+
+    def demo_for(self, task: str, episode: int, init_state: int | None) -> np.ndarray:
+        """The actions replayed in ``episode`` of ``task`` started from ``init_state``."""
+        key = self._demos_for(task)
+        demos, states = self.actions[key], self.init_states[key]
+        other = [a for a, s in zip(demos, states) if s is None or init_state is None or s != init_state] or demos
+        return other[int(episode) % len(other)]
 
     def reset(self, batch_size: int) -> None:
         self._t = [0] * batch_size
@@ -121,11 +136,17 @@ class ReplayPolicy:
     def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
         out = np.zeros((len(obs_batch), self.action_dim), np.float32)
         for i, o in enumerate(obs_batch):
-            demos = self._demos_for(o["eval_task"])
-            acts = demos[int(o["eval_episode"]) % len(demos)]
+            acts = self.demo_for(o["eval_task"], o["eval_episode"], _int_or_none(o.get("eval_init_state")))
             out[i] = acts[min(self._t[i], len(acts) - 1)]  # hold the last action past the demo's end
             self._t[i] += 1
         return out
+
+
+def _int_or_none(v: Any) -> int | None:
+    try:
+        return None if v is None else int(v)
+    except (TypeError, ValueError):
+        return None
 
 
 def make_policy(run: str | None = None, policy: str | None = None, device: str = "cpu",
@@ -283,6 +304,7 @@ class EpisodeRunner:
         obs["language"] = self._language()
         obs["eval_task"] = self.entry["subtasks"][self.sub] if self.suite == "chains" else self.entry["task"]
         obs["eval_episode"] = self.entry.get("episode", self.entry.get("chain"))
+        obs["eval_init_state"] = self.entry.get("init_state")
         if self.needs_expert:
             obs["expert_action"] = np.asarray(self.expert.act(obs), np.float32)
         self.last_obs = obs
