@@ -368,6 +368,8 @@ class LiberoExpert:
         center = (lo + hi) / 2
         R, half = s.local_extent(obj)
         size = hi - lo
+        if "moka" in obj:
+            return self._handle_grasp(obj)
         wide = min(size[0], size[1]) > 0.075  # wider than the open gripper: grasp the rim / wall
         if wide and any(k in obj for k in ("bowl", "mug", "basket", "pot", "ramekin", "cup", "plate")):
             eef_xy = s.eef()[:2]
@@ -385,6 +387,34 @@ class LiberoExpert:
         h = size[2]
         p[2] = hi[2] - min(0.035, max(0.5 * h, 0.01)) if h > 0.05 else lo[2] + 0.5 * h
         return p, self.yaw_for_axis(short)
+
+    def _handle_grasp(self, obj: str) -> tuple[np.ndarray, float]:
+        """Grasp point and yaw on the handle of a pot: the parts off the body that stick out furthest."""
+        s = self.s
+        R, _ = s.local_extent(obj)
+        lo, hi = s.obj_box(obj)
+        parts = [(g, *s.box([g])) for g in s.geoms(s.body(obj))]
+        body = [(g, a, b) for g, a, b in parts if a[2] < lo[2] + 0.01]  # geoms standing on the table
+        horiz = [R[:, i] for i in range(3) if abs(R[2, i]) < 0.7]
+        best = None
+        for ax in horiz:
+            ax = ax / np.linalg.norm(ax)
+            bmax = max(_proj_max(a, b, ax) for _, a, b in body)
+            bmin = -max(_proj_max(a, b, -ax) for _, a, b in body)
+            for sgn, edge in ((1.0, bmax), (-1.0, -bmin)):
+                out = [(a, b) for _, a, b in parts if _proj_max(a, b, sgn * ax) > edge + 0.02 and a[2] > lo[2] + 0.01]
+                if out:
+                    reach = max(_proj_max(a, b, sgn * ax) for a, b in out) - edge
+                    if best is None or reach > best[0]:
+                        best = (reach, out, ax)
+        if best is None:
+            ctr = (lo + hi) / 2
+            return ctr, self.yaw_for_axis(R[:, 0])
+        _, out, ax = best
+        hlo = np.min([a for a, _ in out], 0)
+        hhi = np.max([b for _, b in out], 0)
+        p = (hlo + hhi) / 2
+        return p, self.yaw_for_axis(np.array([-ax[1], ax[0], 0.0]))
 
     def pick(self, obj: str) -> Iterator[np.ndarray]:
         s = self.s
@@ -428,7 +458,13 @@ class LiberoExpert:
         self.stage = f"place {obj} -> {target}"
         yaw = self._held_yaw
         spot, zs = at if at is not None else self._target_spot(obj, target)
-        spot = spot + self.jitter(0.3 if self._is_drawer(target) else 1.5) * np.array([1, 1, 0])
+        sharing = [p[1] for p in self.env.goal if p[0].lower() == "on" and p[2] == target]
+        if at is None and len(sharing) > 1 and obj in sharing and s.is_site(target):
+            # several objects on one region: side by side along the closing axis (the held object's narrow side)
+            k = sharing.index(obj) - (len(sharing) - 1) / 2
+            fa = s.finger_axis()
+            spot = spot + np.append(fa[:2] / max(np.linalg.norm(fa[:2]), 1e-9), 0) * k * 0.09
+        spot = spot + self.jitter(0.3 if self._is_drawer(target) or len(sharing) > 1 else 1.5) * np.array([1, 1, 0])
         lo, hi = s.obj_box(obj)
         ctr = (lo + hi) / 2
         off = s.eef() - np.array([ctr[0], ctr[1], lo[2]])  # eef relative to held object's bottom centre
