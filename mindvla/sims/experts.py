@@ -249,6 +249,10 @@ class LiberoExpert:
                     yield from self.open_(self._door_of(target))
                 if self.push_plates and "plate" in obj and self.s.is_site(target) and "table" in target:
                     yield from self.push(obj, target)
+                elif self._is_door(target):  # into a microwave: through its front opening, hand kept outside
+                    ok = yield from self.insert(obj, target)
+                    if not ok and not self.s.pred(kind, obj, target):
+                        yield from self.insert(obj, target)  # one retry
                 else:
                     ok = yield from self.pick(obj)
                     if not ok:
@@ -748,6 +752,103 @@ class LiberoExpert:
                                      until=lambda: s.pred(pred, name))
             yield from self.move(s.eef() - tangent * 0.04 + np.array([0, 0, 0.1]), yaw, tol=0.02, max_steps=30)
         self.failed = not s.pred(pred, name)
+
+    def _door_joint(self, name: str) -> int | None:
+        s = self.s
+        j = None
+        for b in s.subtree(s.body(name)):
+            for jj in range(s.m.body_jntadr[b], s.m.body_jntadr[b] + s.m.body_jntnum[b]):
+                if s.m.jnt_type[jj] == 3:
+                    j = jj
+        return j
+
+    def _opening(self, door: str) -> tuple[np.ndarray, float]:
+        """Outward horizontal normal of the front opening of a hinged-door fixture and the opening plane (along it)."""
+        s = self.s
+        j = self._door_joint(door)
+        jb = int(s.m.jnt_bodyid[j])
+        hinge = s.d.xanchor[j].copy()
+        axis = s.d.xmat[jb].reshape(3, 3) @ s.m.jnt_axis[j]
+        lo, hi = s.box(s.geoms(jb))
+        ctr = (lo + hi) / 2
+        r = ctr - hinge
+        r[2] = 0
+        q = float(s.d.qpos[s.m.jnt_qposadr[j]])
+        closed = float(np.mean(s.env.env.get_object(door).object_properties["articulation"]["default_close_ranges"]))
+        ang = (closed - q) * np.sign(axis[2] or 1.0)
+        rc = _rz(ang) @ r  # door panel direction when closed
+        n = np.array([-rc[1], rc[0], 0.0])
+        n /= max(np.linalg.norm(n), 1e-9)
+        mlo, mhi = s.box([g for b in s.subtree(s.body(door)) if b != jb and b not in s.subtree(jb)
+                          for g in s.geoms(b, subtree=False)])
+        if ((mlo + mhi) / 2 - hinge) @ n > 0:
+            n = -n
+        return n, float(hinge @ n)
+
+    def insert(self, obj: str, target: str) -> Iterator[np.ndarray]:
+        """Pick obj (by its handle if it has one) with the gripper pitched back and slide it into the region of
+        a fixture with a front opening (microwave), the hand staying outside the opening; True if released in."""
+        s = self.s
+        door = self._door_of(target)
+        n, _ = self._opening(door)
+        pos, size, _ = s.site(target)
+        Rs = s.d.site_xmat[s.m.site(target).id].reshape(3, 3)
+        i = max((0, 1), key=lambda k: abs(Rs[:, k] @ n))  # the region's axis closest to the opening's normal
+        u = -Rs[:, i] * np.sign(Rs[:, i] @ n)  # inwards
+        u[2] = 0
+        u /= np.linalg.norm(u)
+        h_in = float(size[i])  # region half depth along u
+        # floor of the opening: the highest fixture top below the region centre inside the region
+        root = int(s.m.body_rootid[s.body(door)])
+        floor = pos[2] - size[2]
+        for b, gs in s._geoms.items():
+            if int(s.m.body_rootid[b]) != root:
+                continue
+            for g in gs:
+                lo, hi = s.box([g])
+                if hi[2] < pos[2] and np.all(pos[:2] >= lo[:2]) and np.all(pos[:2] <= hi[:2]):
+                    floor = max(floor, float(hi[2]))
+        # grasp with the hand pitched back 35 deg (fingers towards the opening): its front then stays behind the
+        # fingertips at the height of the opening's top edge
+        self.stage = f"pick {obj}"
+        p, yaw = self._handle_grasp(obj) if any(k in obj for k in ("mug", "cup")) else self._grasp_pose(obj)
+        p = p + self.jitter(0.5) * np.array([1, 1, 0.3])
+        c = _rz(yaw) @ self.R0 @ self.c0
+        tilt = u - c * (u @ c)
+        tilt /= max(np.linalg.norm(tilt), 1e-9)
+        appr = np.array([0, 0, -1.0]) + np.tan(np.radians(35)) * tilt
+        appr /= np.linalg.norm(appr)
+        R = self._frame_with(closing=c, approach=appr)
+        self.grip = OPEN
+        yield from self.move(p - appr * 0.10 + np.array([0, 0, 0.03]), R, tol=0.015, max_steps=120)
+        yield from self.move(p, R, tol=0.006, max_steps=60, speed=0.4)
+        yield from self.gripper(CLOSE, 10)
+        b = s.body(obj)
+        z0 = float(s.d.xpos[b][2])
+        self.stage = f"place {obj} -> {target}"
+        lift = max(floor + 0.03, s.obj_box(obj)[1][2] + 0.02) - s.obj_box(obj)[0][2]
+        yield from self.move(s.eef() + np.array([0, 0, lift]), R, tol=0.015, max_steps=50, speed=0.5)
+        if float(s.d.xpos[b][2]) < z0 + 0.02:
+            yield from self.gripper(OPEN, 6)
+            return False
+        off = s.eef() - s.d.xpos[b]  # eef relative to the object's frame origin (what In tests)
+        zb = float(s.d.xpos[b][2] - s.obj_box(obj)[0][2])  # origin height above the object's bottom
+        depth = float(pos @ u) - h_in + 0.03  # origin past the region's outer boundary (the hand stays out)
+        lat = pos - u * (pos @ u)
+        lat[2] = 0
+        goal = lat + u * depth + np.array([0, 0, floor + zb + 0.01])
+        goal[:2] += self.jitter(0.3)[:2] * np.abs(np.array([-u[1], u[0]]))
+        stage = goal - u * 0.16
+        stage[2] = max(stage[2], s.d.xpos[b][2])
+        yield from self.move(stage + off, R, tol=0.015, max_steps=120, speed=0.6)
+        stage[2] = goal[2]
+        yield from self.move(stage + off, R, tol=0.01, max_steps=60, speed=0.4)
+        yield from self.move(goal + off, R, tol=0.008, max_steps=100, speed=0.3)
+        yield from self.move(goal + off - np.array([0, 0, 0.012]), R, tol=0.006, max_steps=20, speed=0.2)
+        yield from self.gripper(OPEN, 10)
+        yield from self.move(s.eef() - u * 0.12, R, tol=0.02, max_steps=50, speed=0.4)
+        yield from self.move(s.eef() + np.array([0, 0, 0.08]), R, tol=0.02, max_steps=30)
+        return bool(s.pred("in", obj, target))
 
     def turn(self, stove: str, on: bool) -> Iterator[np.ndarray]:
         """Grasp the stove knob and twist it about its (vertical) hinge until Turnon/Turnoff holds."""
