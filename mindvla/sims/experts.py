@@ -836,7 +836,7 @@ class LiberoExpert:
         depth = float(pos @ u) - h_in + 0.03  # origin past the region's outer boundary (the hand stays out)
         lat = pos - u * (pos @ u)
         lat[2] = 0
-        goal = lat + u * depth + np.array([0, 0, floor + zb + 0.01])
+        goal = lat + u * depth + np.array([0, 0, floor + zb + 0.02])  # the held object sags on its handle
         goal[:2] += self.jitter(0.3)[:2] * np.abs(np.array([-u[1], u[0]]))
         stage = goal - u * 0.16
         stage[2] = max(stage[2], s.d.xpos[b][2])
@@ -844,7 +844,7 @@ class LiberoExpert:
         stage[2] = goal[2]
         yield from self.move(stage + off, R, tol=0.01, max_steps=60, speed=0.4)
         yield from self.move(goal + off, R, tol=0.008, max_steps=100, speed=0.3)
-        yield from self.move(goal + off - np.array([0, 0, 0.012]), R, tol=0.006, max_steps=20, speed=0.2)
+        yield from self.move(goal + off - np.array([0, 0, 0.02]), R, tol=0.006, max_steps=25, speed=0.2)
         yield from self.gripper(OPEN, 10)
         yield from self.move(s.eef() - u * 0.12, R, tol=0.02, max_steps=50, speed=0.4)
         yield from self.move(s.eef() + np.array([0, 0, 0.08]), R, tol=0.02, max_steps=30)
