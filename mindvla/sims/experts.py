@@ -716,6 +716,10 @@ class LiberoExpert:
         for _attempt in range(3):
             if s.pred(pred, name):
                 return
+            closed = np.mean(s.env.env.get_object(name).object_properties["articulation"]["default_close_ranges"])
+            if open_ and abs(float(s.d.qpos[s.m.jnt_qposadr[j]]) - closed) < 0.3:
+                yield from self._pull_door(name, j)  # a closed door cannot be pushed open: pull its handle
+                continue
             lo, hi = s.box(s.geoms(jb))
             hinge = s.d.xanchor[j]
             ctr = (lo + hi) / 2
@@ -849,6 +853,61 @@ class LiberoExpert:
         yield from self.move(s.eef() - u * 0.12, R, tol=0.02, max_steps=50, speed=0.4)
         yield from self.move(s.eef() + np.array([0, 0, 0.08]), R, tol=0.02, max_steps=30)
         return bool(s.pred("in", obj, target))
+
+    def _pull_door(self, name: str, j: int) -> Iterator[np.ndarray]:
+        """Grasp the handle of a closed hinged door (fingers horizontal, closing across the handle bar) and pull
+        it ajar along its arc, the gripper turning with the door; ``_door`` then pushes it open from inside."""
+        s = self.s
+        jb = int(s.m.jnt_bodyid[j])
+        hinge = s.d.xanchor[j].copy()
+        axis = s.d.xmat[jb].reshape(3, 3) @ s.m.jnt_axis[j]
+        n, _ = self._opening(name)
+        region = f"{name}_heating_region"
+        if s.is_site(region):  # snap the normal to the fixture's axes
+            Rs = s.d.site_xmat[s.m.site(region).id].reshape(3, 3)
+            i = max((0, 1), key=lambda k: abs(Rs[:, k] @ n))
+            n = Rs[:, i] * np.sign(Rs[:, i] @ n)
+            n[2] = 0
+            n /= np.linalg.norm(n)
+        gs = s.geoms(jb)
+        boxes = [s.box([g]) for g in gs]
+        far = max(_proj_max(lo, hi, n) for lo, hi in boxes)
+        hb = [(lo, hi) for lo, hi in boxes if _proj_max(lo, hi, n) > far - 0.012]  # the handle bar's front
+        hlo = np.min([b[0] for b in hb], 0)
+        hhi = np.max([b[1] for b in hb], 0)
+        grasp = (hlo + hhi) / 2
+        grasp = grasp - n * (grasp @ n - (far - 0.008))
+        grasp[2] = float(np.clip(s.box(gs)[0][2] + 0.5 * (s.box(gs)[1][2] - s.box(gs)[0][2]), hlo[2] + 0.02,
+                                 hhi[2] - 0.02)) + self.rng.normal(0, 0.004)
+        side = np.cross(np.array([0, 0, 1.0]), n)
+        R0 = self._frame_with(closing=side, approach=-n)
+        obj = s.env.env.get_object(name)
+        rng = obj.object_properties["articulation"]["default_open_ranges"]
+        qa = s.m.jnt_qposadr[j]
+        q0 = float(s.d.qpos[qa])
+        dq = np.sign(np.mean(rng) - q0) or 1.0
+        self.grip = OPEN
+        pre = grasp + n * 0.12
+        yield from self.move(pre + np.array([0, 0, 0.04]), R0, tol=0.015, max_steps=120)
+        yield from self.move(pre, R0, tol=0.01, max_steps=40, speed=0.5)
+        yield from self.move(grasp, R0, tol=0.006, max_steps=60, speed=0.3)
+        yield from self.gripper(CLOSE, 10)
+        g0 = s.eef() - hinge
+        target_q = q0 + dq * 0.45  # ajar: wide enough to push it open from inside (the wrist gets stuck further)
+        last = q0
+        for _k in range(12):
+            q = float(s.d.qpos[qa])
+            if (q - target_q) * dq > 0 or (_k > 2 and abs(q - last) < 0.01):
+                break
+            last = q
+            ang = (q - q0 + dq * 0.15) * np.sign(axis[2] or 1.0)  # door rotation about world z, one chord ahead
+            tgt = hinge + _rz(ang) @ g0
+            yield from self.move(tgt, _rz(ang) @ R0, tol=0.01, max_steps=12, speed=0.4)
+        ang = (float(s.d.qpos[qa]) - q0) * np.sign(axis[2] or 1.0)
+        yield from self.gripper(OPEN, 8)
+        nk = _rz(ang) @ n
+        yield from self.move(s.eef() + nk * 0.1, _rz(ang) @ R0, tol=0.02, max_steps=40)
+        yield from self.move(s.eef() + np.array([0, 0, 0.1]), _rz(ang) @ R0, tol=0.03, max_steps=30)
 
     def turn(self, stove: str, on: bool) -> Iterator[np.ndarray]:
         """Grasp the stove knob and twist it about its (vertical) hinge until Turnon/Turnoff holds."""
