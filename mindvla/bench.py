@@ -151,10 +151,32 @@ def _summary(eval_dir: Path) -> dict[str, Any]:
 
 
 def learning_table(rows: list[tuple[str, dict[str, Any]]]) -> tuple[str, str]:
-    """Per-task success (n, Wilson 95%) of each policy on the identical episodes: CSV and Markdown."""
-    from mindvla.evaluation.tables import layout_tasks, render
+    """Success of each policy (rows) per task (columns) on the identical episodes: CSV and Markdown.
 
-    return render(layout_tasks(rows))
+    Markdown cells read ``k/n (rate %)``; the last column pools every task with its Wilson 95% interval.
+    """
+    import csv
+    import io
+
+    from mindvla.evaluation.tables import wilson
+
+    tasks = list(dict.fromkeys(t for _, summ in rows for s in summ["suites"].values() for t in s.get("tasks", {})))
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["policy"] + [f"{t}_{x}" for t in tasks for x in ("k", "n")] + ["all_k", "all_n", "all_lo", "all_hi"])
+    md = ["| policy | " + " | ".join(tasks) + " | all (Wilson 95%) |", "|---" * (len(tasks) + 2) + "|"]
+    for label, summ in rows:
+        per = {t: v for s in summ["suites"].values() for t, v in s.get("tasks", {}).items()}
+        k = sum(per[t]["k"] for t in per)
+        n = sum(per[t]["n"] for t in per)
+        lo, hi = wilson(k, n)
+        w.writerow([label] + [x for t in tasks for x in ((per[t]["k"], per[t]["n"]) if t in per else ("", ""))]
+                   + [k, n, f"{lo:.4f}", f"{hi:.4f}"])
+        cells = [f"{per[t]['k']}/{per[t]['n']} ({100 * per[t]['k'] / max(per[t]['n'], 1):.0f}%)" if t in per else ""
+                 for t in tasks]
+        md.append(f"| {label} | " + " | ".join(cells)
+                  + f" | {k}/{n} ({100 * k / max(n, 1):.0f}%, {100 * lo:.0f}–{100 * hi:.0f}) |")
+    return buf.getvalue(), "\n".join(md) + "\n"
 
 
 def _teachers(sup: Path) -> dict[str, str]:

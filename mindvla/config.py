@@ -64,6 +64,7 @@ class ModelConfig:
     dit_heads: int = 4  # DiT attention heads
     diffusion_train_steps: int = 100  # DDPM steps (squaredcos_cap_v2, epsilon prediction)
     diffusion_infer_steps: int = 10  # DDIM steps at inference
+    diffusion_prediction: str = "epsilon"  # what the DiT predicts: "epsilon" (DreamVLA) or "sample" (the clean chunk)
     cond_dropout: float = 0.1  # classifier-free guidance: condition dropout while training
     cfg_scale: float = 1.5  # classifier-free guidance scale at inference
     temporal_ensemble: bool = False  # average overlapping chunks at inference
@@ -353,6 +354,8 @@ def validate(cfg: Config) -> None:
     if m.vision == "cnn" and (m.vision_width < 16 or m.vision_width % 16):
         raise ConfigError(f"model.vision_width must be a positive multiple of 16 (GroupNorm of 8 groups on "
                           f"width/2), got {m.vision_width}")
+    if m.diffusion_prediction not in ("epsilon", "sample"):
+        raise ConfigError(f"model.diffusion_prediction must be 'epsilon' or 'sample', got {m.diffusion_prediction!r}")
     if m.vision not in ("cnn", "mae"):
         raise ConfigError(f"model.vision must be 'cnn' or 'mae', got {m.vision!r}")
     if m.text not in ("small", "clip"):

@@ -302,6 +302,27 @@ def test_tiny_model_overfits_a_small_batch():
     assert ratio["loss_pred"] < 0.5 and ratio["loss_dyn"] < 0.5 and ratio["loss_geo"] < 0.5, ratio
 
 
+def test_sample_prediction_targets_the_clean_chunk_and_samples_it_back():
+    """``diffusion_prediction="sample"``: the DiT's training target is the chunk itself, and a head whose
+    prediction is exactly that chunk samples it back through DDIM (guidance included)."""
+    from mindvla.model.dit import DiTActionHead
+
+    torch.manual_seed(0)
+    head = DiTActionHead(A, 3, 16, 2, 32, 1, n_head=2, infer_steps=5, prediction="sample", cfg_scale=1.5)
+    acts = torch.rand(4, 3, A) * 2 - 1
+    _, target = head.noise_pred(acts, torch.randn(4, 2, 16))
+    assert torch.equal(target, acts)
+    fixed = torch.tensor([[0.5, -0.25, 0.0, 1.0]]).expand(3, A)
+    head.forward = lambda x, t, c: fixed.expand(x.shape[0], 3, A)  # a perfect x0-predictor of one chunk
+    out = head.sample(torch.randn(2, 2, 16), generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(out, fixed.expand(2, 3, A), atol=1e-5)
+    eps_head = DiTActionHead(A, 3, 16, 2, 32, 1, n_head=2)
+    _, eps = eps_head.noise_pred(acts, torch.randn(4, 2, 16))
+    assert not torch.equal(eps, acts)
+    with pytest.raises(ValueError, match="epsilon"):
+        DiTActionHead(A, 3, 16, 2, 32, 1, prediction="v")
+
+
 def test_bad_batch_is_a_clear_error(model):
     batch = make_batch(model.cfg)
     batch["images"] = batch["images"][..., :16, :16]

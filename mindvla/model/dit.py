@@ -1,6 +1,7 @@
 """DiT action head: denoises an action chunk conditioned on the action-query outputs.
 
-Training: diffusers ``DDPMScheduler`` (100 steps, ``squaredcos_cap_v2``, epsilon prediction);
+Training: diffusers ``DDPMScheduler`` (100 steps, ``squaredcos_cap_v2``, epsilon prediction, or with
+``prediction="sample"`` the clean chunk, which learns the conditional mean sooner on a small budget);
 the condition is replaced by a learned null condition with probability ``cond_dropout``
 (classifier-free guidance). Inference: ``DDIMScheduler`` with ``diffusion_infer_steps`` steps
 (eta 0) and guidance ``eps_u + s (eps_c - eps_u)``; deterministic given a ``torch.Generator``.
@@ -49,8 +50,11 @@ class DiTActionHead(nn.Module):
 
     def __init__(self, action_dim: int, chunk: int, cond_dim: int, n_cond: int, width: int, depth: int,
                  n_head: int = 4, train_steps: int = 100, infer_steps: int = 10, cond_dropout: float = 0.1,
-                 cfg_scale: float = 1.5):
+                 cfg_scale: float = 1.5, prediction: str = "epsilon"):
         super().__init__()
+        if prediction not in ("epsilon", "sample"):
+            raise ValueError(f"DiT prediction must be 'epsilon' or 'sample', got {prediction!r}")
+        self.prediction = prediction
         self.action_dim, self.chunk, self.width = action_dim, chunk, width
         self.cond_dropout, self.cfg_scale, self.infer_steps = cond_dropout, cfg_scale, infer_steps
         self.x_in = nn.Linear(action_dim, width)
@@ -65,7 +69,7 @@ class DiTActionHead(nn.Module):
         for m in (self.ada_f[1], self.out):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
-        sched = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+        sched = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", prediction_type=prediction,
                      clip_sample=False)
         self.train_scheduler = DDPMScheduler(**sched)
         self.infer_scheduler = DDIMScheduler(**sched)
@@ -89,12 +93,12 @@ class DiTActionHead(nn.Module):
         return torch.where(drop, self.null_cond.to(cond.dtype).expand_as(cond), cond)
 
     def noise_pred(self, actions: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Training: (predicted eps, true eps) for clean chunks [N, chunk, A]; uses the global torch RNG."""
+        """Training: (prediction, target) for clean chunks [N, chunk, A]: eps or the chunk itself; global RNG."""
         noise = torch.randn_like(actions)
         steps = self.train_scheduler.config.num_train_timesteps
         t = torch.randint(0, steps, (actions.shape[0],), device=actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, t)
-        return self(noisy, t, self.drop_condition(cond)), noise
+        return self(noisy, t, self.drop_condition(cond)), noise if self.prediction == "epsilon" else actions
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None,
@@ -109,9 +113,9 @@ class DiTActionHead(nn.Module):
         both = torch.cat([cond, self.null_cond.to(cond.dtype).expand_as(cond)], dim=0) if s != 1.0 else cond
         for t in sched.timesteps:
             tt = t.expand(both.shape[0]).to(cond.device)
-            eps = self(torch.cat([x, x], 0) if s != 1.0 else x, tt, both).float()  # the chain stays fp32
-            if s != 1.0:
-                eps_c, eps_u = eps.chunk(2)
-                eps = eps_u + s * (eps_c - eps_u)
-            x = sched.step(eps, t, x).prev_sample
+            out = self(torch.cat([x, x], 0) if s != 1.0 else x, tt, both).float()  # the chain stays fp32
+            if s != 1.0:  # guidance on the prediction (eps or clean chunk alike: both are affine in the score)
+                out_c, out_u = out.chunk(2)
+                out = out_u + s * (out_c - out_u)
+            x = sched.step(out, t, x).prev_sample
         return x

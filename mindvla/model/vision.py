@@ -25,15 +25,18 @@ class VisionModelError(UserError):
 
 
 class CnnEncoder(nn.Module):
-    """[N, 3, H, W] in [0, 1] -> patch tokens [N, (H/8)*(W/8), width], three stride-2 convs."""
+    """[N, 3, H, W] in [0, 1] -> patch tokens [N, (H/8)*(W/8), width], three stride-2 convs.
+
+    ReLU, not GELU: on CPU the exact GELU of the full-resolution maps cost more than the convs themselves.
+    """
 
     def __init__(self, width: int, image_size: int):
         super().__init__()
         w = width
         self.net = nn.Sequential(
-            nn.Conv2d(3, w // 2, 3, stride=2, padding=1), nn.GroupNorm(8, w // 2), nn.GELU(),
-            nn.Conv2d(w // 2, w, 3, stride=2, padding=1), nn.GroupNorm(8, w), nn.GELU(),
-            nn.Conv2d(w, w, 3, stride=2, padding=1), nn.GroupNorm(8, w), nn.GELU(),
+            nn.Conv2d(3, w // 2, 3, stride=2, padding=1), nn.GroupNorm(8, w // 2), nn.ReLU(),
+            nn.Conv2d(w // 2, w, 3, stride=2, padding=1), nn.GroupNorm(8, w), nn.ReLU(),
+            nn.Conv2d(w, w, 3, stride=2, padding=1), nn.GroupNorm(8, w), nn.ReLU(),
             nn.Conv2d(w, w, 3, padding=1),
         )
         side = -(-image_size // 8)

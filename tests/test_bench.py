@@ -1,0 +1,87 @@
+"""`mindvla bench`: the whole chain at a (micro) scale writes its tables and README, and resumes."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import replace
+
+import pytest
+
+from mindvla import bench
+from mindvla.errors import UsageError
+
+TASK = "drawer-close-v3"
+
+
+def _summary(rates: dict[str, tuple[int, int]]) -> dict:
+    """A summary.json as ``evaluation.tables.summarize`` writes it for metaworld_mt10."""
+    from mindvla.evaluation.tables import summarize
+
+    eps = []
+    for task, (k, n) in rates.items():
+        eps += [{"suite": "metaworld_mt10", "task": task, "episode": i, "success": i < k, "steps": 10}
+                for i in range(n)]
+    return summarize(eps)
+
+
+def test_learning_table_puts_each_policy_on_a_row_with_its_counts():
+    rows = [("replay", _summary({TASK: (1, 4), "reach-v3": (0, 4)})),
+            ("A6", _summary({TASK: (4, 4), "reach-v3": (3, 4)}))]
+    csv_text, md = bench.learning_table(rows)
+    lines = md.splitlines()
+    assert lines[0] == f"| policy | {TASK} | reach-v3 | all (Wilson 95%) |"
+    assert lines[2].startswith("| replay | 1/4 (25%) | 0/4 (0%) | 1/8 (12%, ")
+    assert lines[3].startswith("| A6 | 4/4 (100%) | 3/4 (75%) | 7/8 (88%, ")
+    table = list(csv.DictReader(io.StringIO(csv_text)))
+    assert [r["policy"] for r in table] == ["replay", "A6"]
+    assert table[1][f"{TASK}_k"] == "4" and table[1]["all_n"] == "8"
+    assert float(table[1]["all_lo"]) < 7 / 8 < float(table[1]["all_hi"])
+
+
+def test_unknown_scale_and_paper_without_demos_are_usage_errors(tmp_path):
+    with pytest.raises(UsageError, match="unknown scale"):
+        bench.run_bench("huge", tmp_path / "o")
+    with pytest.raises(UsageError, match="--demos-root"):
+        bench.run_bench("paper", tmp_path / "o")
+
+
+def test_quick_scale_meets_the_issue_budget_shape():
+    q = bench.SCALES["quick"]
+    assert len(q.metaworld_tasks) >= 3 and set(q.variants) == {"A0", "A6"}
+    assert q.rollouts == 20 and q.preset == "tiny"
+    assert q.libero_suite == "libero_object" and q.chains > 0
+
+
+@pytest.mark.sim
+def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tmp_path):
+    """One metaworld task, 2 demos, 2 training steps, 1 rollout: every stage runs and the README states it."""
+    from mindvla.supervision.store import SupervisionStore  # noqa: F401 - the chain imports it too
+
+    scale = replace(bench.SCALES["quick"], name="micro", metaworld_tasks=[TASK], demos_per_task=2, image_size=32,
+                    train_steps=2, batch_size=4, rollouts=1, libero_suite=None, chains=0, jobs=1, workers=0,
+                    overrides=[o for o in test_overrides if not o.startswith(("model.latent_shape",
+                                                                             "model.teacher_dim",
+                                                                             "model.align_layers",
+                                                                             "model.teacher_layers"))]
+                    + ["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3", "model.teacher_layers=4,11,17,23",
+                       "model.teacher_dim=2048", "model.n_layer=4"])
+    out, work = tmp_path / "out", tmp_path / "work"
+    res = bench.run_quick(scale, out, work)
+    readme = (out / "README.md").read_text()
+    assert "scale `micro`" in readme and "git SHA" in readme and "teachers:" in readme
+    stages = json.loads((out / "timings.json").read_text())
+    assert {"demos (metaworld)", "supervision (metaworld)", "open-loop replay (blind)"} <= set(stages)
+    md = (out / "metaworld.md").read_text()
+    assert "open-loop replay (blind)" in md and "A0 (tiny, 2 steps)" in md and "A6 (tiny, 2 steps)" in md
+    for v in ("A0", "A6"):
+        eps = [json.loads(x) for x in open(work / "grid" / "runs" / v / "eval" / "metaworld_mt10" / "episodes.jsonl")]
+        assert [e["task"] for e in eps] == [TASK]
+    assert res["out"] == str(out)
+    # a second run resumes: the trained runs and the demos are not redone
+    last = work / "grid" / "runs" / "A6" / "last"
+    demo = work / "demos" / "metaworld_mt10" / f"{TASK}.hdf5"
+    stamp = (last.stat().st_mtime_ns, demo.stat().st_mtime_ns)
+    bench.run_quick(scale, out, work)
+    assert (last.stat().st_mtime_ns, demo.stat().st_mtime_ns) == stamp
