@@ -60,7 +60,7 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     from mindvla.supervision.store import SupervisionStore  # noqa: F401 - the chain imports it too
 
     scale = replace(bench.SCALES["quick"], name="micro", metaworld_tasks=[TASK], demos_per_task=2, image_size=32,
-                    train_steps=2, batch_size=4, rollouts=1, libero_suite=None, chains=0, jobs=1, workers=0,
+                    train_steps=2, batch_size=4, rollouts=1, libero_suite=None, chains=0, jobs=1, workers=1,
                     overrides=[o for o in test_overrides if not o.startswith(("model.latent_shape",
                                                                              "model.teacher_dim",
                                                                              "model.align_layers",
@@ -72,7 +72,7 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     readme = (out / "README.md").read_text()
     assert "scale `micro`" in readme and "git SHA" in readme and "teachers:" in readme
     stages = json.loads((out / "timings.json").read_text())
-    assert {"demos (metaworld)", "supervision (metaworld)", "open-loop replay (blind)"} <= set(stages)
+    assert {"demos (metaworld)", "supervision (metaworld)", "open-loop replay baseline"} <= set(stages)
     md = (out / "metaworld.md").read_text()
     assert "open-loop replay (blind)" in md and "A0 (tiny, 2 steps)" in md and "A6 (tiny, 2 steps)" in md
     for v in ("A0", "A6"):
