@@ -1,6 +1,6 @@
 """The whole chain at a named scale: demos → supervision → train → eval → tables (``mindvla bench``).
 
-    mindvla bench --scale quick --out results/quick          # CPU, embedded teachers, ~30 min on 2 cores
+    mindvla bench --scale quick --out results/quick          # CPU, embedded teachers, 45 min on 2 cores (measured)
     mindvla bench --scale paper --out results/paper --demos-root /data/libero   # many GPUs (see README)
 
 ``quick`` records scripted metaworld demos, builds their supervision with the embedded teacher defaults,
@@ -58,9 +58,9 @@ SCALES: dict[str, Scale] = {
         demos_per_task=40, image_size=64, train_steps=2400, batch_size=16, variants=["A0", "A6"], rollouts=20,
         libero_suite="libero_object", libero_tasks=["0"], libero_demos=2, libero_train_steps=100,
         libero_rollouts=2, chains=2, workers=4,
-        # What makes the tiny model learn on 2 cores in ~15 min (measured, see README): a narrower backbone
+        # Chosen from measurements (README, *Measured figures*) to train both variants in ~11 min: a narrower backbone
         # with one observation step (~0.3 s per step instead of 1.6 s), x0 prediction in the DiT (the
-        # epsilon head had learned far less after 3000 steps than this one after 600), no random shift (it
+        # epsilon head, all else equal, fit the demos less after 1800 steps than this one after 600), no shift (it
         # moves a 1-2 px goal by as much as the goal itself moves), lr 1e-3.
         overrides=["model.image_size=64", "model.history=1", "model.n_embd=64", "model.dit_width=64",
                    "model.diffusion_prediction=sample", "train.augment=false", "train.lr=1e-3",
