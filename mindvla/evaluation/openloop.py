@@ -13,6 +13,7 @@ to read that dimension off the observation. This is how the quick scale's settin
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from pathlib import Path
@@ -29,11 +30,11 @@ def open_loop_fit(run_dir: str | Path, demos: str | Path, windows: int = 400, se
     from mindvla.policy import load_policy
 
     policy = load_policy(run_dir, checkpoint=checkpoint, seed=seed)
-    cfg = policy.config
-    # the model's inputs only: no supervision targets and no augmentation are needed
+    # the model's inputs only (no supervision targets, no augmentation), normalised and tokenised as in training
+    cfg = copy.deepcopy(policy.config)
     cfg.objective.use_tri = cfg.objective.use_geo = False
     cfg.train.augment = False
-    data = build_dataset(cfg, demos, None)
+    data = build_dataset(cfg, demos, None, stats=policy.stats, tokenizer=policy.tokenizer)
     idx = np.random.default_rng(seed).choice(len(data), size=min(windows, len(data)), replace=False)
     b = data.sample(idx)
     keys = ("images", "state", "text", "text_mask", "valid")
