@@ -508,12 +508,12 @@ class LiberoExpert:
             dist = np.linalg.norm(d)
             if s.pred("on", obj, target) or dist < 0.01:
                 return
-            u = np.append(d / dist, 0)
-            radius = max(hi[0] - lo[0], hi[1] - lo[1]) / 2
-            yaw = self.yaw_for_axis(np.array([-u[1], u[0], 0]))
             if "plate" in obj:
                 yield from self._drag(obj, target, spot)
                 continue
+            u = np.append(d / dist, 0)
+            radius = max(hi[0] - lo[0], hi[1] - lo[1]) / 2
+            yaw = self.yaw_for_axis(np.array([-u[1], u[0], 0]))
             lead = -(radius + 0.03)  # from behind the object
             start = np.append(ctr[:2] + u[:2] * lead, hi[2] + 0.08)
             low_z = lo[2] + 0.014
