@@ -36,12 +36,14 @@ class ModelConfig:
     vision: str = "cnn"  # "cnn": small trainable conv encoder; "mae": frozen ViTMAEModel from vision_path
     vision_path: str | None = None  # local dir with a transformers ViTMAEModel (paper preset)
     vision_width: int = 64  # channels of the small conv encoder (vision="cnn")
+    vision_readout: str = "mean"  # CLS of the conv encoder: "mean" of its cells | "keypoints" (spatial softmax)
     n_resampler_latents: int = 4  # perceiver-resampler tokens per camera (paper: 16)
     resampler_depth: int = 1  # perceiver-resampler layers (paper: 3)
     text: str = "small"  # "small": trainable text encoder over a vocabulary built from the data; "clip"
     text_path: str | None = None  # local dir with a transformers CLIPTextModel (text="clip")
     max_text_tokens: int = 24  # instruction length after tokenisation
     history: int = 2  # observation steps in the window (paper: 7 LIBERO, 10 CALVIN)
+    use_state: bool = True  # False: the state token gets zeros, not the proprio (a copycat shortcut on few demos)
     # --- query groups (appended per timestep) ---
     n_dream_queries: int = 4  # dream queries (future frame + dynamic regions)
     object_queries: bool = True  # False = the DreamVLA base model (no object-level queries)
@@ -356,6 +358,8 @@ def validate(cfg: Config) -> None:
                           f"width/2), got {m.vision_width}")
     if m.diffusion_prediction not in ("epsilon", "sample"):
         raise ConfigError(f"model.diffusion_prediction must be 'epsilon' or 'sample', got {m.diffusion_prediction!r}")
+    if m.vision_readout not in ("mean", "keypoints"):
+        raise ConfigError(f"model.vision_readout must be 'mean' or 'keypoints', got {m.vision_readout!r}")
     if m.vision not in ("cnn", "mae"):
         raise ConfigError(f"model.vision must be 'cnn' or 'mae', got {m.vision!r}")
     if m.text not in ("small", "clip"):

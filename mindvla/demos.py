@@ -9,6 +9,8 @@ reproduces them); only successful episodes are kept (with ``occlusion``: success
 arm-occluder contact), until ``per_task`` are kept or ``max_attempts`` are spent. Each task's file
 ``DIR/<task>.hdf5`` is written under a temporary name and renamed when complete, so a rerun skips
 finished tasks (their report row is read back from the file's attributes) and never sees a half file.
+``actions`` holds what the expert meant at each recorded state: its noise-free ``label`` where it has
+one (metaworld: the noisy action is executed, the clean one recorded), else the executed action.
 
 ``cameras=False`` (table mode) renders nothing, writes no HDF5 and runs exactly ``per_task`` attempts
 per task: the expert table with an unbiased success rate. The report goes to ``DIR/experts.md`` and
@@ -101,6 +103,7 @@ def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
     get_state = getattr(env, "get_state", None)
     for _ in range(cap):
         action = np.asarray(expert.act(obs), np.float32)
+        label = np.asarray(getattr(expert, "label", action), np.float32)  # noise-free action where the expert has one
         if record:
             for k in OBS_KEYS + DEPTH_SEG_KEYS:
                 if k in obs:
@@ -109,7 +112,7 @@ def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
                 poses.setdefault(name, []).append(pose)
             if get_state is not None:
                 states.append(get_state())
-        actions.append(action)
+        actions.append(label)
         obs, _, success, info = env.step(action)
         successes.append(float(success))
         contact = contact or bool(info.get("occluder_contact", False))

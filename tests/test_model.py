@@ -335,3 +335,31 @@ def test_config_presets_build_the_documented_layout():
     groups, sl = step_layout(cfg)
     assert len(groups) == 2 + 2 * (4 + 1) + 4 + 9 + 3
     assert sl["visual"] == slice(2, 12)
+
+
+def test_without_state_the_proprio_changes_nothing_but_images_do():
+    m = build(tiny_cfg(use_state=False))
+    batch = make_batch(m.cfg)
+    other = dict(batch, state=batch["state"] + 5.0)
+    assert close(run(m, batch), run(m, other))
+    brighter = dict(batch, images=(batch["images"] + 0.3).clamp(0, 1))
+    assert not close(run(m, batch), run(m, brighter))
+    with_state = build()
+    assert not close(run(with_state, batch), run(with_state, other))
+
+
+def test_spatial_softmax_finds_a_peak_and_keypoint_readout_follows_it():
+    from mindvla.model.vision import spatial_softmax
+
+    f = torch.zeros(1, 2, 8, 8)
+    f[0, 0, 1, 6] = 50.0  # row 1, column 6
+    f[0, 1, 7, 0] = 50.0  # row 7, column 0
+    kp = spatial_softmax(f)[0]  # [x0, x1, y0, y1]
+    grid = torch.linspace(-1, 1, 8)
+    assert torch.allclose(kp, torch.stack([grid[6], grid[0], grid[1], grid[7]]), atol=1e-4)
+    m = build(tiny_cfg(vision_readout="keypoints"))
+    batch = make_batch(m.cfg)
+    shifted = dict(batch, images=torch.roll(batch["images"], shifts=4, dims=-1))
+    assert not close(run(m, batch), run(m, shifted))
+    with pytest.raises(Exception, match="vision_readout"):
+        build(tiny_cfg(vision_readout="max"))

@@ -95,7 +95,7 @@ def test_metaworld_occluder_hides_fraction(task, fraction, init_states):
             visible = (obs["agentview_seg"] == target).sum()
             assert (obs["agentview_seg"] == box).any()
             occ.park_occluder(env.model, env.data, env._occluder)
-            full = (env._renderer.seg(env.data, "corner") == target).sum()
+            full = (env._renderer.seg(env.data, env.camera_names["agentview"]) == target).sum()
             assert abs((1 - visible / full) - fraction) <= 0.05
         obs, _, _, info = env.step(np.zeros(4))
         assert info["occluder_contact"] in (True, False)

@@ -104,6 +104,31 @@ def test_expert_succeeds(env):
     assert success and env.success()
 
 
+def test_noisy_expert_executes_noise_but_labels_the_clean_action(env):
+    obs = env.reset(init_state=3)
+    clean, noisy = make_expert(env, noise=0.0), make_expert(env, noise=0.1, seed=1)
+    clean.reset(obs)
+    noisy.reset(obs, seed=1)
+    a0, a1 = clean.act(obs), noisy.act(obs)
+    assert not np.allclose(a0, a1)  # the action to execute carries the noise
+    assert np.allclose(noisy.label, a0) and np.allclose(clean.label, a0)  # the label does not
+
+
+def test_agentview_is_the_narrowed_corner2_camera(env):
+    from mindvla.sims.metaworld import AGENTVIEW_CAMERA, AGENTVIEW_FOVY
+
+    assert env.camera_names["agentview"] == AGENTVIEW_CAMERA == "corner2"
+    assert env.model.cam_fovy[env.model.camera(AGENTVIEW_CAMERA).id] == AGENTVIEW_FOVY
+    obs = env.reset(init_state=0)
+    f = 0.5 * SIZE / np.tan(np.deg2rad(AGENTVIEW_FOVY) / 2)
+    assert np.isclose(obs["camera_K"][0, 0], f)  # K follows the narrowed field of view
+    # the puck and the goal both lie inside the image
+    goal = env.sim_state[-3:]
+    for p in (obs["object_poses"]["obj"][:3], goal):
+        u, v, _ = project(obs["camera_K"], obs["camera_T_world"], p[None])[0]
+        assert 2 <= u < SIZE - 2 and 2 <= v < SIZE - 2
+
+
 def test_bad_task_and_occlusion_requests():
     with pytest.raises(SimError, match="tasks:"):
         make_env("metaworld", "no-such-task-v3")

@@ -24,14 +24,27 @@ class VisionModelError(UserError):
     """A vision-model directory that cannot be used."""
 
 
+def spatial_softmax(f: torch.Tensor) -> torch.Tensor:
+    """[N, K, h, w] -> [N, 2K]: per channel, the expected (x, y) in [-1, 1] under a softmax over the cells."""
+    N, K, h, w = f.shape
+    p = F.softmax(f.flatten(2), -1).view(N, K, h, w)
+    ys = torch.linspace(-1.0, 1.0, h, device=f.device, dtype=f.dtype)
+    xs = torch.linspace(-1.0, 1.0, w, device=f.device, dtype=f.dtype)
+    return torch.cat([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], dim=1)
+
+
 class CnnEncoder(nn.Module):
     """[N, 3, H, W] in [0, 1] -> patch tokens [N, (H/8)*(W/8), width], three stride-2 convs.
 
     ReLU, not GELU: on CPU the exact GELU of the full-resolution maps cost more than the convs themselves.
+    The summary (CLS) is the spatial mean of the cells (``readout="mean"``) or ``width/2`` spatial-softmax
+    keypoints, (x, y) each (``readout="keypoints"``, robomimic style: where things are, not what).
     """
 
-    def __init__(self, width: int, image_size: int):
+    def __init__(self, width: int, image_size: int, readout: str = "mean"):
         super().__init__()
+        if readout not in ("mean", "keypoints"):
+            raise VisionModelError(f"model.vision_readout must be 'mean' or 'keypoints', got {readout!r}")
         w = width
         self.net = nn.Sequential(
             nn.Conv2d(3, w // 2, 3, stride=2, padding=1), nn.GroupNorm(8, w // 2), nn.ReLU(),
@@ -41,11 +54,14 @@ class CnnEncoder(nn.Module):
         )
         side = -(-image_size // 8)
         self.pos = nn.Parameter(torch.randn(side * side, w) * 0.02)
+        self.keypoints = nn.Conv2d(w, w // 2, 1) if readout == "keypoints" else None
         self.out_dim = w
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         f = self.net(x * 2.0 - 1.0)  # [N, w, h, w']
         tokens = f.flatten(2).transpose(1, 2) + self.pos  # [N, P, w]
+        if self.keypoints is not None:
+            return tokens, spatial_softmax(self.keypoints(f))  # patches, keypoints [N, w]
         return tokens, tokens.mean(1)  # patches, cls-like summary [N, w]
 
 
@@ -120,14 +136,14 @@ class VisionTokenizer(nn.Module):
     """Images [N, 3, H, W] -> (resampled tokens [N, n_latents, E], CLS token [N, E])."""
 
     def __init__(self, vision: str, vision_path: str | None, image_size: int, vision_width: int, n_embd: int,
-                 n_latents: int, depth: int, n_head: int):
+                 n_latents: int, depth: int, n_head: int, readout: str = "mean"):
         super().__init__()
         if vision == "mae":
             if not vision_path:
                 raise VisionModelError("model.vision='mae' needs model.vision_path (a local ViTMAEModel dir)")
             self.encoder: nn.Module = MaeEncoder(vision_path, image_size)
         else:
-            self.encoder = CnnEncoder(vision_width, image_size)
+            self.encoder = CnnEncoder(vision_width, image_size, readout)
         d = self.encoder.out_dim
         self.proj = nn.Linear(d, n_embd)
         self.cls_proj = nn.Linear(d, n_embd)

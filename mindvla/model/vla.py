@@ -119,7 +119,8 @@ class MindVLA(nn.Module):
             self.text_encoder = SmallTextEncoder(vocab_size, E, cfg.max_text_tokens, n_head=cfg.n_head)
         self.state_proj = nn.Linear(state_dim, E)
         self.vision = VisionTokenizer(cfg.vision, cfg.vision_path, cfg.image_size, cfg.vision_width, E,
-                                      cfg.n_resampler_latents, cfg.resampler_depth, cfg.n_head)
+                                      cfg.n_resampler_latents, cfg.resampler_depth, cfg.n_head,
+                                      cfg.vision_readout)
         # --- token embeddings and query groups ---
         self.step_emb = nn.Parameter(torch.randn(cfg.history, E) * 0.02)
         self.slot_emb = nn.Parameter(torch.randn(n_obs, E) * 0.02)
@@ -168,7 +169,8 @@ class MindVLA(nn.Module):
         lat, cls = self.vision(im.flatten(0, 2))  # [B*T*C, nl, E], [B*T*C, E]
         lat = lat.view(B, T, C * lat.shape[1], E)
         cls = cls.view(B, T, C, E)
-        state = self.state_proj(batch["state"].to(lat.dtype))  # [B, T, E]
+        st = batch["state"].to(lat.dtype)
+        state = self.state_proj(st if self.cfg.use_state else torch.zeros_like(st))  # [B, T, E]
         obs = torch.cat([text[:, None, None].expand(B, T, 1, E), state[:, :, None], lat, cls], dim=2)
         obs = obs + self.slot_emb
         groups = [self.dream_queries] + ([self.object_queries] if self.object_queries is not None else [])

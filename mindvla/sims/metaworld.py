@@ -5,8 +5,10 @@ Suites: ``metaworld_mt10`` (the ten MT10 tasks) and ``metaworld`` (all 50 v3 tas
 - Init states: ``reset(init_state=i)`` uses ``metaworld.MT1(task, seed=0).train_tasks[i % 50]`` (object and
   goal positions fixed per i, like LIBERO's 50 init states); ``seed`` seeds the env's RNG. MT1 and the
   env are built once per task and reused across episodes.
-- Cameras: agentview = ``corner`` (sees the whole table; mounted upside down, so rotated 180 degrees),
-  eye_in_hand = ``behindGripper`` (follows the hand). Images upright, uint8, ``image_size``².
+- Cameras: agentview = ``corner2`` narrowed to a 30° field of view (``AGENTVIEW_FOVY``; metaworld's 45°
+  spends most pixels on the floor and leaves reach/pick-place goals at ~1 px in a 64² image; at 30° the
+  workspace fills the frame; mounted upside down, so rotated 180 degrees), eye_in_hand = ``behindGripper``
+  (follows the hand). Images upright, uint8, ``image_size``².
 - Proprio: ``ee_states`` = hand xyz [3], ``gripper_states`` = finger opening in [0, 1] [1],
   ``joint_states`` = the 7 arm joints [7], ``state`` = concat(ee_states, gripper_states) float32 [4].
 - Actions: 4-D (hand dx, dy, dz, grip effort), clipped to [-1, 1]. Success = ``info["success"]``.
@@ -100,7 +102,8 @@ OCCLUSION_TARGETS: dict[str, str] = {
     "basketball-v3": "bsktball", "soccer-v3": "soccer_ball",
 }
 
-AGENTVIEW_CAMERA = "corner"
+AGENTVIEW_CAMERA = "corner2"
+AGENTVIEW_FOVY = 30.0  # degrees; metaworld's own 45 shows mostly floor (see the module docstring)
 EYE_IN_HAND_CAMERA = "behindGripper"
 FLIPPED_CAMERAS = ("corner", "corner2", "corner3", "corner4")  # mounted upside down in metaworld
 ROBOT_ROOT = "base"  # root body of the Sawyer arm
@@ -164,6 +167,7 @@ class MetaworldEnv(SimEnv):
         self._env.set_task(self._tasks[0])  # MT1 tasks are fully observable: the goal is in sim_state
         self._env.reset(seed=seed)
         m = self.model
+        m.cam_fovy[m.camera(AGENTVIEW_CAMERA).id] = AGENTVIEW_FOVY
         self.instance_names = {int(b): m.body(int(b)).name for b in np.unique(m.body_rootid)}
         self._robot_root = m.body(ROBOT_ROOT).id
         self._object_bodies = self._pose_bodies()
@@ -303,7 +307,10 @@ class MetaworldEnv(SimEnv):
 class MetaworldExpert:
     """metaworld's scripted policy for the task, on the privileged state; optional Gaussian action noise.
 
-    ``noise``: std of N(0, noise²) added to every action dimension before clipping to [-1, 1].
+    ``noise``: std of N(0, noise²) added to every action dimension before clipping to [-1, 1]. ``act``
+    returns the noisy action (the one to execute); ``label`` holds the noise-free one of the same state,
+    which is what demos record (DART style: the noise widens the states visited, the labels stay clean;
+    at noise 0.1 the noise alone was a third of reach-v3's x-action variance).
     """
 
     def __init__(self, env: MetaworldEnv, noise: float = 0.0, seed: int = 0):
@@ -313,6 +320,7 @@ class MetaworldExpert:
         self.policy = ENV_POLICY_MAP[env.task]()
         self.noise = noise
         self.rng = np.random.default_rng(seed)
+        self.label = np.zeros(self.env.action_dim, np.float32)
 
     def reset(self, obs: dict[str, Any], seed: int | None = None) -> None:
         if seed is not None:
@@ -320,6 +328,7 @@ class MetaworldExpert:
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         a = np.asarray(self.policy.get_action(obs["sim_state"]), np.float64)
+        self.label = np.clip(a, -1.0, 1.0).astype(np.float32)
         if self.noise > 0:
             a = a + self.rng.normal(0.0, self.noise, a.shape)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
