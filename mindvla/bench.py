@@ -55,16 +55,19 @@ SCALES: dict[str, Scale] = {
         name="quick", preset="tiny",
         metaworld_tasks=["drawer-close-v3", "button-press-topdown-v3", "window-close-v3", "reach-v3",
                          "pick-place-v3"],
-        demos_per_task=40, image_size=64, train_steps=2400, batch_size=16, variants=["A0", "A6"], rollouts=20,
+        demos_per_task=40, image_size=64, train_steps=3600, batch_size=16, variants=["A0", "A6"], rollouts=20,
         libero_suite="libero_object", libero_tasks=["0"], libero_demos=2, libero_train_steps=100,
         libero_rollouts=2, chains=2, workers=4,
-        # Chosen from measurements (README, *Measured figures*) to train both variants in ~11 min: a narrower backbone
-        # with one observation step (~0.3 s per step instead of 1.6 s), x0 prediction in the DiT (the
-        # epsilon head, all else equal, fit the demos less after 1800 steps than this one after 600), no shift (it
-        # moves a 1-2 px goal by as much as the goal itself moves), lr 1e-3.
+        # Chosen from measurements (README, *Measured figures*) to train both variants side by side in ~15 min: a
+        # narrower backbone with one observation step (~0.24 s per step instead of 1.6 s), x0 prediction in the DiT
+        # (the epsilon head, all else equal, fit the demos less after 1800 steps than this one after 600), no shift
+        # (it moves a 2-4 px goal by as much as the goal itself moves), lr 1e-3, spatial-softmax keypoints as each
+        # camera's summary token and no proprio token (reach-v3 alone: after 1000 steps the action still ignored
+        # the goal, after 2000 it followed it, 8/8 closed loop).
         overrides=["model.image_size=64", "model.history=1", "model.n_embd=64", "model.dit_width=64",
-                   "model.diffusion_prediction=sample", "train.augment=false", "train.lr=1e-3",
-                   "train.warmup_steps=100", "train.checkpoint_every=600", "train.log_every=50"],
+                   "model.diffusion_prediction=sample", "model.vision_readout=keypoints", "model.use_state=false",
+                   "train.augment=false", "train.lr=1e-3", "train.warmup_steps=100", "train.checkpoint_every=600",
+                   "train.log_every=50"],
     ),
     "paper": Scale(
         name="paper", preset="paper", metaworld_tasks=[], demos_per_task=50, image_size=128,
