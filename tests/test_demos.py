@@ -121,3 +121,32 @@ def test_interrupted_task_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         demos.record_task("metaworld_mt10", TASK, per_task=2, out_dir=tmp_path, image_size=32, progress=False)
     assert list(tmp_path.iterdir()) == []  # neither a final file nor temporaries
+
+
+def test_episode_records_the_experts_label_and_executes_its_action():
+    from mindvla.demos import run_episode
+
+    class Line:  # a 1-D world: the state moves by the executed action
+        max_steps = 10
+
+        def reset(self, init_state=0, seed=0):
+            self.x, self.executed = 0.0, []
+            return {"ee_states": np.array([self.x])}
+
+        def step(self, a):
+            self.executed.append(float(a[0]))
+            self.x += float(a[0])
+            return {"ee_states": np.array([self.x])}, 0.0, self.x >= 3.0, {}
+
+    class Noisy:
+        def reset(self, obs, seed=None):
+            pass
+
+        def act(self, obs):
+            self.label = np.array([1.0], np.float32)
+            return np.array([1.5], np.float32)  # what is executed
+
+    env = Line()
+    ok, steps, arrays, _ = run_episode(env, Noisy(), 0, 0, record=True)
+    assert ok and steps == 2 and env.executed == [1.5, 1.5]
+    assert arrays["actions"].tolist() == [[1.0], [1.0]]  # the labels, not the executed actions
