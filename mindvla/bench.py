@@ -81,10 +81,14 @@ PAPER_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
 class Stopwatch:
-    """Wall time per stage, written to ``timings.json`` as stages finish."""
+    """Wall time per stage, written to ``timings.json`` as stages finish.
 
-    def __init__(self, path: Path):
-        self.path = path
+    The running totals live in the work folder (``work/timings.json``: a resumed run adds to the time its
+    work folder has already cost, a fresh work folder starts at zero) and are copied to ``copy_to``.
+    """
+
+    def __init__(self, path: Path, copy_to: Path | None = None):
+        self.path, self.copy_to = path, copy_to
         self.stages: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
 
     def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
@@ -93,6 +97,8 @@ class Stopwatch:
         out = fn(*args, **kwargs)
         self.stages[name] = round(self.stages.get(name, 0.0) + time.perf_counter() - t, 1)
         atomic_write_json(self.path, self.stages)
+        if self.copy_to is not None:
+            atomic_write_json(self.copy_to, self.stages)
         print(f"[bench] {name} done in {time.perf_counter() - t:.0f} s", flush=True)
         return out
 
@@ -227,7 +233,8 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
 
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    clock = Stopwatch(out / "timings.json")
+    work.mkdir(parents=True, exist_ok=True)
+    clock = Stopwatch(work / "timings.json", out / "timings.json")
     sections: list[tuple[str, str]] = []
     suite = "metaworld_mt10"
     demos = work / "demos" / suite
@@ -308,7 +315,8 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     if demos_root is None:
         raise UsageError("--scale paper needs --demos-root DIR holding <suite>/*.hdf5 "
                          "(official LIBERO files or `mindvla demos` output) for libero_90 and the four suites")
-    clock = Stopwatch(out / "timings.json")
+    work.mkdir(parents=True, exist_ok=True)
+    clock = Stopwatch(work / "timings.json", out / "timings.json")
     overrides = scale.overrides + [f"train.seed={seed}"]
     pre_sup = work / "supervision" / "libero_90"
     clock.run("supervision (libero_90)", _supervise, demos_root / "libero_90", pre_sup, scale.workers)

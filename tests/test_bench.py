@@ -85,3 +85,16 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     stamp = (last.stat().st_mtime_ns, demo.stat().st_mtime_ns)
     bench.run_quick(scale, out, work)
     assert (last.stat().st_mtime_ns, demo.stat().st_mtime_ns) == stamp
+
+
+def test_stopwatch_totals_belong_to_the_work_folder(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "timings.json").write_text(json.dumps({"demos": 500.0}))  # an earlier run's figures
+    work = tmp_path / "work"
+    work.mkdir()
+    clock = bench.Stopwatch(work / "timings.json", out / "timings.json")
+    clock.run("demos", lambda: None)
+    assert json.loads((out / "timings.json").read_text())["demos"] < 5  # a fresh work folder starts at zero
+    again = bench.Stopwatch(work / "timings.json", out / "timings.json")  # a resumed run adds to its own total
+    assert again.stages == clock.stages
