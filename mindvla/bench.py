@@ -89,6 +89,7 @@ class Stopwatch:
 
     def __init__(self, path: Path, copy_to: Path | None = None):
         self.path, self.copy_to = path, copy_to
+        path.parent.mkdir(parents=True, exist_ok=True)
         self.stages: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
 
     def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
@@ -169,28 +170,23 @@ def learning_table(rows: list[tuple[str, dict[str, Any]]]) -> tuple[str, str]:
 
     Markdown cells read ``k/n (rate %)``; the last column pools every task with its Wilson 95% interval.
     """
-    import csv
-    import io
-
-    from mindvla.evaluation.tables import wilson
+    from mindvla.evaluation.tables import render, wilson
 
     tasks = list(dict.fromkeys(t for _, summ in rows for s in summ["suites"].values() for t in s.get("tasks", {})))
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["policy"] + [f"{t}_{x}" for t in tasks for x in ("k", "n")] + ["all_k", "all_n", "all_lo", "all_hi"])
-    md = ["| policy | " + " | ".join(tasks) + " | all (Wilson 95%) |", "|---" * (len(tasks) + 2) + "|"]
+    csv_rows, md = [], []
     for label, summ in rows:
         per = {t: v for s in summ["suites"].values() for t, v in s.get("tasks", {}).items()}
         k = sum(per[t]["k"] for t in per)
         n = sum(per[t]["n"] for t in per)
         lo, hi = wilson(k, n)
-        w.writerow([label] + [x for t in tasks for x in ((per[t]["k"], per[t]["n"]) if t in per else ("", ""))]
-                   + [k, n, f"{lo:.4f}", f"{hi:.4f}"])
+        row: dict[str, Any] = {"policy": label}
+        for t in tasks:
+            row[f"{t}_k"], row[f"{t}_n"] = (per[t]["k"], per[t]["n"]) if t in per else ("", "")
+        csv_rows.append({**row, "all_k": k, "all_n": n, "all_lo": f"{lo:.4f}", "all_hi": f"{hi:.4f}"})
         cells = [f"{per[t]['k']}/{per[t]['n']} ({100 * per[t]['k'] / max(per[t]['n'], 1):.0f}%)" if t in per else ""
                  for t in tasks]
-        md.append(f"| {label} | " + " | ".join(cells)
-                  + f" | {k}/{n} ({100 * k / max(n, 1):.0f}%, {100 * lo:.0f}–{100 * hi:.0f}) |")
-    return buf.getvalue(), "\n".join(md) + "\n"
+        md.append([label, *cells, f"{k}/{n} ({100 * k / max(n, 1):.0f}%, {100 * lo:.0f}–{100 * hi:.0f})"])
+    return render((csv_rows, md, ["policy", *tasks, "all (Wilson 95%)"]))
 
 
 def _teachers(sup: Path) -> dict[str, str]:
@@ -233,7 +229,6 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
 
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    work.mkdir(parents=True, exist_ok=True)
     clock = Stopwatch(work / "timings.json", out / "timings.json")
     sections: list[tuple[str, str]] = []
     suite = "metaworld_mt10"
@@ -315,7 +310,6 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     if demos_root is None:
         raise UsageError("--scale paper needs --demos-root DIR holding <suite>/*.hdf5 "
                          "(official LIBERO files or `mindvla demos` output) for libero_90 and the four suites")
-    work.mkdir(parents=True, exist_ok=True)
     clock = Stopwatch(work / "timings.json", out / "timings.json")
     overrides = scale.overrides + [f"train.seed={seed}"]
     pre_sup = work / "supervision" / "libero_90"
