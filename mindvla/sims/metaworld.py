@@ -329,9 +329,9 @@ class MetaworldExpert:
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         a = np.asarray(self.policy.get_action(obs["sim_state"]), np.float64)
         self.label = np.clip(a, -1.0, 1.0).astype(np.float32)
-        if self.noise > 0:
-            a = a + self.rng.normal(0.0, self.noise, a.shape)
-        return np.clip(a, -1.0, 1.0).astype(np.float32)
+        if self.noise <= 0:
+            return self.label.copy()
+        return np.clip(a + self.rng.normal(0.0, self.noise, a.shape), -1.0, 1.0).astype(np.float32)
 
 
 def steps_per_second(task: str = "pick-place-v3", steps: int = 200, image_size: int = 128,
