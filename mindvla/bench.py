@@ -55,18 +55,21 @@ SCALES: dict[str, Scale] = {
         name="quick", preset="tiny",
         metaworld_tasks=["drawer-close-v3", "button-press-topdown-v3", "window-close-v3", "reach-v3",
                          "pick-place-v3"],
-        demos_per_task=40, image_size=64, train_steps=3600, batch_size=16, variants=["A0", "A6"], rollouts=20,
+        demos_per_task=40, image_size=64, train_steps=4500, batch_size=16, variants=["A0", "A6"], rollouts=20,
         libero_suite="libero_object", libero_tasks=["0"], libero_demos=2, libero_train_steps=100,
         libero_rollouts=2, chains=2, workers=4,
         # Chosen from measurements (README, *Measured figures*) to train both variants side by side in ~15 min: a
-        # narrower backbone with one observation step (~0.24 s per step instead of 1.6 s), x0 prediction in the DiT
-        # (the epsilon head, all else equal, fit the demos less after 1800 steps than this one after 600), no shift
-        # (it moves a 2-4 px goal by as much as the goal itself moves), lr 1e-3, spatial-softmax keypoints as each
-        # camera's summary token and no proprio token (reach-v3 alone: after 1000 steps the action still ignored
-        # the goal, after 2000 it followed it, 8/8 closed loop).
+        # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.17 s per
+        # step instead of 1.6 s), x0 prediction in the DiT (the epsilon head, all else equal, fit the demos less
+        # after 1800 steps than this one after 600), no shift (it moves a 2-4 px goal by as much as the goal
+        # itself moves), spatial-softmax keypoints as each camera's summary token, and lr 3e-4: at 1e-3 a 4- or
+        # 12-layer backbone between the same conv keypoints and an action regressor stayed at the mean action
+        # for 2000 steps on the five tasks, at 3e-4 it fitted pick-place's first actions (a 1-layer one, and an
+        # MLP, learnt at 1e-3).
         overrides=["model.image_size=64", "model.history=1", "model.n_embd=64", "model.dit_width=64",
-                   "model.diffusion_prediction=sample", "model.vision_readout=keypoints", "model.use_state=false",
-                   "train.augment=false", "train.lr=1e-3", "train.warmup_steps=100", "train.checkpoint_every=600",
+                   "model.n_layer=4", "model.align_layers=0,1,2,3",
+                   "model.diffusion_prediction=sample", "model.vision_readout=keypoints",
+                   "train.augment=false", "train.lr=3e-4", "train.warmup_steps=100", "train.checkpoint_every=900",
                    "train.log_every=50"],
     ),
     "paper": Scale(
