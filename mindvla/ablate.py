@@ -44,7 +44,7 @@ from typing import Any
 
 from mindvla import config as C
 from mindvla.errors import UsageError, UserError
-from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint, read_json
+from mindvla.runs import atomic_write_json, atomic_write_text, exit_with_parent, latest_checkpoint, read_json
 
 # The paired comparisons of the seed's §IV-C: (variant, reference).
 PAIRS: tuple[tuple[str, str], ...] = (("A3", "A2"), ("A5", "A4"), ("A6", "A5"))
@@ -351,7 +351,7 @@ def run_parallel(fn: Any, calls: Sequence[tuple[Any, ...]], labels: Sequence[str
 
     results: list[Any] = [None] * len(calls)
     errors = []
-    with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"), initializer=exit_with_parent) as pool:
         futs = {pool.submit(fn, *call): i for i, call in enumerate(calls)}
         for fut in as_completed(futs):
             i = futs[fut]

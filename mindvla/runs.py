@@ -23,6 +23,8 @@ import shutil
 import socket
 import subprocess
 import tempfile
+import threading
+import time
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
@@ -145,6 +147,22 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def exit_with_parent(poll_s: float = 1.0) -> None:
+    """Initializer of worker processes: exit (status 1) once the process that started this one is gone.
+
+    A killed ``mindvla bench`` / ``ablate`` / ``demos`` would otherwise leave its pool processes training
+    and evaluating on their own (seen: two orphaned evaluations, 10 processes, after the bench was killed).
+    """
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 # ---------------------------------------------------------------- run directories

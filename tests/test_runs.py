@@ -81,3 +81,49 @@ def test_provenance_records_versions_and_seed():
     p = runs.provenance(seed=3, teachers={"vae": "x"})
     assert p["seed"] == 3 and p["teachers"] == {"vae": "x"} and p["versions"]["torch"]
     assert {"git_sha", "host", "started", "python"} <= set(p)
+
+
+def test_pool_processes_exit_when_their_parent_is_killed(tmp_path):
+    """A killed command must not leave its pool processes running (exit_with_parent as initializer)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pid_file = tmp_path / "child.pid"
+    script = f"""
+import multiprocessing as mp, os, time
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
+from mindvla.runs import exit_with_parent
+
+def job(path):
+    open(path, "w").write(str(os.getpid()))
+    time.sleep(60)
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"),
+                             initializer=partial(exit_with_parent, 0.1)) as pool:
+        pool.submit(job, {str(pid_file)!r}).result()
+"""
+    (tmp_path / "pool.py").write_text(script)  # spawn re-imports __main__, so a file, not -c
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "pool.py")])
+    try:
+        deadline = time.time() + 60
+        while not (pid_file.exists() and pid_file.read_text()) and time.time() < deadline:
+            time.sleep(0.1)
+        child = int(pid_file.read_text())
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.time() + 10
+        alive = True
+        while alive and time.time() < deadline:
+            try:
+                os.kill(child, 0)
+                time.sleep(0.1)
+            except ProcessLookupError:
+                alive = False
+        assert not alive, "the pool process outlived its killed parent"
+    finally:
+        parent.kill()

@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from mindvla.data.hdf5 import DemoFile, DemoFileError, list_demo_files
 from mindvla.errors import UserError
-from mindvla.runs import atomic_write_json, atomic_write_text
+from mindvla.runs import atomic_write_json, atomic_write_text, exit_with_parent
 from mindvla.supervision import assign as assign_mod
 from mindvla.supervision import candidates as cand_mod
 from mindvla.supervision.canonical import canonical_views
@@ -321,7 +321,8 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
         else:
             import multiprocessing as mp
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                     initializer=exit_with_parent) as pool:
                 jobs = [(str(p), reconstruct, key_frames, max_demos, paths) for p in todo]
                 for res in pool.map(_worker, jobs):
                     _finish(res, writer, teachers, recorder)
