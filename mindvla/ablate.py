@@ -37,14 +37,14 @@ import json
 import math
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from mindvla import config as C
 from mindvla.errors import UsageError, UserError
-from mindvla.runs import atomic_write_json, atomic_write_text, exit_with_parent, latest_checkpoint, read_json
+from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint, read_json, spawn_pool
 
 # The paired comparisons of the seed's §IV-C: (variant, reference).
 PAIRS: tuple[tuple[str, str], ...] = (("A3", "A2"), ("A5", "A4"), ("A6", "A5"))
@@ -347,11 +347,9 @@ def run_parallel(fn: Any, calls: Sequence[tuple[Any, ...]], labels: Sequence[str
     Every call runs even when one fails; user errors are then reported together as one AblateError
     (``label: message``), other exceptions are re-raised.
     """
-    import multiprocessing as mp
-
     results: list[Any] = [None] * len(calls)
     errors = []
-    with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"), initializer=exit_with_parent) as pool:
+    with spawn_pool(n) as pool:
         futs = {pool.submit(fn, *call): i for i, call in enumerate(calls)}
         for fut in as_completed(futs):
             i = futs[fut]

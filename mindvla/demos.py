@@ -30,7 +30,6 @@ import csv
 import io
 import multiprocessing as mp
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,7 +39,7 @@ from tqdm import tqdm
 
 from mindvla.data.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
 from mindvla.errors import UsageError
-from mindvla.runs import atomic_write_text, exit_with_parent
+from mindvla.runs import atomic_write_text, spawn_pool
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
 DEPTH_SEG_KEYS = ("agentview_depth", "agentview_seg")
@@ -302,8 +301,7 @@ def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_d
             queue = manager.Queue()
             total = sum(per_task if not cameras else (max_attempts or 3 * per_task + 5) for _ in names)
             bar = tqdm(total=total, desc=suite, unit="ep", disable=None if progress is None else not progress)
-            with ProcessPoolExecutor(max_workers=min(workers, len(names)), mp_context=ctx,
-                                     initializer=exit_with_parent) as pool:
+            with spawn_pool(min(workers, len(names))) as pool:
                 futs = {pool.submit(_record_task_worker, dict(common, task=n, queue=queue)): n for n in names}
                 pending = set(futs)
                 while pending:

@@ -150,7 +150,7 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
 
 
 def exit_with_parent(poll_s: float = 1.0) -> None:
-    """Initializer of worker processes: exit (status 1) once the process that started this one is gone.
+    """Initializer of :func:`spawn_pool` processes: exit (status 1) once the process that started this one is gone.
 
     A killed ``mindvla bench`` / ``ablate`` / ``demos`` would otherwise leave its pool processes training
     and evaluating on their own (seen: two orphaned evaluations, 10 processes, after the bench was killed).
@@ -163,6 +163,15 @@ def exit_with_parent(poll_s: float = 1.0) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def spawn_pool(max_workers: int) -> Any:
+    """A ``spawn`` ``ProcessPoolExecutor`` whose processes exit with their parent (:func:`exit_with_parent`)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"),
+                               initializer=exit_with_parent)
 
 
 # ---------------------------------------------------------------- run directories

@@ -84,7 +84,7 @@ def test_provenance_records_versions_and_seed():
 
 
 def test_pool_processes_exit_when_their_parent_is_killed(tmp_path):
-    """A killed command must not leave its pool processes running (exit_with_parent as initializer)."""
+    """A killed command must not leave its pool processes running (spawn_pool: exit_with_parent)."""
     import os
     import signal
     import subprocess
@@ -93,18 +93,15 @@ def test_pool_processes_exit_when_their_parent_is_killed(tmp_path):
 
     pid_file = tmp_path / "child.pid"
     script = f"""
-import multiprocessing as mp, os, time
-from concurrent.futures import ProcessPoolExecutor
-from functools import partial
-from mindvla.runs import exit_with_parent
+import os, time
+from mindvla.runs import spawn_pool
 
 def job(path):
     open(path, "w").write(str(os.getpid()))
     time.sleep(60)
 
 if __name__ == "__main__":
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"),
-                             initializer=partial(exit_with_parent, 0.1)) as pool:
+    with spawn_pool(1) as pool:
         pool.submit(job, {str(pid_file)!r}).result()
 """
     (tmp_path / "pool.py").write_text(script)  # spawn re-imports __main__, so a file, not -c

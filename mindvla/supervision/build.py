@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import re
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +37,7 @@ from tqdm import tqdm
 
 from mindvla.data.hdf5 import DemoFile, DemoFileError, list_demo_files
 from mindvla.errors import UserError
-from mindvla.runs import atomic_write_json, atomic_write_text, exit_with_parent
+from mindvla.runs import atomic_write_json, atomic_write_text, spawn_pool
 from mindvla.supervision import assign as assign_mod
 from mindvla.supervision import candidates as cand_mod
 from mindvla.supervision.canonical import canonical_views
@@ -319,10 +318,7 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
             finally:
                 scenes.close()
         else:
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                     initializer=exit_with_parent) as pool:
+            with spawn_pool(workers) as pool:
                 jobs = [(str(p), reconstruct, key_frames, max_demos, paths) for p in todo]
                 for res in pool.map(_worker, jobs):
                     _finish(res, writer, teachers, recorder)
