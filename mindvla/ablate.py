@@ -69,6 +69,7 @@ class GridSpec:
     protocol: str = "dreamvla"
     rollouts_per_task: int | None = None
     chains: int | None = None
+    max_steps: int | None = None  # step cap of every episode (None: the protocol's)
     seed: int = 0  # evaluation plan seed
     image_size: int = 128  # rendered camera size in evaluation (the policy resizes to model.image_size)
 
@@ -186,7 +187,7 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
     from mindvla.evaluation.protocols import build_plan
 
     return build_plan(suite, tasks=spec.tasks, protocol=spec.protocol, rollouts_per_task=spec.rollouts_per_task,
-                      chains=spec.chains if suite == "chains" else None, seed=spec.seed)
+                      chains=spec.chains if suite == "chains" else None, seed=spec.seed, max_steps=spec.max_steps)
 
 
 def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
@@ -294,7 +295,8 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
                  supervision: str | Path | None = None, preset: str = "tiny", overrides: Sequence[str] = (),
                  init: str | Path | None = None, tasks: Sequence[str] | None = None, protocol: str = "dreamvla",
                  rollouts_per_task: int | None = None, chains: int | None = None, seed: int = 0,
-                 jobs: int = 1, workers: int = 1, image_size: int = 128) -> dict[str, Path]:
+                 jobs: int = 1, workers: int = 1, image_size: int = 128,
+                 max_steps: int | None = None) -> dict[str, Path]:
     """Train and evaluate every (suite, variant) not yet done, then write the ablation tables.
 
     Returns ``{"csv": ..., "md": ..., "paired": ...}``.
@@ -312,7 +314,8 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
     spec = GridSpec(suites=suites, variants=list(variants), preset=preset, overrides=list(overrides),
                     init=None if init is None else str(Path(init).resolve()),
                     tasks=list(tasks) if tasks else None, protocol=protocol,
-                    rollouts_per_task=rollouts_per_task, chains=chains, seed=seed, image_size=image_size)
+                    rollouts_per_task=rollouts_per_task, chains=chains, max_steps=max_steps, seed=seed,
+                    image_size=image_size)
     for v in spec.variants:  # every config must build before anything runs
         variant_config(v, spec.preset, spec.overrides)
     spec = _load_or_write_grid(out, spec)

@@ -39,12 +39,15 @@ class Scale:
     batch_size: int  # training batch
     variants: list[str]  # trained and evaluated on the identical plan
     rollouts: int  # seeded rollouts per metaworld task
+    max_steps: int | None  # step cap of a metaworld episode (None: the protocol's 500)
     libero_suite: str | None  # the short LIBERO leg (None: skipped)
     libero_tasks: list[str]  # its tasks (names or indices)
     libero_demos: int  # scripted demos per LIBERO task
     libero_train_steps: int  # steps of the LIBERO policy
     libero_rollouts: int  # rollouts per LIBERO task
+    libero_max_steps: int | None  # step cap of a LIBERO episode (None: the protocol's)
     chains: int  # CALVIN-style chains evaluated (first N of the fixed 1000); 0 = none
+    chain_max_steps: int | None  # step cap per chain subtask (None: the protocol's 360)
     overrides: list[str] = field(default_factory=list)  # --set applied to every training run
     jobs: int = 2  # variants trained in parallel processes
     workers: int = 2  # simulator worker processes in evaluation
@@ -56,8 +59,11 @@ SCALES: dict[str, Scale] = {
         metaworld_tasks=["drawer-close-v3", "button-press-topdown-v3", "window-close-v3", "reach-v3",
                          "pick-place-v3"],
         demos_per_task=40, image_size=64, train_steps=4500, batch_size=16, variants=["A0", "A6"], rollouts=20,
+        # 300 steps: 3x the longest scripted demo (97 steps); a failing episode cost 500 steps, most of the
+        # evaluation time. The LIBERO legs are path checks with short caps (a 100-step policy succeeds nowhere).
+        max_steps=300,
         libero_suite="libero_object", libero_tasks=["0"], libero_demos=2, libero_train_steps=100,
-        libero_rollouts=2, chains=2, workers=4,
+        libero_rollouts=2, libero_max_steps=150, chains=2, chain_max_steps=100, workers=4,
         # Chosen from measurements (README, *Measured figures*) to train both variants side by side in ~15 min: a
         # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.17 s per
         # step instead of 1.6 s), x0 prediction in the DiT (the epsilon head, all else equal, fit the demos less
@@ -75,8 +81,8 @@ SCALES: dict[str, Scale] = {
     "paper": Scale(
         name="paper", preset="paper", metaworld_tasks=[], demos_per_task=50, image_size=128,
         train_steps=100_000, batch_size=8, variants=["A0", "A1", "A2", "A3", "A4", "A5", "A6"], rollouts=20,
-        libero_suite=None, libero_tasks=[], libero_demos=50, libero_train_steps=30_000, libero_rollouts=20,
-        chains=1000, jobs=1, workers=8,
+        max_steps=None, libero_suite=None, libero_tasks=[], libero_demos=50, libero_train_steps=30_000,
+        libero_rollouts=20, libero_max_steps=None, chains=1000, chain_max_steps=None, jobs=1, workers=8,
     ),
 }
 
@@ -248,9 +254,10 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         grid = work / "grid"
         clock.run("train + eval A0, A6 (metaworld)", run_ablation, [suite], scale.variants, demos, grid,
                   supervision=sup, preset=scale.preset, overrides=overrides, tasks=scale.metaworld_tasks,
-                  rollouts_per_task=scale.rollouts, seed=seed, image_size=scale.image_size, jobs=scale.jobs,
-                  workers=scale.workers)
-        plan = protocols.build_plan(suite, tasks=scale.metaworld_tasks, rollouts_per_task=scale.rollouts, seed=seed)
+                  rollouts_per_task=scale.rollouts, max_steps=scale.max_steps, seed=seed, image_size=scale.image_size,
+                  jobs=scale.jobs, workers=scale.workers)
+        plan = protocols.build_plan(suite, tasks=scale.metaworld_tasks, rollouts_per_task=scale.rollouts,
+                                    max_steps=scale.max_steps, seed=seed)
         replay_dir = work / "replay" / "eval" / suite
         clock.run("open-loop replay baseline", _replay, demos, suite, plan, replay_dir, scale.workers,
                   scale.image_size)
@@ -262,7 +269,9 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         csv_text, md = learning_table(rows)
         atomic_write_text(out / "metaworld.csv", csv_text)
         atomic_write_text(out / "metaworld.md", md)
-        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task; n, Wilson 95%)", md))
+        cap = scale.max_steps or protocols.protocol_for(suite).max_steps
+        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task, {cap}-step cap; "
+                         "n, Wilson 95%)", md))
         for name in ("ablation.md", "ablation_paired.csv"):
             if (grid / name).exists():
                 atomic_write_text(out / name, (grid / name).read_text())
@@ -280,7 +289,8 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         from mindvla.sims import resolve_tasks
 
         lt = resolve_tasks(ls, scale.libero_tasks)
-        lplan = protocols.build_plan(ls, tasks=lt, rollouts_per_task=scale.libero_rollouts, seed=seed)
+        lplan = protocols.build_plan(ls, tasks=lt, rollouts_per_task=scale.libero_rollouts,
+                                     max_steps=scale.libero_max_steps, seed=seed)
         run_dir = work / "libero_run"
         ldir = clock.run(f"train + eval A6 ({ls})", _train_and_eval, scale, ldemos, lsup, run_dir, ls, lplan,
                          scale.libero_train_steps, seed)
@@ -291,8 +301,8 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         if scale.chains:
             from mindvla.ablate import evaluate_cell
 
-            cplan = protocols.build_plan("chains", chains=scale.chains, seed=seed)
-            cdir = clock.run("eval chains", evaluate_cell, run_dir, "chains", cplan, workers=1,
+            cplan = protocols.build_plan("chains", chains=scale.chains, max_steps=scale.chain_max_steps, seed=seed)
+            cdir = clock.run("eval chains", evaluate_cell, run_dir, "chains", cplan, workers=min(scale.chains, 2),
                              image_size=scale.image_size)
             table = (cdir / "table.md").read_text() if (cdir / "table.md").exists() else ""
             atomic_write_text(out / "chains.md", table)

@@ -41,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ev.add_argument("--tasks", nargs="+", help="only these tasks")
     ev.add_argument("--protocol", default="dreamvla", help="LIBERO protocol: dreamvla or openvla")
     ev.add_argument("--rollouts-per-task", type=int, help="episodes per task (overrides the protocol)")
+    ev.add_argument("--max-steps", type=int, help="step cap per episode (overrides the protocol)")
     ev.add_argument("--chains", type=int, help="chains suite: the first N of the fixed 1000 chains")
     ev.add_argument("--workers", type=int, default=1, help="simulator worker processes per evaluation")
     ev.add_argument("--image-size", type=int, default=128, help="rendered image size (square)")
@@ -64,8 +65,8 @@ def run(args: argparse.Namespace) -> int:
     paths = run_ablation(
         suites, parse_variants(args.variants), args.demos, args.out, supervision=args.supervision,
         preset=args.preset, overrides=args.overrides, init=args.init, tasks=args.tasks, protocol=args.protocol,
-        rollouts_per_task=args.rollouts_per_task, chains=args.chains, seed=args.seed, jobs=args.jobs,
-        workers=args.workers, image_size=args.image_size)
+        rollouts_per_task=args.rollouts_per_task, chains=args.chains, max_steps=args.max_steps, seed=args.seed,
+        jobs=args.jobs, workers=args.workers, image_size=args.image_size)
     sys.stdout.write(paths["md"].read_text())
     print(f"tables: {paths['csv']}, {paths['md']}, {paths['paired']}", file=sys.stderr)
     return 0

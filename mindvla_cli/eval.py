@@ -38,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", nargs="+", help="only these tasks (chains: chains starting with them)")
     p.add_argument("--protocol", default="dreamvla", help=f"LIBERO protocol: {', '.join(PROTOCOLS)}")
     p.add_argument("--rollouts-per-task", type=int, help="episodes per task (overrides the protocol)")
+    p.add_argument("--max-steps", type=int, help="step cap per episode, per chain subtask (overrides the protocol)")
     p.add_argument("--chains", type=int, help="evaluate the first N of the fixed 1000 chains")
     p.add_argument("--occlusion", type=float, help="occluded fraction F of the target (sims' occlusion variant)")
     p.add_argument("--workers", type=int, default=1, help="simulator worker processes (0 = in this process)")
@@ -109,7 +110,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.occlusion is not None and not 0.0 < args.occlusion < 1.0:
         raise UsageError(f"--occlusion must be in (0, 1), got {args.occlusion}")
     plan = P.build_plan(args.suite, tasks=args.tasks, protocol=args.protocol,
-                        rollouts_per_task=args.rollouts_per_task, chains=args.chains,
+                        rollouts_per_task=args.rollouts_per_task, chains=args.chains, max_steps=args.max_steps,
                         occlusion=args.occlusion, seed=args.seed)
     i, n = P.parse_shard(args.shard)
     part = P.shard(plan, i, n)

@@ -242,7 +242,7 @@ def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
     out = tmp_path / "grid"
     overrides = _fit_supervision(mw_data / "sup", test_overrides + ["train.steps=2"])
     kw = dict(supervision=mw_data / "sup", overrides=overrides, tasks=[TASK], rollouts_per_task=1, workers=0,
-              image_size=32)
+              image_size=32, max_steps=20)
     paths = ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, **kw)
     rows = {r["id"]: r for r in csv.DictReader(open(paths["csv"]))}
     assert set(rows) == {"A0", "A6"}
@@ -256,6 +256,7 @@ def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
           (("A0", a0), ("A6", a6))}
     assert [e["key"] for e in ep["A0"]] == [e["key"] for e in ep["A6"]] == [f"metaworld_mt10/{TASK}/0"]
     assert ep["A0"][0]["seed"] == ep["A6"][0]["seed"]  # identical plan
+    assert all(e["max_steps"] == 20 and e["steps"] <= 20 for e in ep["A0"] + ep["A6"])  # the grid's cap
     # resumed: nothing is retrained or re-run
     stamp = {p: p.stat().st_mtime_ns for p in (a0 / "last", a6 / "last")}
     ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, **kw)

@@ -60,7 +60,8 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     from mindvla.supervision.store import SupervisionStore  # noqa: F401 - the chain imports it too
 
     scale = replace(bench.SCALES["quick"], name="micro", metaworld_tasks=[TASK], demos_per_task=2, image_size=32,
-                    train_steps=2, batch_size=4, rollouts=1, libero_suite=None, chains=0, jobs=1, workers=1,
+                    train_steps=2, batch_size=4, rollouts=1, max_steps=30, libero_suite=None, chains=0, jobs=1,
+                    workers=1,
                     overrides=[o for o in test_overrides if not o.startswith(("model.latent_shape",
                                                                              "model.teacher_dim",
                                                                              "model.align_layers",
@@ -70,14 +71,14 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     out, work = tmp_path / "out", tmp_path / "work"
     res = bench.run_quick(scale, out, work)
     readme = (out / "README.md").read_text()
-    assert "scale `micro`" in readme and "git SHA" in readme and "teachers:" in readme
+    assert "scale `micro`" in readme and "git SHA" in readme and "teachers:" in readme and "30-step cap" in readme
     stages = json.loads((out / "timings.json").read_text())
     assert {"demos (metaworld)", "supervision (metaworld)", "open-loop replay baseline"} <= set(stages)
     md = (out / "metaworld.md").read_text()
     assert "open-loop replay (blind)" in md and "A0 (tiny, 2 steps)" in md and "A6 (tiny, 2 steps)" in md
     for v in ("A0", "A6"):
         eps = [json.loads(x) for x in open(work / "grid" / "runs" / v / "eval" / "metaworld_mt10" / "episodes.jsonl")]
-        assert [e["task"] for e in eps] == [TASK]
+        assert [e["task"] for e in eps] == [TASK] and eps[0]["max_steps"] == 30
     assert res["out"] == str(out)
     # a second run resumes: the trained runs and the demos are not redone
     last = work / "grid" / "runs" / "A6" / "last"

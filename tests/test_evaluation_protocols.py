@@ -64,6 +64,19 @@ def test_metaworld_protocol_and_seeds() -> None:
     assert P.stable_seed("a", 1) == P.stable_seed("a", 1) != P.stable_seed("a", 2)
 
 
+def test_max_steps_overrides_the_cap_and_nothing_else() -> None:
+    capped = P.build_plan("metaworld_mt10", max_steps=300)
+    assert {e["max_steps"] for e in capped} == {300}
+    full = P.build_plan("metaworld_mt10")
+    assert [{**e, "max_steps": 500} for e in capped] == full  # same episodes, same seeds
+    assert P.plan_hash(capped) != P.plan_hash(full)  # a capped run never resumes an uncapped one
+    chains = P.build_plan("chains", chains=3, max_steps=100)
+    assert {(e["max_steps"], e["wait_steps"]) for e in chains} == {(100, 5)}
+    assert P.protocol_for("libero_object", "openvla", max_steps=150) == P.Protocol("openvla", 50, 10, 150)
+    with pytest.raises(P.PlanError, match="max-steps"):
+        P.build_plan("metaworld_mt10", max_steps=0)
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 7])
 def test_shards_disjoint_and_complete(n: int) -> None:
     plan = P.build_plan("chains", chains=101)

@@ -16,6 +16,8 @@ Protocols
     ``metaworld_mt10``: 20 seeded episodes per task (init state = the MT1 train task index), 500-step cap.
     ``chains``: 1000 CALVIN-style chains of five distinct LIBERO-Goal subtasks, 360 steps each;
         the chains come from the task graph below and are the same for every ``--seed``.
+    ``--rollouts-per-task`` and ``--max-steps`` override a protocol's episode count and step cap; the
+    entries carry both, so a plan line still reproduces its episode.
 
 Per-episode seeds come from a SHA-256 of (suite, task, episode, global seed) - never Python's
 ``hash()`` - so plans are identical across runs, processes and machines.
@@ -93,8 +95,10 @@ OPENVLA_CAPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300,
                 "libero_90": 400}
 
 
-def protocol_for(suite: str, protocol: str = "dreamvla", rollouts_per_task: int | None = None) -> Protocol:
-    """The protocol parameters for ``suite`` (``protocol`` applies to LIBERO suites)."""
+def protocol_for(suite: str, protocol: str = "dreamvla", rollouts_per_task: int | None = None,
+                 max_steps: int | None = None) -> Protocol:
+    """The protocol parameters for ``suite`` (``protocol`` applies to LIBERO suites); ``rollouts_per_task``
+    and ``max_steps`` (the step cap, per subtask for chains) override the protocol's."""
     check_suite(suite)
     if protocol not in PROTOCOLS:
         raise PlanError(f"unknown protocol {protocol!r}; valid: {', '.join(PROTOCOLS)}")
@@ -110,6 +114,10 @@ def protocol_for(suite: str, protocol: str = "dreamvla", rollouts_per_task: int 
         if rollouts_per_task < 1:
             raise PlanError(f"--rollouts-per-task must be >= 1, got {rollouts_per_task}")
         p = Protocol(p.name, rollouts_per_task, p.wait_steps, p.max_steps)
+    if max_steps is not None:
+        if max_steps < 1:
+            raise PlanError(f"--max-steps must be >= 1, got {max_steps}")
+        p = Protocol(p.name, p.rollouts_per_task, p.wait_steps, max_steps)
     return p
 
 
@@ -194,11 +202,11 @@ def _select_tasks(suite: str, tasks: list[str] | None) -> list[str]:
 
 def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "dreamvla",
                rollouts_per_task: int | None = None, chains: int | None = None,
-               occlusion: float | None = None, seed: int = 0) -> list[dict[str, Any]]:
+               occlusion: float | None = None, seed: int = 0, max_steps: int | None = None) -> list[dict[str, Any]]:
     """The full plan for ``suite`` (before sharding), as a list of entry dicts in fixed order."""
-    p = protocol_for(suite, protocol, rollouts_per_task)
+    p = protocol_for(suite, protocol, rollouts_per_task, max_steps)
     if suite == "chains":
-        return chain_plan(chains, occlusion=occlusion, seed=seed, tasks=tasks)
+        return chain_plan(chains, occlusion=occlusion, seed=seed, tasks=tasks, max_steps=max_steps)
     if chains is not None:
         raise PlanError("--chains applies to --suite chains only")
     entries = []
@@ -211,11 +219,11 @@ def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "d
 
 
 def chain_plan(n: int | None = None, *, occlusion: float | None = None, seed: int = 0,
-               tasks: list[str] | None = None) -> list[dict[str, Any]]:
+               tasks: list[str] | None = None, max_steps: int | None = None) -> list[dict[str, Any]]:
     """The first ``n`` (default all 1000) of the fixed chains; ``tasks`` keeps chains starting with one."""
     if n is not None and not 1 <= n <= N_CHAINS:
         raise PlanError(f"--chains must be in 1..{N_CHAINS}, got {n}")
-    p = protocol_for("chains")
+    p = protocol_for("chains", max_steps=max_steps)
     entries = []
     for c, (init_state, subtasks) in enumerate(fixed_chains()[: n or N_CHAINS]):
         if tasks and subtasks[0] not in tasks:
