@@ -152,6 +152,10 @@ def test_output_shapes(model):
     assert [tuple(p.shape) for p in out.geo_proj] == [(B, T, cfg.teacher_dim)] * 2
     assert out.future_pred.shape == (B, T, 2, 3, cfg.image_size, cfg.image_size)
     assert len(out.hidden_states) == cfg.n_layer + 1
+    with torch.no_grad():
+        inf = model(batch, heads=False)  # inference: the training-only heads are not run, the tokens are the same
+    assert inf.latent_pred is None and inf.geo_proj == [] and inf.future_pred is None
+    assert torch.equal(inf.action_cond, out.action_cond)
 
 
 def test_base_model_has_no_object_queries():

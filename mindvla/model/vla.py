@@ -56,8 +56,8 @@ class VLAOutput:
     tokens: torch.Tensor  # [B, T, S, E] final (ln_f) outputs of every token
     hidden_states: list[torch.Tensor]  # n_layer + 1 of [B, T*S, E]; [j + 1] = block j output
     action_cond: torch.Tensor  # [B, T, n_action, E] action-query outputs (the DiT condition)
-    latent_pred: torch.Tensor | None  # [B, T, 3, C, h, w] from the object queries (None without them)
-    geo_proj: list[torch.Tensor]  # J of [B, T, teacher_dim]: phi_j(mean visual tokens of layer j)
+    latent_pred: torch.Tensor | None  # [B, T, 3, C, h, w] from the object queries (None without them or heads)
+    geo_proj: list[torch.Tensor]  # J of [B, T, teacher_dim]: phi_j(mean visual tokens of layer j); [] if heads=False
     future_pred: torch.Tensor | None  # [B, T, n_cams, 3, H, W] frame t + future_offset (None if heads=False)
 
 
@@ -180,7 +180,8 @@ class MindVLA(nn.Module):
     # ------------------------------------------------------------ forward
 
     def forward(self, batch: dict[str, torch.Tensor], heads: bool = True) -> VLAOutput:
-        """One pass over the window; ``heads=False`` skips the future-frame decoder (inference)."""
+        """One pass over the window; ``heads=False`` (inference) skips the training-only heads: the future-frame
+        decoder, the object queries' latent head and the L_geo projectors."""
         x = self.embed(batch)
         B, T, S, E = x.shape
         valid = batch["valid"].bool()
@@ -188,11 +189,12 @@ class MindVLA(nn.Module):
         final, hidden = self.backbone(x.flatten(1, 2), mask)
         tokens = final.view(B, T, S, E)
         sl = self.slices
-        latent = self.latent_head(tokens[:, :, sl["object"]]) if self.latent_head is not None else None
-        geo = [head(hidden[j + 1].view(B, T, S, E)[:, :, sl["visual"]])
-               for head, j in zip(self.geo_heads, self.cfg.align_layers)]
-        future = None
-        if heads:
+        latent, geo, future = None, [], None
+        if heads:  # training-only heads; at inference only the queries' tokens remain
+            if self.latent_head is not None:
+                latent = self.latent_head(tokens[:, :, sl["object"]])
+            geo = [head(hidden[j + 1].view(B, T, S, E)[:, :, sl["visual"]])
+                   for head, j in zip(self.geo_heads, self.cfg.align_layers)]
             future = self.dream_decoder(tokens[:, :, sl["dream"]].flatten(0, 1)).unflatten(0, (B, T))
         return VLAOutput(tokens=tokens, hidden_states=hidden, action_cond=tokens[:, :, sl["action"]],
                          latent_pred=latent, geo_proj=geo, future_pred=future)
