@@ -60,7 +60,10 @@ def lr_factor(step: int, warmup: int, total: int, min_ratio: float) -> float:
 
 def make_optimizer(model: nn.Module, cfg: C.Config) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
     t = cfg.train
-    opt = torch.optim.AdamW(param_groups(model, t.weight_decay), lr=t.lr, betas=tuple(t.betas))
+    groups = param_groups(model, t.weight_decay)
+    # the fused kernel: on CPU torch's default is a per-tensor loop (~19 ms of a 0.17 s tiny step)
+    fused = all(p.dtype == torch.float32 and p.device.type in ("cpu", "cuda") for g in groups for p in g["params"])
+    opt = torch.optim.AdamW(groups, lr=t.lr, betas=tuple(t.betas), fused=fused)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_factor(s, t.warmup_steps, t.steps, t.min_lr_ratio))
     return opt, sched
