@@ -103,6 +103,7 @@ class TrainConfig:
     seed: int = 0  # seeds torch, numpy and the data order
     num_workers: int = 0  # threads that build the next batches while a step trains (at least 1)
     augment: bool = True  # random-shift augmentation of the images
+    balance_tasks: bool = False  # draw every task's windows equally often (tasks with shorter demos oversampled)
     bf16: bool = True  # bf16 autocast on GPU (ignored on CPU)
     threads: int = 0  # torch CPU threads (0 = torch default)
 

@@ -345,6 +345,8 @@ class WindowDataset:
             if ep.dyn is None:
                 ep.dyn = _frame_masks(ep, m.future_offset)
         self.index = np.array([(e, t) for e, ep in enumerate(episodes) for t in range(len(ep))], np.int64)
+        self.order = balanced_order(self.index, [ep.task for ep in episodes]) if cfg.train.balance_tasks else \
+            np.arange(len(self.index))
 
     @property
     def action_dim(self) -> int:
@@ -364,15 +366,15 @@ class WindowDataset:
     # --- data order
     def indices_for_step(self, step: int, batch_size: int, seed: int, rank: int = 0, world: int = 1) -> np.ndarray:
         """Window indices of rank ``rank`` at optimiser step ``step``: positions ``step*B*world + rank*B ...``
-        of the sequence of epoch-wise permutations seeded by (seed, epoch)."""
-        N = len(self)
+        of the sequence of epoch-wise permutations of ``self.order`` seeded by (seed, epoch)."""
+        N = len(self.order)
         start = (step * world + rank) * batch_size
         pos = np.arange(start, start + batch_size)
         out = np.empty(batch_size, np.int64)
         for epoch in np.unique(pos // N):
             perm = np.random.default_rng([seed, int(epoch)]).permutation(N)
             sel = pos // N == epoch
-            out[sel] = perm[pos[sel] % N]
+            out[sel] = self.order[perm[pos[sel] % N]]
         return out
 
     def batch_for_step(self, step: int, batch_size: int, seed: int, rank: int = 0,
@@ -504,5 +506,16 @@ def build_dataset(cfg: Config, demo_dir: str | Path, supervision: str | Path | N
     return WindowDataset(cfg, episodes, stats, tokenizer, store)
 
 
+def balanced_order(index: np.ndarray, tasks: list[str]) -> np.ndarray:
+    """One epoch's window ids with every task equally often: each task's windows repeated (whole copies, then
+    an evenly spaced part) up to the count of the task with the most windows. ``index`` rows: (episode, t)."""
+    of_task = np.array([tasks[e] for e in index[:, 0]])
+    groups = [np.flatnonzero(of_task == t) for t in dict.fromkeys(tasks)]
+    n = max(len(g) for g in groups)
+    return np.concatenate([np.concatenate([np.tile(g, n // len(g)), g[np.linspace(0, len(g), n % len(g),
+                                                                                   endpoint=False).astype(int)]])
+                           for g in groups])
+
+
 def steps_per_epoch(dataset: WindowDataset, batch_size: int, world: int = 1) -> int:
-    return math.ceil(len(dataset) / (batch_size * world))
+    return math.ceil(len(dataset.order) / (batch_size * world))
