@@ -51,6 +51,7 @@ class Scale:
     overrides: list[str] = field(default_factory=list)  # --set applied to every training run
     jobs: int = 2  # variants trained in parallel processes
     workers: int = 2  # simulator worker processes in evaluation
+    record_workers: int = 0  # processes recording demos and building supervision, one task each (0 = workers)
 
 
 SCALES: dict[str, Scale] = {
@@ -64,17 +65,20 @@ SCALES: dict[str, Scale] = {
         max_steps=300,
         libero_suite="libero_object", libero_tasks=["0"], libero_demos=2, libero_train_steps=100,
         libero_rollouts=2, libero_max_steps=150, chains=2, chain_max_steps=100, workers=4,
+        record_workers=5,  # one process per task: with 4, the fifth task was recorded alone on one of the 2 cores
         # Chosen from measurements (README, *Measured figures*) to train both variants side by side in ~15 min: a
-        # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.17 s per
+        # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.16 s per
         # step instead of 1.6 s), x0 prediction in the DiT (the epsilon head, all else equal, fit the demos less
         # after 1800 steps than this one after 600), no shift (it moves a 2-4 px goal by as much as the goal
-        # itself moves), spatial-softmax keypoints as each camera's summary token, and lr 3e-4: at 1e-3 a 4- or
-        # 12-layer backbone between the same conv keypoints and an action regressor stayed at the mean action
-        # for 2000 steps on the five tasks, at 3e-4 it fitted pick-place's first actions (a 1-layer one, and an
-        # MLP, learnt at 1e-3).
+        # itself moves), spatial-softmax keypoints as each camera's summary token, and lr 3e-4 (lr 1e-3 with a
+        # 300-step warm-up fitted the demos a little better after 3000 steps, 0.023 vs 0.026 action loss, but
+        # solved no more reach episodes: 7/20 and 4/20 for A0 / A6 against 8/20 and 6/20, both task-balanced).
         overrides=["model.image_size=64", "model.history=1", "model.n_embd=64", "model.dit_width=64",
                    "model.n_layer=4", "model.align_layers=0,1,2,3",
                    "model.diffusion_prediction=sample", "model.vision_readout=keypoints",
+                   # 5 DDIM steps at inference: on A6's 80 easy + reach episodes of the 2c709f6 run, the same
+                   # successes as 10 (window-close one more), at ~2/3 of the policy's cost per chunk
+                   "model.diffusion_infer_steps=5",
                    "train.augment=false", "train.lr=3e-4", "train.warmup_steps=100", "train.checkpoint_every=900",
                    "train.log_every=50"],
     ),
@@ -208,13 +212,13 @@ def _teachers(sup: Path) -> dict[str, str]:
 
 
 def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[str, str], seed: int,
-            sections: list[tuple[str, str]], wall: float) -> str:
+            sections: list[tuple[str, str]], wall: float, sha: str) -> str:
     hw = hardware()
     lines = [
         f"# mindvla bench — scale `{scale.name}`", "",
         "Produced by `mindvla bench --scale " + scale.name + f" --out {out}` (every figure below comes from "
         "the episodes.jsonl files this run wrote; rerun the command to reproduce).", "",
-        f"- git SHA: `{git_sha()}`; seed: {seed}; preset: `{scale.preset}`",
+        f"- git SHA: `{sha}` (when the run started); seed: {seed}; preset: `{scale.preset}`",
         f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
         f"- versions: {', '.join(f'{k} {v}' for k, v in package_versions().items() if v)}",
         f"- teachers: {', '.join(f'{k} = `{v}`' for k, v in teachers.items()) or 'unknown'}",
@@ -237,17 +241,19 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
     from mindvla.evaluation.tables import write_tables
 
     t0 = time.perf_counter()
+    sha = git_sha()  # before this run writes its results (into the work tree, when --out is results/)
     out.mkdir(parents=True, exist_ok=True)
     clock = Stopwatch(work / "timings.json", out / "timings.json")
     sections: list[tuple[str, str]] = []
     suite = "metaworld_mt10"
+    rec = scale.record_workers or scale.workers
     demos = work / "demos" / suite
     sup = work / "supervision" / suite
     teachers: dict[str, str] = {}
     if scale.metaworld_tasks:
         clock.run("demos (metaworld)", _demos, suite, scale.metaworld_tasks, scale.demos_per_task, demos,
-                  scale.image_size, seed, scale.workers)
-        clock.run("supervision (metaworld)", _supervise, demos, sup, scale.workers)
+                  scale.image_size, seed, rec)
+        clock.run("supervision (metaworld)", _supervise, demos, sup, rec)
         teachers = _teachers(sup)
         overrides = scale.overrides + [f"train.steps={scale.train_steps}", f"train.batch_size={scale.batch_size}",
                                        f"train.seed={seed}"]
@@ -309,7 +315,7 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
             sections.append((f"CALVIN-style chains: first {scale.chains} of the fixed 1000 (path check)", table))
 
     wall = sum(clock.stages.values())
-    readme = _readme(scale, out, clock.stages, teachers, seed, sections, wall)
+    readme = _readme(scale, out, clock.stages, teachers, seed, sections, wall, sha)
     atomic_write_text(out / "README.md", readme)
     return {"out": str(out), "stages": clock.stages, "wall_s": round(time.perf_counter() - t0, 1)}
 
@@ -323,6 +329,7 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     if demos_root is None:
         raise UsageError("--scale paper needs --demos-root DIR holding <suite>/*.hdf5 "
                          "(official LIBERO files or `mindvla demos` output) for libero_90 and the four suites")
+    sha = git_sha()
     clock = Stopwatch(work / "timings.json", out / "timings.json")
     overrides = scale.overrides + [f"train.seed={seed}"]
     pre_sup = work / "supervision" / "libero_90"
@@ -343,7 +350,7 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     if (grid / "ablation.md").exists():
         sections.append(("Ablation (Table III layout)", (grid / "ablation.md").read_text()))
     wall = sum(clock.stages.values())
-    atomic_write_text(out / "README.md", _readme(scale, out, clock.stages, {}, seed, sections, wall))
+    atomic_write_text(out / "README.md", _readme(scale, out, clock.stages, {}, seed, sections, wall, sha))
     return {"out": str(out), "stages": clock.stages}
 
 
