@@ -65,7 +65,7 @@ SCALES: dict[str, Scale] = {
         max_steps=300,
         libero_suite="libero_object", libero_tasks=["0"], libero_demos=2, libero_train_steps=100,
         libero_rollouts=2, libero_max_steps=150, chains=2, chain_max_steps=100, workers=4,
-        record_workers=5,  # one process per task: with 4, the fifth task was recorded alone on one of the 2 cores
+        record_workers=5,  # one process per task (measured: demos 245 s vs 247 s with 4, supervision 65 vs 75 s)
         # Chosen from measurements (README, *Measured figures*) to train both variants side by side in ~15 min: a
         # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.16 s per
         # step instead of 1.6 s), x0 prediction in the DiT (the epsilon head, all else equal, fit the demos less
