@@ -512,9 +512,11 @@ def balanced_order(index: np.ndarray, tasks: list[str]) -> np.ndarray:
     of_task = np.array([tasks[e] for e in index[:, 0]])
     groups = [np.flatnonzero(of_task == t) for t in dict.fromkeys(tasks)]
     n = max(len(g) for g in groups)
-    return np.concatenate([np.concatenate([np.tile(g, n // len(g)), g[np.linspace(0, len(g), n % len(g),
-                                                                                   endpoint=False).astype(int)]])
-                           for g in groups])
+    out = []
+    for g in groups:
+        extra = np.linspace(0, len(g), n % len(g), endpoint=False).astype(int)  # evenly spaced, no repeats
+        out += [np.tile(g, n // len(g)), g[extra]]
+    return np.concatenate(out)
 
 
 def steps_per_epoch(dataset: WindowDataset, batch_size: int, world: int = 1) -> int:
