@@ -275,8 +275,8 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         csv_text, md = learning_table(rows)
         atomic_write_text(out / "metaworld.csv", csv_text)
         atomic_write_text(out / "metaworld.md", md)
-        cap = scale.max_steps or protocols.protocol_for(suite).max_steps
-        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task, {cap}-step cap; "
+        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task, "
+                         f"{plan[0]['max_steps']}-step cap; "
                          "n, Wilson 95%)", md))
         for name in ("ablation.md", "ablation_paired.csv"):
             if (grid / name).exists():
