@@ -31,7 +31,6 @@ frame, the future frame and the mask of one camera by the same offset across the
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -517,7 +516,3 @@ def balanced_order(index: np.ndarray, tasks: list[str]) -> np.ndarray:
         extra = np.linspace(0, len(g), n % len(g), endpoint=False).astype(int)  # evenly spaced, no repeats
         out += [np.tile(g, n // len(g)), g[extra]]
     return np.concatenate(out)
-
-
-def steps_per_epoch(dataset: WindowDataset, batch_size: int, world: int = 1) -> int:
-    return math.ceil(len(dataset.order) / (batch_size * world))
