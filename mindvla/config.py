@@ -37,6 +37,7 @@ class ModelConfig:
     vision_path: str | None = None  # local dir with a transformers ViTMAEModel (paper preset)
     vision_width: int = 64  # channels of the small conv encoder (vision="cnn")
     vision_readout: str = "mean"  # CLS of the conv encoder: "mean" of its cells | "keypoints" (spatial softmax)
+    vision_norm: str = "layer"  # encoder features -> tokens: "layer" (per token) | "batch" (BatchNorm, see vision.py)
     n_resampler_latents: int = 4  # perceiver-resampler tokens per camera (paper: 16)
     resampler_depth: int = 1  # perceiver-resampler layers (paper: 3)
     text: str = "small"  # "small": trainable text encoder over a vocabulary built from the data; "clip"
@@ -361,6 +362,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.diffusion_prediction must be 'epsilon' or 'sample', got {m.diffusion_prediction!r}")
     if m.vision_readout not in ("mean", "keypoints"):
         raise ConfigError(f"model.vision_readout must be 'mean' or 'keypoints', got {m.vision_readout!r}")
+    if m.vision_norm not in ("layer", "batch"):
+        raise ConfigError(f"model.vision_norm must be 'layer' or 'batch', got {m.vision_norm!r}")
     if m.vision not in ("cnn", "mae"):
         raise ConfigError(f"model.vision must be 'cnn' or 'mae', got {m.vision!r}")
     if m.text not in ("small", "clip"):

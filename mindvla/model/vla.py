@@ -120,7 +120,7 @@ class MindVLA(nn.Module):
         self.state_proj = nn.Linear(state_dim, E)
         self.vision = VisionTokenizer(cfg.vision, cfg.vision_path, cfg.image_size, cfg.vision_width, E,
                                       cfg.n_resampler_latents, cfg.resampler_depth, cfg.n_head,
-                                      cfg.vision_readout)
+                                      cfg.vision_readout, cfg.vision_norm)
         # --- token embeddings and query groups ---
         self.step_emb = nn.Parameter(torch.randn(cfg.history, E) * 0.02)
         self.slot_emb = nn.Parameter(torch.randn(n_obs, E) * 0.02)
