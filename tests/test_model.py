@@ -367,3 +367,52 @@ def test_spatial_softmax_finds_a_peak_and_keypoint_readout_follows_it():
     assert not close(run(m, batch), run(m, shifted))
     with pytest.raises(Exception, match="vision_readout"):
         build(tiny_cfg(vision_readout="max"))
+
+
+def _shared_scene_batch(cfg: ModelConfig, n: int = 16) -> torch.Tensor:
+    """n single-camera images of one static scene that differ only in a 2x2 dot's position."""
+    g = torch.Generator().manual_seed(0)
+    scene = torch.rand(3, cfg.image_size, cfg.image_size, generator=g)
+    images = scene.expand(n, -1, -1, -1).clone()
+    for i in range(n):
+        r, c = 4 + (i % 4) * 6, 4 + (i // 4) * 6
+        images[i, :, r:r + 2, c:c + 2] = torch.tensor([1.0, 0.0, 0.0])[:, None, None]
+    return images
+
+
+def _episode_share(x: torch.Tensor) -> float:
+    """Across-sample variance of tokens [N, E] as a fraction of their second moment."""
+    return float(x.var(0).sum() / (x ** 2).mean(0).sum())
+
+
+def test_batch_vision_norm_makes_what_differs_between_images_the_token_not_a_ripple_on_it():
+    cfg = tiny_cfg(vision_readout="keypoints")
+    images = _shared_scene_batch(cfg)
+    shares = {}
+    for norm in ("layer", "batch"):
+        torch.manual_seed(0)
+        m = MindVLA(dataclasses.replace(cfg, vision_norm=norm), A, S_DIM, VOCAB).train()
+        with torch.no_grad():
+            lat, cls = m.vision(images)
+        shares[norm] = (_episode_share(cls), _episode_share(lat.flatten(1)))
+    assert shares["layer"][0] < 0.05 and shares["layer"][1] < 0.05  # the shared scene dominates each token
+    assert shares["batch"][0] > 10 * shares["layer"][0] and shares["batch"][1] > 10 * shares["layer"][1]
+
+
+def test_batch_vision_norm_uses_running_statistics_at_inference_and_saves_them():
+    cfg = tiny_cfg(vision_norm="batch")
+    m = build(cfg).train()
+    for seed in range(3):  # a few training forwards move the running statistics
+        with torch.no_grad():
+            m(make_batch(cfg, B=4, seed=seed))
+    m.eval()
+    batch = make_batch(cfg, B=3, seed=9)
+    one = dict({k: v[:1] for k, v in batch.items()})
+    assert close(run(m, batch)[:1], run(m, one))  # a sample's output does not depend on its batch
+    state = m.trainable_state_dict()
+    assert "vision.cls_norm.running_mean" in state and float(state["vision.cls_norm.num_batches_tracked"]) == 3
+    fresh = build(cfg, seed=1)
+    fresh.load_trainable_state_dict(state)
+    assert close(run(fresh, batch), run(m, batch))
+    with pytest.raises(Exception, match="vision_norm"):
+        build(tiny_cfg(vision_norm="group"))
