@@ -7,6 +7,13 @@ the condition is replaced by a learned null condition with probability ``cond_dr
 (eta 0) and guidance ``eps_u + s (eps_c - eps_u)``; deterministic given a ``torch.Generator``.
 Sequence per sample: [timestep token, condition tokens, action tokens], bidirectional attention,
 adaLN-zero modulation from timestep + mean condition (DiT).
+
+``cond_norm="batch"`` BatchNorms the condition tokens (no affine; running statistics at inference)
+before the head reads them. The action-query outputs are LayerNorm'd tokens whose episode-dependent part
+is a small fraction of each; the head's own per-token LayerNorms keep it small, and the denoiser can lower
+its loss from the noisy chunk alone. Measured (scratch probe, tiny VLA with ``vision_norm="batch"``, reach-v3
+first frames, 800 steps): R^2 of the x / z first action (clean-chunk prediction from pure noise)
+0.70 / 0.83 with "batch", below 0 with "none".
 """
 
 from __future__ import annotations
@@ -50,10 +57,13 @@ class DiTActionHead(nn.Module):
 
     def __init__(self, action_dim: int, chunk: int, cond_dim: int, n_cond: int, width: int, depth: int,
                  n_head: int = 4, train_steps: int = 100, infer_steps: int = 10, cond_dropout: float = 0.1,
-                 cfg_scale: float = 1.5, prediction: str = "epsilon"):
+                 cfg_scale: float = 1.5, prediction: str = "epsilon", cond_norm: str = "none"):
         super().__init__()
         if prediction not in ("epsilon", "sample"):
             raise ValueError(f"DiT prediction must be 'epsilon' or 'sample', got {prediction!r}")
+        if cond_norm not in ("none", "batch"):
+            raise ValueError(f"DiT cond_norm must be 'none' or 'batch', got {cond_norm!r}")
+        self.cond_norm = nn.BatchNorm1d(cond_dim, affine=False) if cond_norm == "batch" else None
         self.prediction = prediction
         self.action_dim, self.chunk, self.width = action_dim, chunk, width
         self.cond_dropout, self.cfg_scale, self.infer_steps = cond_dropout, cfg_scale, infer_steps
@@ -76,6 +86,8 @@ class DiTActionHead(nn.Module):
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         temb = self.t_mlp(timestep_embedding(t, self.width))  # [N, W]
+        if self.cond_norm is not None:
+            cond = self.cond_norm(cond.flatten(0, 1)).view_as(cond)
         c = self.c_in(cond)  # [N, Q, W]
         h = torch.cat([temb.unsqueeze(1), c, self.x_in(x)], dim=1) + self.pos
         mod = temb + c.mean(1)
