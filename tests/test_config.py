@@ -99,3 +99,13 @@ def test_missing_keys_take_the_files_preset(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps(data))
     back = C.load_config(tmp_path / "c.json")
     assert back.model.n_embd == 1024 and back.train.lr == C.make_config("paper").train.lr
+
+
+def test_norm_options_are_validated():
+    from mindvla.config import ConfigError, make_config
+
+    cfg = make_config("tiny", overrides=["model.vision_norm=batch", "model.dit_cond_norm=batch"])
+    assert (cfg.model.vision_norm, cfg.model.dit_cond_norm) == ("batch", "batch")
+    for bad in ("model.vision_norm=group", "model.dit_cond_norm=layer"):
+        with pytest.raises(ConfigError, match=bad.split("=")[0]):
+            make_config("tiny", overrides=[bad])

@@ -416,3 +416,28 @@ def test_batch_vision_norm_uses_running_statistics_at_inference_and_saves_them()
     assert close(run(fresh, batch), run(m, batch))
     with pytest.raises(Exception, match="vision_norm"):
         build(tiny_cfg(vision_norm="group"))
+
+
+def test_dit_cond_norm_hands_the_head_what_differs_between_conditions():
+    """``cond_norm="batch"``: conditions that share a large constant and differ by a ripple reach the head's
+    input projection as unit-variance differences (training), running statistics decide at inference."""
+    from mindvla.model.dit import DiTActionHead
+
+    g = torch.Generator().manual_seed(0)
+    cond = 5.0 + 0.01 * torch.randn(32, 2, 16, generator=g)  # [N, Q, E]
+    seen = {}
+    for norm in ("none", "batch"):
+        torch.manual_seed(0)
+        head = DiTActionHead(A, 3, 16, 2, 32, 1, n_head=2, cond_norm=norm).train()
+        head.c_in.register_forward_hook(lambda mod, inp, out, n=norm: seen.__setitem__(n, inp[0].detach()))
+        head(torch.randn(32, 3, A, generator=g), torch.randint(0, 100, (32,), generator=g), cond)
+    assert _episode_share(seen["none"].flatten(1)) < 1e-4
+    assert _episode_share(seen["batch"].flatten(1)) > 0.99
+    head.eval()  # the last one: "batch", its running statistics moved by one training forward
+    x, t = torch.randn(3, 3, A, generator=g), torch.randint(0, 100, (3,), generator=g)
+    assert torch.allclose(head(x, t, cond[:3])[:1], head(x[:1], t[:1], cond[:1]), atol=1e-6)
+    assert "cond_norm.running_mean" in head.state_dict()
+    with pytest.raises(ValueError, match="cond_norm"):
+        DiTActionHead(A, 3, 16, 2, 32, 1, cond_norm="layer")
+    with pytest.raises(Exception, match="cond_norm"):
+        build(tiny_cfg(dit_cond_norm="layer"))
