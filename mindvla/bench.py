@@ -76,6 +76,9 @@ SCALES: dict[str, Scale] = {
         overrides=["model.image_size=64", "model.history=1", "model.n_embd=64", "model.dit_width=64",
                    "model.n_layer=4", "model.align_layers=0,1,2,3",
                    "model.diffusion_prediction=sample", "model.vision_readout=keypoints",
+                   # BatchNorm where per-token norms kept a 2-px goal a 0.2% ripple on every token (vision.py,
+                   # dit.py): in reach-v3 probes the action then read the goal; before, it ignored it
+                   "model.vision_norm=batch", "model.dit_cond_norm=batch",
                    # 5 DDIM steps at inference: on A6's 80 easy + reach episodes of the 2c709f6 run, the same
                    # successes as 10 (window-close one more), at ~2/3 of the policy's cost per chunk
                    "model.diffusion_infer_steps=5",
