@@ -11,9 +11,9 @@ adaLN-zero modulation from timestep + mean condition (DiT).
 ``cond_norm="batch"`` BatchNorms the condition tokens (no affine; running statistics at inference)
 before the head reads them. The action-query outputs are LayerNorm'd tokens whose episode-dependent part
 is a small fraction of each; the head's own per-token LayerNorms keep it small, and the denoiser can lower
-its loss from the noisy chunk alone. Measured (scratch probe, tiny VLA with ``vision_norm="batch"``, reach-v3
-first frames, 800 steps): R^2 of the x / z first action (clean-chunk prediction from pure noise)
-0.70 / 0.83 with "batch", below 0 with "none".
+its loss from the noisy chunk alone. Measured (scratch probe, tiny VLA with ``vision_norm="batch"``, every
+step of 30 reach-v3 demos, 1600 steps): R^2 of the x / z first action on the demos' first 3 steps, for the
+clean chunk predicted from pure noise, 0.53 / 0.47 with "batch", -0.11 / 0.07 with "none".
 """
 
 from __future__ import annotations
