@@ -81,7 +81,9 @@ def test_geometry_default_frame_mode(geo):
     frames = rng.integers(0, 255, (3, 40, 56, 3), dtype=np.uint8)
     f = geo.frames(frames)
     assert f.shape == (3, 4, 2048) and f.dtype == np.float32
-    np.testing.assert_array_equal(f[1], geo.frames(frames[1:2])[0])
+    # a frame's descriptor does not depend on its batch (up to float rounding: BLAS may pick another
+    # kernel for another batch size; a fresh-clone CI run saw 1.2e-7)
+    np.testing.assert_allclose(f[1], geo.frames(frames[1:2])[0], rtol=0, atol=1e-6)
     depth = rng.random((3, 40, 56)).astype(np.float32)
     mask = np.zeros((3, 40, 56), bool)
     mask[:, 10:30, 10:40] = True
