@@ -407,7 +407,7 @@ def test_batch_vision_norm_uses_running_statistics_at_inference_and_saves_them()
             m(make_batch(cfg, B=4, seed=seed))
     m.eval()
     batch = make_batch(cfg, B=3, seed=9)
-    one = dict({k: v[:1] for k, v in batch.items()})
+    one = {k: v[:1] for k, v in batch.items()}
     assert close(run(m, batch)[:1], run(m, one))  # a sample's output does not depend on its batch
     state = m.trainable_state_dict()
     assert "vision.cls_norm.running_mean" in state and float(state["vision.cls_norm.num_batches_tracked"]) == 3
