@@ -69,7 +69,6 @@ class ModelConfig:
     diffusion_infer_steps: int = 10  # DDIM steps at inference
     diffusion_prediction: str = "epsilon"  # what the DiT predicts: "epsilon" (DreamVLA) or "sample" (the clean chunk)
     dit_cond_norm: str = "none"  # "batch": BatchNorm the action-query outputs before the DiT reads them (dit.py)
-    dit_obs_cond: bool = False  # True: the DiT also reads the step's state and camera-summary input tokens (vla.py)
     cond_dropout: float = 0.1  # classifier-free guidance: condition dropout while training
     cfg_scale: float = 1.5  # classifier-free guidance scale at inference
     temporal_ensemble: bool = False  # average overlapping chunks at inference

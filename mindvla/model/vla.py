@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from mindvla.config import ModelConfig
 from mindvla.errors import UserError
@@ -56,8 +55,7 @@ class WeightsError(UserError):
 class VLAOutput:
     tokens: torch.Tensor  # [B, T, S, E] final (ln_f) outputs of every token
     hidden_states: list[torch.Tensor]  # n_layer + 1 of [B, T*S, E]; [j + 1] = block j output
-    action_cond: torch.Tensor  # [B, T, n_action (+ 1 + n_cams), E] the DiT condition: action-query outputs
-    #   (with dit_obs_cond, then the step's state and camera-summary input tokens, layer-normed)
+    action_cond: torch.Tensor  # [B, T, n_action, E] action-query outputs (the DiT condition)
     latent_pred: torch.Tensor | None  # [B, T, 3, C, h, w] from the object queries (None without them or heads)
     geo_proj: list[torch.Tensor]  # J of [B, T, teacher_dim]: phi_j(mean visual tokens of layer j); [] if heads=False
     future_pred: torch.Tensor | None  # [B, T, n_cams, 3, H, W] frame t + future_offset (None if heads=False)
@@ -138,11 +136,8 @@ class MindVLA(nn.Module):
         self.geo_heads = nn.ModuleList(GeoProjector(E, hidden, cfg.teacher_dim) for _ in cfg.align_layers)
         self.dream_decoder = DreamDecoder(E, len(cfg.cameras), cfg.image_size, cfg.dream_patch, cfg.dream_dec_width,
                                           cfg.dream_dec_depth, n_head=max(1, cfg.dream_dec_width // 32))
-        n_cams = len(cfg.cameras)
-        # the input tokens the DiT reads past the backbone (dit_obs_cond): state and every camera's summary
-        self.skip_slots = [1] + list(range(n_obs - n_cams, n_obs)) if cfg.dit_obs_cond else []
         self.action_head = DiTActionHead(
-            action_dim, cfg.chunk, E, cfg.n_action_queries + len(self.skip_slots), cfg.dit_width, cfg.dit_layers, n_head=cfg.dit_heads,
+            action_dim, cfg.chunk, E, cfg.n_action_queries, cfg.dit_width, cfg.dit_layers, n_head=cfg.dit_heads,
             train_steps=cfg.diffusion_train_steps, infer_steps=cfg.diffusion_infer_steps,
             cond_dropout=cfg.cond_dropout, cfg_scale=cfg.cfg_scale, prediction=cfg.diffusion_prediction,
             cond_norm=cfg.dit_cond_norm,
@@ -202,11 +197,7 @@ class MindVLA(nn.Module):
             geo = [head(hidden[j + 1].view(B, T, S, E)[:, :, sl["visual"]])
                    for head, j in zip(self.geo_heads, self.cfg.align_layers)]
             future = self.dream_decoder(tokens[:, :, sl["dream"]].flatten(0, 1)).unflatten(0, (B, T))
-        cond = tokens[:, :, sl["action"]]
-        if self.skip_slots:  # [B, T, n_action + 1 + n_cams, E]; unit scale like the ln_f outputs
-            skip = x[:, :, self.skip_slots]
-            cond = torch.cat([cond, F.layer_norm(skip, skip.shape[-1:])], dim=2)
-        return VLAOutput(tokens=tokens, hidden_states=hidden, action_cond=cond,
+        return VLAOutput(tokens=tokens, hidden_states=hidden, action_cond=tokens[:, :, sl["action"]],
                          latent_pred=latent, geo_proj=geo, future_pred=future)
 
     @torch.no_grad()
@@ -222,7 +213,7 @@ class MindVLA(nn.Module):
                 raise BatchError("sample_actions: a window has no valid step")
             T = valid.shape[1]
             last = T - 1 - valid.flip(1).long().argmax(1)  # [B]
-            cond = out.action_cond[torch.arange(valid.shape[0]), last]  # [B, n_cond, E]
+            cond = out.action_cond[torch.arange(valid.shape[0]), last]  # [B, n_action, E]
             return self.action_head.sample(cond, generator=generator, cfg_scale=cfg_scale)
         finally:
             self.train(was_training)
