@@ -106,6 +106,7 @@ class TrainConfig:
     num_workers: int = 0  # threads that build the next batches while a step trains (at least 1)
     augment: bool = True  # random-shift augmentation of the images
     balance_tasks: bool = False  # draw every task's windows equally often (tasks with shorter demos oversampled)
+    action_norm: str = "global"  # action min/max over all demos, or per "instruction" (data/normalize.py)
     bf16: bool = True  # bf16 autocast on GPU (ignored on CPU)
     threads: int = 0  # torch CPU threads (0 = torch default)
 
@@ -388,5 +389,7 @@ def validate(cfg: Config) -> None:
     t = cfg.train
     if t.steps < 1 or t.batch_size < 1:
         raise ConfigError("train.steps and train.batch_size must be >= 1")
+    if t.action_norm not in ("global", "instruction"):
+        raise ConfigError(f"train.action_norm must be 'global' or 'instruction', got {t.action_norm!r}")
     if not 0.0 <= m.cond_dropout < 1.0:
         raise ConfigError("model.cond_dropout must lie in [0, 1)")

@@ -332,7 +332,7 @@ class WindowDataset:
                                f"{episodes[0].raw_state.shape[1]}")
         ids, mask = tokenizer.encode([ep.language for ep in episodes], m.max_text_tokens)
         for i, ep in enumerate(episodes):
-            ep.actions = stats.action.normalize(ep.raw_actions)
+            ep.actions = stats.action_for(ep.language).normalize(ep.raw_actions)
             ep.state = stats.state.normalize(ep.raw_state)
             ep.text_ids, ep.text_mask = ids[i], mask[i]
         self.tri_table = self.geo_table = None
@@ -499,7 +499,9 @@ def build_dataset(cfg: Config, demo_dir: str | Path, supervision: str | Path | N
         store = SupervisionStore(supervision)
     episodes = load_episodes(demo_dir, cfg.model.cameras, cfg.model.image_size)
     if stats is None:
-        stats = compute_stats([ep.raw_actions for ep in episodes], [ep.raw_state for ep in episodes])
+        per_instruction = cfg.train.action_norm == "instruction"
+        stats = compute_stats([ep.raw_actions for ep in episodes], [ep.raw_state for ep in episodes],
+                              [ep.language for ep in episodes] if per_instruction else None)
     if tokenizer is None:
         tokenizer = make_tokenizer(cfg, [ep.language for ep in episodes])
     return WindowDataset(cfg, episodes, stats, tokenizer, store)
