@@ -75,6 +75,28 @@ def test_stats_round_trip_and_missing(tmp_path):
         load_stats(tmp_path / "bad.json")
 
 
+def test_per_instruction_action_ranges(demo_dir, tmp_path):
+    ds = build_dataset(cfg_for("A0", "train.action_norm=instruction"), demo_dir)
+    langs = sorted({ep.language for ep in ds.episodes})
+    assert len(langs) == 2 and sorted(ds.stats.by_instruction) == langs
+    for lang in langs:
+        eps = [ep for ep in ds.episodes if ep.language == lang]
+        acts, raw = np.concatenate([e.actions for e in eps]), np.concatenate([e.raw_actions for e in eps])
+        varying = raw.max(0) > raw.min(0)
+        np.testing.assert_allclose(acts.max(0)[varying], 1, atol=1e-6)  # each instruction spans [-1, 1]
+        np.testing.assert_allclose(acts.min(0)[varying], -1, atol=1e-6)
+        np.testing.assert_allclose(ds.stats.action_for(lang).unnormalize(acts), raw, atol=1e-5)
+    assert not np.array_equal(ds.stats.action_for(langs[0]).lo, ds.stats.action_for(langs[1]).lo)
+    assert ds.stats.action_for("never seen") is ds.stats.action  # an unseen instruction: the global range
+    save_stats(ds.stats, tmp_path / "stats.json")
+    back = load_stats(tmp_path / "stats.json")
+    for lang in langs:
+        np.testing.assert_array_equal(back.action_for(lang).hi, ds.stats.action_for(lang).hi)
+    assert build_dataset(cfg_for("A0"), demo_dir).stats.by_instruction == {}  # the default is global
+    with pytest.raises(UserError, match="train.action_norm"):
+        cfg_for("A0", "train.action_norm=task")
+
+
 def test_data_order_is_a_function_of_seed_and_step(demo_dir):
     ds = build_dataset(cfg_for("A0", "train.augment=true"), demo_dir)
     a, b = ds.batch_for_step(3, 8, seed=0), ds.batch_for_step(3, 8, seed=0)

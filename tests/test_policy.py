@@ -50,6 +50,23 @@ def test_saved_run_gives_identical_actions(run_dir, demo_dir):
     assert older.checkpoint_hash != a.checkpoint_hash
 
 
+def test_actions_use_the_instruction_range(run_dir, demo_dir):
+    """With per-instruction statistics each environment's actions are unnormalised with its instruction's range."""
+    from mindvla.data.normalize import Normalizer
+
+    p = load_policy(run_dir)
+    obs = [demo_obs(demo_dir, 0), {**demo_obs(demo_dir, 0), "language": "another instruction"}]
+    p.reset(2)
+    base = p.act(obs)
+    g = p.stats.action
+    p.stats.by_instruction[obs[0]["language"]] = Normalizer(g.lo * 2 + 1.0, g.hi * 2 + 1.0)
+    p.reset(2)
+    shifted = p.act(obs)
+    varying = ~g.const
+    np.testing.assert_allclose(shifted[0, varying], base[0, varying] * 2 + 1.0, atol=1e-5)
+    np.testing.assert_array_equal(shifted[1], base[1])  # an instruction without its own range: the global one
+
+
 def test_policy_window_matches_training_window(run_dir, demo_dir):
     p = load_policy(run_dir)
     p.reset(1)
