@@ -68,6 +68,7 @@ class ModelConfig:
     diffusion_train_steps: int = 100  # DDPM steps (squaredcos_cap_v2, epsilon prediction)
     diffusion_infer_steps: int = 10  # DDIM steps at inference
     diffusion_prediction: str = "epsilon"  # what the DiT predicts: "epsilon" (DreamVLA) or "sample" (the clean chunk)
+    diffusion_t_bias: float = 1.0  # training timesteps t/T ~ Beta(a, 1): 1 = uniform (DDPM); > 1 favours noisy ones
     dit_cond_norm: str = "none"  # "batch": BatchNorm the action-query outputs before the DiT reads them (dit.py)
     cond_dropout: float = 0.1  # classifier-free guidance: condition dropout while training
     cfg_scale: float = 1.5  # classifier-free guidance scale at inference
@@ -364,6 +365,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.diffusion_prediction must be 'epsilon' or 'sample', got {m.diffusion_prediction!r}")
     if m.vision_readout not in ("mean", "keypoints"):
         raise ConfigError(f"model.vision_readout must be 'mean' or 'keypoints', got {m.vision_readout!r}")
+    if m.diffusion_t_bias < 1.0:
+        raise ConfigError(f"model.diffusion_t_bias must be >= 1 (1 = uniform timesteps), got {m.diffusion_t_bias}")
     if m.dit_cond_norm not in ("none", "batch"):
         raise ConfigError(f"model.dit_cond_norm must be 'none' or 'batch', got {m.dit_cond_norm!r}")
     if m.vision_norm not in ("layer", "batch"):

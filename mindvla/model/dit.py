@@ -3,10 +3,18 @@
 Training: diffusers ``DDPMScheduler`` (100 steps, ``squaredcos_cap_v2``, epsilon prediction, or with
 ``prediction="sample"`` the clean chunk, which learns the conditional mean sooner on a small budget);
 the condition is replaced by a learned null condition with probability ``cond_dropout``
-(classifier-free guidance). Inference: ``DDIMScheduler`` with ``diffusion_infer_steps`` steps
+(classifier-free guidance). Training timesteps are uniform (DDPM) or, with ``t_bias`` a > 1, drawn as
+t/T ~ Beta(a, 1), more often at high noise, where only the condition tells the chunk (pi0 samples flow-matching
+times from a Beta that weights noisy ones for the same reason). Inference: ``DDIMScheduler`` with ``diffusion_infer_steps`` steps
 (eta 0) and guidance ``eps_u + s (eps_c - eps_u)``; deterministic given a ``torch.Generator``.
 Sequence per sample: [timestep token, condition tokens, action tokens], bidirectional attention,
 adaLN-zero modulation from timestep + mean condition (DiT).
+
+Why ``t_bias``: at low noise the noisy chunk nearly is the answer, so uniform timesteps spend most of a small
+budget on steps that teach the head to copy its input. Measured (scratch, five quick metaworld tasks, the
+same conv keypoint features into an MLP, 4500 steps, reach-v3 successes out of 20 on the plan): MSE regression
+15; this head with uniform timesteps 3 (4 with one trailing DDIM step: not the sampler); timesteps only in
+[50, 100) 11; only t = 99 11.
 
 ``cond_norm="batch"`` BatchNorms the condition tokens (no affine; running statistics at inference)
 before the head reads them. The action-query outputs are LayerNorm'd tokens whose episode-dependent part
@@ -57,8 +65,11 @@ class DiTActionHead(nn.Module):
 
     def __init__(self, action_dim: int, chunk: int, cond_dim: int, n_cond: int, width: int, depth: int,
                  n_head: int = 4, train_steps: int = 100, infer_steps: int = 10, cond_dropout: float = 0.1,
-                 cfg_scale: float = 1.5, prediction: str = "epsilon", cond_norm: str = "none"):
+                 cfg_scale: float = 1.5, prediction: str = "epsilon", cond_norm: str = "none", t_bias: float = 1.0):
         super().__init__()
+        if t_bias < 1.0:
+            raise ValueError(f"DiT t_bias must be >= 1 (1 = uniform timesteps), got {t_bias}")
+        self.t_bias = t_bias
         if prediction not in ("epsilon", "sample"):
             raise ValueError(f"DiT prediction must be 'epsilon' or 'sample', got {prediction!r}")
         if cond_norm not in ("none", "batch"):
@@ -107,10 +118,17 @@ class DiTActionHead(nn.Module):
     def noise_pred(self, actions: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Training: (prediction, target) for clean chunks [N, chunk, A]: eps or the chunk itself; global RNG."""
         noise = torch.randn_like(actions)
-        steps = self.train_scheduler.config.num_train_timesteps
-        t = torch.randint(0, steps, (actions.shape[0],), device=actions.device)
+        t = self.train_timesteps(actions.shape[0], actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, t)
         return self(noisy, t, self.drop_condition(cond)), noise if self.prediction == "epsilon" else actions
+
+    def train_timesteps(self, n: int, device: torch.device) -> torch.Tensor:
+        """[n] training timesteps: uniform, or t/T ~ Beta(t_bias, 1) (inverse CDF u^(1/a)); global RNG."""
+        steps = self.train_scheduler.config.num_train_timesteps
+        if self.t_bias == 1.0:
+            return torch.randint(0, steps, (n,), device=device)
+        u = torch.rand(n, device=device) ** (1.0 / self.t_bias)
+        return (u * steps).long().clamp_(max=steps - 1)
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None,
