@@ -4,17 +4,17 @@ Training: diffusers ``DDPMScheduler`` (100 steps, ``squaredcos_cap_v2``, epsilon
 ``prediction="sample"`` the clean chunk, which learns the conditional mean sooner on a small budget);
 the condition is replaced by a learned null condition with probability ``cond_dropout``
 (classifier-free guidance). Training timesteps are uniform (DDPM) or, with ``t_bias`` a > 1, drawn as
-t/T ~ Beta(a, 1), more often at high noise, where only the condition tells the chunk (pi0 samples flow-matching
-times from a Beta that weights noisy ones for the same reason). Inference: ``DDIMScheduler`` with ``diffusion_infer_steps`` steps
-(eta 0) and guidance ``eps_u + s (eps_c - eps_u)``; deterministic given a ``torch.Generator``.
-Sequence per sample: [timestep token, condition tokens, action tokens], bidirectional attention,
-adaLN-zero modulation from timestep + mean condition (DiT).
+t/T ~ Beta(a, 1): more often at high noise, where only the condition tells the chunk (pi0 draws its
+flow-matching times from a Beta that favours noisy ones). Inference: ``DDIMScheduler`` with
+``diffusion_infer_steps`` steps (eta 0) and guidance ``eps_u + s (eps_c - eps_u)``; deterministic given a
+``torch.Generator``. Sequence per sample: [timestep token, condition tokens, action tokens], bidirectional
+attention, adaLN-zero modulation from timestep + mean condition (DiT).
 
-Why ``t_bias``: at low noise the noisy chunk nearly is the answer, so uniform timesteps spend most of a small
-budget on steps that teach the head to copy its input. Measured (scratch, five quick metaworld tasks, the
-same conv keypoint features into an MLP, 4500 steps, reach-v3 successes out of 20 on the plan): MSE regression
-15; this head with uniform timesteps 3 (4 with one trailing DDIM step: not the sampler); timesteps only in
-[50, 100) 11; only t = 99 11.
+Why ``t_bias``: at low noise the noisy chunk nearly is the answer, so uniform timesteps spend much of a small
+budget teaching the head to copy its input. Measured (scratch, the five quick metaworld tasks, 4500 steps,
+reach-v3 successes out of 20 on the plan): conv keypoints + state + instruction into an MLP, trained by MSE on
+the chunk, 15; the same MLP giving this head its 3 condition tokens, uniform timesteps, 3 (4 with a single
+trailing DDIM step, so not the sampler); timesteps only in [50, 100), 11; only t = 99, 11.
 
 ``cond_norm="batch"`` BatchNorms the condition tokens (no affine; running statistics at inference)
 before the head reads them. The action-query outputs are LayerNorm'd tokens whose episode-dependent part
