@@ -7,7 +7,8 @@ import dataclasses
 import pytest
 import torch
 
-from mindvla.config import ModelConfig, ObjectiveConfig
+from mindvla.config import ModelConfig, ObjectiveConfig, make_config
+from mindvla.errors import UserError
 from mindvla.model.gpt import GPT2LoadError
 from mindvla.model.text import WordTokenizer
 from mindvla.model.vla import ACTION, DREAM, OBJECT, OBS, MindVLA, attention_mask, step_layout
@@ -325,6 +326,24 @@ def test_sample_prediction_targets_the_clean_chunk_and_samples_it_back():
     assert not torch.equal(eps, acts)
     with pytest.raises(ValueError, match="epsilon"):
         DiTActionHead(A, 3, 16, 2, 32, 1, prediction="v")
+
+
+def test_t_bias_draws_noisier_training_timesteps():
+    """``t_bias`` a: training timesteps t/T ~ Beta(a, 1) (mean a / (a + 1)); a = 1 is DDPM's uniform draw."""
+    from mindvla.model.dit import DiTActionHead
+
+    torch.manual_seed(0)
+    means = {}
+    for a in (1.0, 3.0):
+        head = DiTActionHead(A, 3, 16, 2, 32, 1, n_head=2, t_bias=a)
+        t = head.train_timesteps(20000, torch.device("cpu"))
+        assert t.dtype == torch.long and t.min() >= 0 and t.max() <= 99
+        means[a] = float((t.float() + 0.5).mean() / 100)
+    assert abs(means[1.0] - 0.5) < 0.01 and abs(means[3.0] - 0.75) < 0.01, means
+    with pytest.raises(ValueError, match="t_bias"):
+        DiTActionHead(A, 3, 16, 2, 32, 1, t_bias=0.5)
+    with pytest.raises(UserError, match="diffusion_t_bias"):
+        make_config("tiny", "A0", ["model.diffusion_t_bias=0.5"])
 
 
 def test_bad_batch_is_a_clear_error(model):
