@@ -82,6 +82,12 @@ SCALES: dict[str, Scale] = {
                    # 5 DDIM steps at inference: on A6's 80 easy + reach episodes of the 2c709f6 run, the same
                    # successes as 10 (window-close one more), at ~2/3 of the policy's cost per chunk
                    "model.diffusion_infer_steps=5",
+                   # DiT training timesteps t/T ~ Beta(3, 1) (dit.py): A0 on the five tasks, reach-v3 13/20 vs
+                   # 6/20 with uniform ones (Beta(1.5, 1): 6/20); pick-place 3/20 vs 2/20
+                   "model.diffusion_t_bias=3",
+                   # each instruction's actions span [-1, 1] (normalize.py): reach-v3 alone, 1500 steps, 13/20
+                   # (seed 1: 9/20) with its own range, 6/20 (4/20) with the five tasks' range
+                   "train.action_norm=instruction",
                    "train.augment=false", "train.lr=3e-4", "train.warmup_steps=100", "train.checkpoint_every=900",
                    "train.log_every=50"],
     ),
