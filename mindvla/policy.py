@@ -145,7 +145,6 @@ class Policy:
                 else:
                     self._queue[i] = list(chunk[j])
         out = np.empty((self.batch_size, self.action_dim), np.float32)
-        raw = np.empty_like(out)
         for i in range(self.batch_size):
             if ensemble:
                 t = self._t[i]
@@ -155,11 +154,10 @@ class Policy:
                 a = sum(wk * c[t - s] for wk, (s, c) in zip(w, live)) / w.sum()
             else:
                 a = self._queue[i].pop(0)
-            out[i] = a
             self._t[i] += 1
             # the head is trained on [-1, 1]; clip before unnormalising so no action leaves the demos' range
-            raw[i] = self.stats.action_for(self._lang[i]).unnormalize(np.clip(a, -1.0, 1.0))
-        return raw
+            out[i] = self.stats.action_for(self._lang[i]).unnormalize(np.clip(a, -1.0, 1.0))
+        return out
 
 
 def resolve_checkpoint(run_dir: Path, checkpoint: str | Path | None) -> Path:
