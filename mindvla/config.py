@@ -70,6 +70,7 @@ class ModelConfig:
     diffusion_prediction: str = "epsilon"  # what the DiT predicts: "epsilon" (DreamVLA) or "sample" (the clean chunk)
     diffusion_t_bias: float = 1.0  # training timesteps t/T ~ Beta(a, 1): 1 = uniform (DDPM); > 1 favours noisy ones
     dit_cond_norm: str = "none"  # "batch": BatchNorm the action-query outputs before the DiT reads them (dit.py)
+    dit_cond_skip: bool = False  # "sample" prediction: add a linear map of the condition to the clean chunk (dit.py)
     cond_dropout: float = 0.1  # classifier-free guidance: condition dropout while training
     cfg_scale: float = 1.5  # classifier-free guidance scale at inference
     temporal_ensemble: bool = False  # average overlapping chunks at inference
@@ -369,6 +370,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.diffusion_t_bias must be >= 1 (1 = uniform timesteps), got {m.diffusion_t_bias}")
     if m.dit_cond_norm not in ("none", "batch"):
         raise ConfigError(f"model.dit_cond_norm must be 'none' or 'batch', got {m.dit_cond_norm!r}")
+    if m.dit_cond_skip and m.diffusion_prediction != "sample":
+        raise ConfigError("model.dit_cond_skip needs model.diffusion_prediction=sample (it adds to the clean chunk)")
     if m.vision_norm not in ("layer", "batch"):
         raise ConfigError(f"model.vision_norm must be 'layer' or 'batch', got {m.vision_norm!r}")
     if m.vision not in ("cnn", "mae"):

@@ -16,6 +16,13 @@ reach-v3 successes out of 20 on the plan): conv keypoints + state + instruction 
 the chunk, 15; the same MLP giving this head its 3 condition tokens, uniform timesteps, 3 (4 with a single
 trailing DDIM step, so not the sampler); timesteps only in [50, 100), 11; only t = 99, 11.
 
+``cond_skip`` (clean-chunk prediction only) adds a linear map of the normed condition to the DiT's output, zero at
+init, so the conditional mean a regression would fit is one linear layer away. Measured (scratch, the tiny VLA on the
+five quick metaworld tasks, 4500 steps, the quick settings, first 6 frames of pick-place's 40 training demos, the
+chunk's first x action vs the demo's): without the skip the sampled x had slope 0.15 and correlation 0.68 although
+a ridge probe of the same condition tokens read it with held-out R^2 0.77; with the skip, slope 0.94 and
+correlation 0.97 (guidance 1.0). Closed loop, 20 episodes each: reach-v3 16 vs 13, pick-place-v3 7 vs 3.
+
 ``cond_norm="batch"`` BatchNorms the condition tokens (no affine; running statistics at inference)
 before the head reads them. The action-query outputs are LayerNorm'd tokens whose episode-dependent part
 is a small fraction of each; the head's own per-token LayerNorms keep it small, and the denoiser can lower
@@ -65,7 +72,8 @@ class DiTActionHead(nn.Module):
 
     def __init__(self, action_dim: int, chunk: int, cond_dim: int, n_cond: int, width: int, depth: int,
                  n_head: int = 4, train_steps: int = 100, infer_steps: int = 10, cond_dropout: float = 0.1,
-                 cfg_scale: float = 1.5, prediction: str = "epsilon", cond_norm: str = "none", t_bias: float = 1.0):
+                 cfg_scale: float = 1.5, prediction: str = "epsilon", cond_norm: str = "none", t_bias: float = 1.0,
+                 cond_skip: bool = False):
         super().__init__()
         if t_bias < 1.0:
             raise ValueError(f"DiT t_bias must be >= 1 (1 = uniform timesteps), got {t_bias}")
@@ -74,6 +82,8 @@ class DiTActionHead(nn.Module):
             raise ValueError(f"DiT prediction must be 'epsilon' or 'sample', got {prediction!r}")
         if cond_norm not in ("none", "batch"):
             raise ValueError(f"DiT cond_norm must be 'none' or 'batch', got {cond_norm!r}")
+        if cond_skip and prediction != "sample":
+            raise ValueError("DiT cond_skip needs prediction='sample' (it adds to the clean chunk)")
         self.cond_norm = nn.BatchNorm1d(cond_dim, affine=False) if cond_norm == "batch" else None
         self.prediction = prediction
         self.action_dim, self.chunk, self.width = action_dim, chunk, width
@@ -87,7 +97,9 @@ class DiTActionHead(nn.Module):
         self.ln_f = nn.LayerNorm(width, elementwise_affine=False)
         self.ada_f = nn.Sequential(nn.SiLU(), nn.Linear(width, 2 * width))
         self.out = nn.Linear(width, action_dim)
-        for m in (self.ada_f[1], self.out):
+        # cond_skip: clean chunk = DiT output + a linear map of the (normed) condition, zero at init
+        self.skip = nn.Linear(n_cond * cond_dim, chunk * action_dim) if cond_skip else None
+        for m in (self.ada_f[1], self.out) + ((self.skip,) if cond_skip else ()):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
         sched = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", prediction_type=prediction,
@@ -106,7 +118,10 @@ class DiTActionHead(nn.Module):
             h = block(h, mod)
         shift, scale = self.ada_f(mod).unsqueeze(1).chunk(2, dim=-1)
         h = self.ln_f(h[:, -self.chunk:]) * (1 + scale) + shift
-        return self.out(h)  # [N, chunk, A]
+        out = self.out(h)  # [N, chunk, A]
+        if self.skip is not None:
+            out = out + self.skip(cond.flatten(1)).view_as(out)
+        return out
 
     def drop_condition(self, cond: torch.Tensor) -> torch.Tensor:
         """Training-time classifier-free dropout: each sample's condition -> null with p=cond_dropout."""

@@ -140,7 +140,7 @@ class MindVLA(nn.Module):
             action_dim, cfg.chunk, E, cfg.n_action_queries, cfg.dit_width, cfg.dit_layers, n_head=cfg.dit_heads,
             train_steps=cfg.diffusion_train_steps, infer_steps=cfg.diffusion_infer_steps,
             cond_dropout=cfg.cond_dropout, cfg_scale=cfg.cfg_scale, prediction=cfg.diffusion_prediction,
-            cond_norm=cfg.dit_cond_norm, t_bias=cfg.diffusion_t_bias,
+            cond_norm=cfg.dit_cond_norm, t_bias=cfg.diffusion_t_bias, cond_skip=cfg.dit_cond_skip,
         )
 
     # ------------------------------------------------------------ tokens
