@@ -464,8 +464,8 @@ def test_dit_cond_norm_hands_the_head_what_differs_between_conditions():
 
 def test_dit_cond_skip_adds_a_linear_map_of_the_condition_and_fits_it_sooner():
     """``cond_skip``: the clean chunk is the DiT's output plus a linear map of the condition (zero at init). On a
-    chunk that is a linear function of a condition with a small varying part, a short training fits it far better
-    with the skip than the DiT alone."""
+    chunk that is a linear function of its condition, a short training fits it far better with the skip than the
+    DiT alone."""
     from mindvla.model.dit import DiTActionHead
 
     g = torch.Generator().manual_seed(0)
@@ -474,6 +474,7 @@ def test_dit_cond_skip_adds_a_linear_map_of_the_condition_and_fits_it_sooner():
     heads, errs = {}, {}
     for skip in (False, True):
         torch.manual_seed(0)
+        g.manual_seed(1)  # the same conditions and noise for both heads
         head = DiTActionHead(A, 3, E, Q, 32, 1, n_head=2, prediction="sample", cond_skip=skip, cond_dropout=0.0)
         assert (head.skip is not None) == skip
         opt = torch.optim.Adam(head.parameters(), 3e-3)
@@ -484,7 +485,7 @@ def test_dit_cond_skip_adds_a_linear_map_of_the_condition_and_fits_it_sooner():
             opt.zero_grad()
             loss.backward()
             opt.step()
-        head.infer_steps = 1
+        head.infer_steps = 5
         cond = torch.randn(N, Q, E, generator=g)
         truth = (cond.flatten(1) @ W).view(N, 3, A)
         errs[skip] = float(((head.sample(cond, generator=g, cfg_scale=1.0) - truth) ** 2).mean() / truth.var())
