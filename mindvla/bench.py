@@ -85,9 +85,9 @@ SCALES: dict[str, Scale] = {
                    # DiT training timesteps t/T ~ Beta(3, 1) (dit.py): A0 on the five tasks, reach-v3 13/20 vs
                    # 6/20 with uniform ones (Beta(1.5, 1): 6/20); pick-place 3/20 vs 2/20
                    "model.diffusion_t_bias=3",
-                   # clean chunk = DiT + a linear map of the condition (dit.py): A0 on the five tasks, reach-v3 16/20
-                   # vs 13/20 without; pick-place-v3 7/20 vs 3/20 with guidance 1.0, which the skip's calibrated
-                   # chunk no longer needs (guidance 1.5: 16/20 and 3/20)
+                   # clean chunk = DiT + a linear map of the condition (dit.py): A0 on the five tasks, reach-v3 /
+                   # pick-place-v3 16/20 and 7/20 at guidance 1.0, which the skip's calibrated chunk no longer needs
+                   # (1.5: 16/20 and 3/20); without the skip, at 1.5, 13/20 and 3/20
                    "model.dit_cond_skip=true", "model.cfg_scale=1.0",
                    # each instruction's actions span [-1, 1] (normalize.py): reach-v3 alone, 1500 steps, 13/20
                    # (seed 1: 9/20) with its own range, 6/20 (4/20) with the five tasks' range
