@@ -102,6 +102,7 @@ class TrainConfig:
     warmup_steps: int = 100  # linear warm-up, then cosine to min_lr_ratio * lr
     min_lr_ratio: float = 0.1  # final learning rate as a fraction of lr
     grad_clip: float = 1.0  # max global grad norm
+    ema_decay: float = 0.0  # > 0: checkpoints hold an EMA of the weights, decay 1 - (1 + step)^-0.75 capped here
     checkpoint_every: int = 500  # steps between checkpoints (and always at the end)
     log_every: int = 10  # steps between metrics.csv rows
     seed: int = 0  # seeds torch, numpy and the data order

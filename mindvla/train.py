@@ -14,6 +14,11 @@ Determinism: the batch of step ``s`` on rank ``r`` is a pure function of (train.
 dropout) is reseeded from (seed, s, r) before every step. A checkpoint also stores the optimizer state,
 the scheduler and the torch / numpy / python RNG states, so ``N steps + resume + M steps`` equals
 ``N + M`` steps bitwise on the CPU. Only rank 0 writes the run directory.
+
+``train.ema_decay > 0`` keeps an exponential moving average of the trainable parameters (diffusers'
+``EMAModel`` with its warm-up, power 3/4: the decay is ~0.998 after 4500 steps). A checkpoint's
+``model.safetensors`` then holds the averaged weights, which evaluation, probes and ``--init`` read; the raw
+weights the optimiser trains go to ``optim.safetensors`` (prefix ``raw.``) with the optimizer state.
 """
 
 from __future__ import annotations
@@ -39,6 +44,27 @@ from mindvla.data.normalize import load_stats, save_stats
 from mindvla.runs import RunError
 
 # ---------------------------------------------------------------- optimiser and schedule
+
+
+def make_ema(model: nn.Module, decay: float, step: int = 0) -> Any:
+    """diffusers' ``EMAModel`` over the trainable parameters (None when ``decay`` is 0)."""
+    if decay <= 0:
+        return None
+    from diffusers.training_utils import EMAModel
+
+    ema = EMAModel([p for p in model.parameters() if p.requires_grad], decay=decay, use_ema_warmup=True,
+                   power=0.75, foreach=True)
+    ema.optimization_step = step
+    return ema
+
+
+def averaged_tensors(model: nn.Module, ema: Any) -> dict[str, torch.Tensor]:
+    """``model_tensors`` with every trainable parameter replaced by its moving average."""
+    tensors = model_tensors(model)
+    names = [n for n, p in model.named_parameters() if p.requires_grad]
+    for name, shadow in zip(names, ema.shadow_params):
+        tensors[name] = shadow.detach().to("cpu", copy=True)
+    return tensors
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -243,8 +269,14 @@ def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: st
     start = 0
     if init is not None and ckpt is None:
         _load_init(model, Path(init))
+    ema = make_ema(model, t.ema_decay)
     if ckpt is not None:
         model.load_trainable_state_dict(tensors, source=str(ckpt / "model.safetensors"))
+        if ema is not None:  # model.safetensors holds the average, optim.safetensors the raw weights
+            ema = make_ema(model, t.ema_decay, int(state["ema_step"]))
+            raw = {k[4:]: v for k, v in optim.items() if k.startswith("raw.")}
+            model.load_trainable_state_dict(raw, source=str(ckpt / "optim.safetensors"))
+            optim = {k: v for k, v in optim.items() if not k.startswith("raw.")}
         try:
             opt.load_state_dict(optimizer_state_dict(optim, state["optimizer"]))
             sched.load_state_dict(state["scheduler"])
@@ -259,7 +291,7 @@ def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: st
         backend = "nccl" if dev.type == "cuda" else "gloo"
         dist.init_process_group(backend, rank=rank, world_size=world)
     try:
-        return _loop(cfg, data, model, opt, sched, run_dir, dev, start, resume, supervision, demos,
+        return _loop(cfg, data, model, ema, opt, sched, run_dir, dev, start, resume, supervision, demos,
                      rank, world, stop_at)
     finally:
         if world > 1 and dist.is_initialized():
@@ -291,7 +323,7 @@ def _write_run_files(cfg: C.Config, data: WindowDataset, run_dir: Path, demos: s
         device=str(dev), resumed=[]))
 
 
-def _loop(cfg: C.Config, data: WindowDataset, model: nn.Module, opt: torch.optim.Optimizer,
+def _loop(cfg: C.Config, data: WindowDataset, model: nn.Module, ema: Any, opt: torch.optim.Optimizer,
           sched: torch.optim.lr_scheduler.LambdaLR, run_dir: Path, dev: torch.device, start: int, resume: bool,
           supervision: str | Path | None, demos: str | Path, rank: int, world: int,
           stop_at: int | None) -> Path:
@@ -325,15 +357,15 @@ def _loop(cfg: C.Config, data: WindowDataset, model: nn.Module, opt: torch.optim
     pending = {s: pool.submit(data.batch_for_step, s, t.batch_size, t.seed, rank, world)
                for s in range(start, min(end, start + ahead))}
     try:
-        last = _steps(cfg, data, model, objective, opt, sched, run_dir, dev, bar, pool, pending, ahead, end,
-                      rank, world, metrics, last)
+        last = _steps(cfg, data, model, ema, objective, opt, sched, run_dir, dev, bar, pool, pending, ahead,
+                      end, rank, world, metrics, last)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     bar.close()
     return last if last is not None else runs.checkpoint_dir(run_dir, end)
 
 
-def _steps(cfg: C.Config, data: WindowDataset, model: nn.Module, objective: nn.Module,
+def _steps(cfg: C.Config, data: WindowDataset, model: nn.Module, ema: Any, objective: nn.Module,
            opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LambdaLR, run_dir: Path,
            dev: torch.device, bar: Any, pool: ThreadPoolExecutor, pending: dict[int, Any], ahead: int, end: int,
            rank: int, world: int, metrics: runs.MetricsWriter | None, last: Path | None) -> Path | None:
@@ -354,6 +386,8 @@ def _steps(cfg: C.Config, data: WindowDataset, model: nn.Module, objective: nn.M
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
         opt.step()
+        if ema is not None:
+            ema.step([p for p in model.parameters() if p.requires_grad])
         lr = opt.param_groups[0]["lr"]
         sched.step()
         if dev.type == "cuda":
@@ -371,13 +405,13 @@ def _steps(cfg: C.Config, data: WindowDataset, model: nn.Module, objective: nn.M
                 bar.set_postfix({k: f"{v:.4f}" for k, v in row.items()}, refresh=False)
         if done % t.checkpoint_every == 0 or done == end:
             if rank == 0:
-                last = _save(run_dir, done, model, opt, sched, data, t.batch_size, world)
+                last = _save(run_dir, done, model, ema, opt, sched, data, t.batch_size, world)
             if world > 1:
                 dist.barrier()
     return last
 
 
-def _save(run_dir: Path, step: int, model: nn.Module, opt: torch.optim.Optimizer,
+def _save(run_dir: Path, step: int, model: nn.Module, ema: Any, opt: torch.optim.Optimizer,
           sched: torch.optim.lr_scheduler.LambdaLR, data: WindowDataset, batch_size: int, world: int) -> Path:
     otensors, ometa = optimizer_tensors(opt)
     rtensors, rmeta = rng_state()
@@ -385,4 +419,8 @@ def _save(run_dir: Path, step: int, model: nn.Module, opt: torch.optim.Optimizer
     state = {"optimizer": ometa, "scheduler": sched.state_dict(), "rng": rmeta,
              "data": {"windows": len(data), "samples_seen": consumed, "epoch": consumed // max(1, len(data)),
                       "batch_size": batch_size, "world_size": world}}
-    return runs.save_checkpoint(run_dir, step, model_tensors(model), state, {**otensors, **rtensors})
+    weights, raw = model_tensors(model), {}
+    if ema is not None:
+        state["ema_step"] = ema.optimization_step
+        weights, raw = averaged_tensors(model, ema), {f"raw.{k}": v for k, v in weights.items()}
+    return runs.save_checkpoint(run_dir, step, weights, state, {**otensors, **rtensors, **raw})

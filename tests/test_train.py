@@ -87,6 +87,34 @@ def test_resume_equals_uninterrupted_bitwise(tmp_path, demo_dir, sup_dir):
     assert state["data"]["samples_seen"] == 20 * 8 and len(state["rng"]["numpy"][1]) == 624
 
 
+def test_weight_average_is_what_checkpoints_hold_and_resumes_bitwise(tmp_path, demo_dir, sup_dir):
+    from safetensors.torch import load_file
+
+    torch.set_num_threads(1)
+    plain, full, part = tmp_path / "plain", tmp_path / "full", tmp_path / "part"
+    train(_cfg(), demo_dir, plain, sup_dir)
+    train(_cfg("train.ema_decay=0.99"), demo_dir, full, sup_dir)
+    train(_cfg("train.ema_decay=0.99"), demo_dir, part, sup_dir, stop_at=10)
+    train(_cfg("train.ema_decay=0.99"), demo_dir, part, sup_dir, resume=True)
+    for name in ("model.safetensors", "optim.safetensors"):
+        a = (full / "checkpoints/step_20" / name).read_bytes()
+        assert a == (part / "checkpoints/step_20" / name).read_bytes(), name
+    assert _rows(plain) == _rows(full)  # the average does not change what the optimiser does
+    ref = load_file(str(plain / "checkpoints/step_20/model.safetensors"))
+    avg = load_file(str(full / "checkpoints/step_20/model.safetensors"))
+    optim = load_file(str(full / "checkpoints/step_20/optim.safetensors"))
+    raw = {k[4:]: v for k, v in optim.items() if k.startswith("raw.")}
+    assert raw.keys() == ref.keys() == avg.keys() and all(torch.equal(raw[k], ref[k]) for k in ref)
+    moved = [k for k in ref if not torch.equal(avg[k], ref[k])]
+    assert len(moved) > 0.8 * len([k for k in ref if k.endswith("weight")])  # buffers (BN statistics) stay raw
+    # with decay ~0.9 over 20 steps the average trails the raw weights: it sits nearer the step-10 ones
+    mid = {k[4:]: v for k, v in load_file(str(full / "checkpoints/step_10/optim.safetensors")).items()
+           if k.startswith("raw.")}
+    near = [float((avg[k] - mid[k]).norm()) < float((ref[k] - mid[k]).norm()) for k in moved]
+    assert sum(near) > 0.8 * len(moved)
+    assert json.loads((full / "checkpoints/step_20/state.json").read_text())["ema_step"] == 20
+
+
 def test_resume_refuses_a_different_config_and_existing_dirs(tmp_path, demo_dir, sup_dir):
     run = tmp_path / "run"
     train(_cfg("train.steps=2"), demo_dir, run, sup_dir)
