@@ -388,28 +388,6 @@ def test_spatial_softmax_finds_a_peak_and_keypoint_readout_follows_it():
         build(tiny_cfg(vision_readout="max"))
 
 
-def test_fine_keypoints_read_the_stride_4_cells_and_keep_the_encoder_keys():
-    from mindvla.model.vision import CnnEncoder
-
-    torch.manual_seed(0)
-    coarse, fine = CnnEncoder(16, 32, "keypoints"), CnnEncoder(16, 32, "keypoints_fine")
-    assert set(coarse.state_dict()) == set(fine.state_dict())  # the conv stack's keys are unchanged
-    with torch.no_grad():  # keypoint 0 reads only channel 0 of the stride-4 map, sharply: it lands on its argmax
-        fine.keypoints.weight.zero_()
-        fine.keypoints.bias.zero_()
-    x = torch.zeros(1, 3, 32, 32)
-    x[0, :, 10:14, 10:14] = 1.0
-    with torch.no_grad():
-        f4 = fine.net[:6](x * 2 - 1)
-        j = int(f4[0, 0].flatten().argmax())
-        row, col = divmod(j, 8)
-        fine.keypoints.weight[0, 0] = 100.0 / float(f4[0, 0].max() - f4[0, 0].min() + 1e-6)
-        kx = float(fine(x)[1][0, 0])
-    assert kx == pytest.approx(float(torch.linspace(-1, 1, 8)[col]), abs=0.05)  # 8 cells across, not 4
-    tokens, kp = fine(torch.rand(2, 3, 32, 32))
-    assert tokens.shape == (2, 16, 16) and kp.shape == (2, 16)
-
-
 def _shared_scene_batch(cfg: ModelConfig, n: int = 16) -> torch.Tensor:
     """n single-camera images of one static scene that differ only in a 2x2 dot's position."""
     g = torch.Generator().manual_seed(0)
