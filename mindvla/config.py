@@ -36,7 +36,7 @@ class ModelConfig:
     vision: str = "cnn"  # "cnn": small trainable conv encoder; "mae": frozen ViTMAEModel from vision_path
     vision_path: str | None = None  # local dir with a transformers ViTMAEModel (paper preset)
     vision_width: int = 64  # channels of the small conv encoder (vision="cnn")
-    vision_readout: str = "mean"  # conv encoder's CLS: "mean" of its cells | "keypoints" | "keypoints_fine" (vision.py)
+    vision_readout: str = "mean"  # CLS of the conv encoder: "mean" of its cells | "keypoints" (spatial softmax)
     vision_norm: str = "layer"  # encoder features -> tokens: "layer" (per token) | "batch" (BatchNorm, see vision.py)
     n_resampler_latents: int = 4  # perceiver-resampler tokens per camera (paper: 16)
     resampler_depth: int = 1  # perceiver-resampler layers (paper: 3)
@@ -365,9 +365,8 @@ def validate(cfg: Config) -> None:
                           f"width/2), got {m.vision_width}")
     if m.diffusion_prediction not in ("epsilon", "sample"):
         raise ConfigError(f"model.diffusion_prediction must be 'epsilon' or 'sample', got {m.diffusion_prediction!r}")
-    if m.vision_readout not in ("mean", "keypoints", "keypoints_fine"):
-        raise ConfigError(f"model.vision_readout must be 'mean', 'keypoints' or 'keypoints_fine', got "
-                          f"{m.vision_readout!r}")
+    if m.vision_readout not in ("mean", "keypoints"):
+        raise ConfigError(f"model.vision_readout must be 'mean' or 'keypoints', got {m.vision_readout!r}")
     if m.diffusion_t_bias < 1.0:
         raise ConfigError(f"model.diffusion_t_bias must be >= 1 (1 = uniform timesteps), got {m.diffusion_t_bias}")
     if m.dit_cond_norm not in ("none", "batch"):

@@ -42,47 +42,35 @@ def spatial_softmax(f: torch.Tensor) -> torch.Tensor:
     return torch.cat([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], dim=1)
 
 
-READOUTS = ("mean", "keypoints", "keypoints_fine")
-
-
 class CnnEncoder(nn.Module):
     """[N, 3, H, W] in [0, 1] -> patch tokens [N, (H/8)*(W/8), width], three stride-2 convs.
 
     ReLU, not GELU: on CPU the exact GELU of the full-resolution maps cost more than the convs themselves.
     The summary (CLS) is the spatial mean of the cells (``readout="mean"``) or ``width/2`` spatial-softmax
-    keypoints, (x, y) each (``readout="keypoints"``, robomimic style: where things are, not what), over the
-    stride-8 cells or, ``"keypoints_fine"``, over the stride-4 ones.
+    keypoints, (x, y) each (``readout="keypoints"``, robomimic style: where things are, not what).
     """
 
     def __init__(self, width: int, image_size: int, readout: str = "mean"):
         super().__init__()
-        if readout not in READOUTS:
-            raise VisionModelError(f"model.vision_readout must be one of {', '.join(READOUTS)}, got {readout!r}")
+        if readout not in ("mean", "keypoints"):
+            raise VisionModelError(f"model.vision_readout must be 'mean' or 'keypoints', got {readout!r}")
         w = width
         self.net = nn.Sequential(
             nn.Conv2d(3, w // 2, 3, stride=2, padding=1), nn.GroupNorm(8, w // 2), nn.ReLU(),
-            nn.Conv2d(w // 2, w, 3, stride=2, padding=1), nn.GroupNorm(8, w), nn.ReLU(),  # stride 4 (net[:6])
+            nn.Conv2d(w // 2, w, 3, stride=2, padding=1), nn.GroupNorm(8, w), nn.ReLU(),
             nn.Conv2d(w, w, 3, stride=2, padding=1), nn.GroupNorm(8, w), nn.ReLU(),
             nn.Conv2d(w, w, 3, padding=1),
         )
         side = -(-image_size // 8)
         self.pos = nn.Parameter(torch.randn(side * side, w) * 0.02)
-        # "keypoints_fine": the softmax runs over the stride-4 cells, each the stride-4 features and the
-        # stride-8 ones above it (4x the cells of "keypoints"; a 3-px puck is a fraction of one 8-px cell)
-        kp_in = {"mean": 0, "keypoints": w, "keypoints_fine": 2 * w}[readout]
-        self.keypoints = nn.Conv2d(kp_in, w // 2, 1) if kp_in else None
-        self.readout = readout
+        self.keypoints = nn.Conv2d(w, w // 2, 1) if readout == "keypoints" else None
         self.out_dim = w
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        f4 = self.net[:6](x * 2.0 - 1.0)  # [N, w, H/4, W/4]
-        f = self.net[6:](f4)  # [N, w, H/8, W/8]
+        f = self.net(x * 2.0 - 1.0)  # [N, w, h, w']
         tokens = f.flatten(2).transpose(1, 2) + self.pos  # [N, P, w]
-        if self.readout == "keypoints":
+        if self.keypoints is not None:
             return tokens, spatial_softmax(self.keypoints(f))  # patches, keypoints [N, w]
-        if self.readout == "keypoints_fine":
-            up = F.interpolate(f, size=f4.shape[-2:], mode="nearest")
-            return tokens, spatial_softmax(self.keypoints(torch.cat([f4, up], 1)))
         return tokens, tokens.mean(1)  # patches, cls-like summary [N, w]
 
 
