@@ -59,7 +59,7 @@ SCALES: dict[str, Scale] = {
         name="quick", preset="tiny",
         metaworld_tasks=["drawer-close-v3", "button-press-topdown-v3", "window-close-v3", "reach-v3",
                          "pick-place-v3"],
-        demos_per_task=40, image_size=64, train_steps=4500, batch_size=16, variants=["A0", "A6"], rollouts=20,
+        demos_per_task=40, image_size=64, train_steps=6500, batch_size=16, variants=["A0", "A6"], rollouts=20,
         # 300 steps: 3x the longest scripted demo (97 steps); a failing episode cost 500 steps, most of the
         # evaluation time. The LIBERO legs are path checks with short caps (a 100-step policy succeeds nowhere).
         max_steps=300,
@@ -92,6 +92,11 @@ SCALES: dict[str, Scale] = {
                    # each instruction's actions span [-1, 1] (normalize.py): reach-v3 alone, 1500 steps, 13/20
                    # (seed 1: 9/20) with its own range, 6/20 (4/20) with the five tasks' range
                    "train.action_norm=instruction",
+                   # an EMA of the weights (train.py), with 6500 steps: reach-v3 / pick-place-v3 17/20 and 13/20
+                   # for A0, 17/20 and 14/20 for A6 (seed 1); the raw weights of A0 at 6500 steps 17/20 and 10/20.
+                   # At 4500 steps, seed 0, EMA against raw: A0 11/20 and 10/20 vs 12/20 and 9/20, A6 16/20 and
+                   # 11/20 vs 13/20 and 8/20
+                   "train.ema_decay=0.999",
                    "train.augment=false", "train.lr=3e-4", "train.warmup_steps=100", "train.checkpoint_every=900",
                    "train.log_every=50"],
     ),
