@@ -1,6 +1,6 @@
 """The whole chain at a named scale: demos → supervision → train → eval → tables (``mindvla bench``).
 
-    mindvla bench --scale quick --out results/quick          # CPU, embedded teachers, 22.9 min on 2 cores (measured)
+    mindvla bench --scale quick --out results/quick          # CPU, embedded teachers, 25.6 min on 2 cores (measured)
     mindvla bench --scale paper --out results/paper --demos-root /data/libero   # many GPUs (see README)
 
 ``quick`` records scripted metaworld demos, builds their supervision with the embedded teacher defaults,
