@@ -58,13 +58,10 @@ def make_ema(model: nn.Module, decay: float, step: int = 0) -> Any:
     return ema
 
 
-def averaged_tensors(model: nn.Module, ema: Any) -> dict[str, torch.Tensor]:
-    """``model_tensors`` with every trainable parameter replaced by its moving average."""
-    tensors = model_tensors(model)
+def averaged_tensors(model: nn.Module, ema: Any, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``tensors`` (``model_tensors(model)``) with every trainable parameter replaced by its moving average."""
     names = [n for n, p in model.named_parameters() if p.requires_grad]
-    for name, shadow in zip(names, ema.shadow_params):
-        tensors[name] = shadow.detach().to("cpu", copy=True)
-    return tensors
+    return {**tensors, **{n: s.detach().to("cpu", copy=True) for n, s in zip(names, ema.shadow_params)}}
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -422,5 +419,5 @@ def _save(run_dir: Path, step: int, model: nn.Module, ema: Any, opt: torch.optim
     weights, raw = model_tensors(model), {}
     if ema is not None:
         state["ema_step"] = ema.optimization_step
-        weights, raw = averaged_tensors(model, ema), {f"raw.{k}": v for k, v in weights.items()}
+        weights, raw = averaged_tensors(model, ema, weights), {f"raw.{k}": v for k, v in weights.items()}
     return runs.save_checkpoint(run_dir, step, weights, state, {**otensors, **rtensors, **raw})
