@@ -264,12 +264,14 @@ def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: st
     model = build_model(cfg, data.action_dim, data.state_dim, vocab_size(data.tokenizer)).to(dev)
     opt, sched = make_optimizer(model, cfg)
     start = 0
-    if init is not None and ckpt is None:
-        _load_init(model, Path(init))
-    ema = make_ema(model, t.ema_decay)
-    if ckpt is not None:
+    if ckpt is None:
+        if init is not None:
+            _load_init(model, Path(init))
+        ema = make_ema(model, t.ema_decay)
+    else:
         model.load_trainable_state_dict(tensors, source=str(ckpt / "model.safetensors"))
-        if ema is not None:  # model.safetensors holds the average, optim.safetensors the raw weights
+        ema = None
+        if t.ema_decay > 0:  # model.safetensors holds the average, optim.safetensors the raw weights
             ema = make_ema(model, t.ema_decay, int(state["ema_step"]))
             raw = {k[4:]: v for k, v in optim.items() if k.startswith("raw.")}
             model.load_trainable_state_dict(raw, source=str(ckpt / "optim.safetensors"))
@@ -368,6 +370,7 @@ def _steps(cfg: C.Config, data: WindowDataset, model: nn.Module, ema: Any, objec
            rank: int, world: int, metrics: runs.MetricsWriter | None, last: Path | None) -> Path | None:
     t = cfg.train
     use_bf16 = t.bf16 and dev.type == "cuda"
+    averaged = [p for p in model.parameters() if p.requires_grad] if ema is not None else []  # ema's order
     for step in bar:
         t0 = time.perf_counter()
         batch = _to(pending.pop(step).result(), dev)
@@ -384,7 +387,7 @@ def _steps(cfg: C.Config, data: WindowDataset, model: nn.Module, ema: Any, objec
         gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
         opt.step()
         if ema is not None:
-            ema.step([p for p in model.parameters() if p.requires_grad])
+            ema.step(averaged)
         lr = opt.param_groups[0]["lr"]
         sched.step()
         if dev.type == "cuda":
