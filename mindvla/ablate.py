@@ -71,7 +71,7 @@ class GridSpec:
     chains: int | None = None
     max_steps: int | None = None  # step cap of every episode (None: the protocol's)
     seed: int = 0  # evaluation plan seed
-    image_size: int = 128  # rendered camera size in evaluation (the policy resizes to model.image_size)
+    image_size: int | None = None  # rendered camera size in evaluation (None: the training demos' size)
 
     def same_grid(self) -> dict[str, Any]:
         """The fields a resumed grid must share (everything but the variant list)."""
@@ -191,7 +191,7 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
 
 
 def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
-                  device: str | None = None, image_size: int = 128, protocol: str = "dreamvla") -> Path:
+                  device: str | None = None, image_size: int | None = None, protocol: str = "dreamvla") -> Path:
     """Run ``plan`` for the run's last checkpoint into ``run_dir/eval/<suite>`` (finished episodes kept)."""
     from mindvla.evaluation import protocols
     from mindvla.evaluation.rollout import make_policy, run_plan
@@ -295,7 +295,7 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
                  supervision: str | Path | None = None, preset: str = "tiny", overrides: Sequence[str] = (),
                  init: str | Path | None = None, tasks: Sequence[str] | None = None, protocol: str = "dreamvla",
                  rollouts_per_task: int | None = None, chains: int | None = None, seed: int = 0,
-                 jobs: int = 1, workers: int = 1, image_size: int = 128,
+                 jobs: int = 1, workers: int = 1, image_size: int | None = None,
                  max_steps: int | None = None) -> dict[str, Path]:
     """Train and evaluate every (suite, variant) not yet done, then write the ablation tables.
 

@@ -3,10 +3,10 @@
     mindvla bench --scale quick --out results/quick          # CPU, embedded teachers, 25.6 min on 2 cores (measured)
     mindvla bench --scale paper --out results/paper --demos-root /data/libero   # many GPUs (see README)
 
-``quick`` records scripted metaworld demos, builds their supervision with the embedded teacher defaults,
-trains the tiny Mind-VLA (A6) and the tiny base (A0) with the same budget, evaluates both and an
-open-loop baseline (a training demo's actions replayed blind) on the identical seeded episodes, then runs
-short LIBERO legs (one libero_object task and a few CALVIN-style chains) so those paths run for real.
+``quick`` records scripted metaworld demos from the demo stream of fresh placements (never an evaluation
+init state), builds their supervision with the embedded teacher defaults, trains the tiny Mind-VLA (A6)
+and the tiny base (A0) with the same budget, and evaluates both and an open-loop baseline (a training
+demo's actions replayed blind) on the identical seeded episodes of the held-out evaluation init states.
 Heavy artefacts (demos, supervision, run dirs) go to ``--work`` (default ``<out>/work``); ``<out>`` gets
 the tables, the per-stage timings and a README stating scale, seeds, hardware, teachers and wall time.
 Every stage is resumable: rerunning the command skips what is finished.
@@ -63,8 +63,10 @@ SCALES: dict[str, Scale] = {
         # 300 steps: 3x the longest scripted demo (97 steps); a failing episode cost 500 steps, most of the
         # evaluation time. The LIBERO legs are path checks with short caps (a 100-step policy succeeds nowhere).
         max_steps=300,
-        libero_suite="libero_object", libero_tasks=["0"], libero_demos=2, libero_train_steps=100,
-        libero_rollouts=2, libero_max_steps=150, chains=2, chain_max_steps=100, workers=4,
+        # no LIBERO leg: a 100-step LIBERO policy succeeded nowhere (0/2, "path check" rows); the LIBERO
+        # paths are covered by the sim tests and by the LIBERO-Goal scale
+        libero_suite=None, libero_tasks=[], libero_demos=0, libero_train_steps=0,
+        libero_rollouts=0, libero_max_steps=None, chains=0, chain_max_steps=None, workers=4,
         record_workers=5,  # one process per task (measured: demos 245 s vs 247 s with 4, supervision 65 vs 75 s)
         # Chosen from measurements (README, *Measured figures*) to train both variants side by side in ~15 min: a
         # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.16 s per

@@ -3,7 +3,8 @@
     from mindvla.demos import record_demos
     report = record_demos("metaworld_mt10", "all", per_task=50, out_dir="demos/metaworld_mt10", workers=2)
 
-Per task: the env is built once; attempt ``a`` starts from init state ``a`` with episode seed
+Per task: the env is built once; attempt ``a`` starts from fresh placement ``a`` of the demo stream
+``seed`` (``SimEnv.reset_fresh``: never an evaluation init state) with episode seed
 ``seed * 1_000_003 + a`` (the expert's action noise is seeded with it too, so demos differ and a rerun
 reproduces them); only successful episodes are kept (with ``occlusion``: successful and without
 arm-occluder contact), until ``per_task`` are kept or ``max_attempts`` are spent. Each task's file
@@ -18,9 +19,11 @@ per task: the expert table with an unbiased success rate. The report goes to ``D
 
 HDF5 content: ``data/demo_i/{actions, states, rewards (1 at success), dones, obs/{agentview_rgb,
 eye_in_hand_rgb, ee_states, gripper_states, joint_states}}``; with ``with_depth_seg`` also
-``obs/agentview_depth``, ``obs/agentview_seg`` and ``object_poses/<name>``; demo attrs ``init_state``,
-``seed`` (and ``occluded_fraction``); data attrs ``problem_info`` (language), ``env_args`` (JSON: suite,
-task, image_size, cameras, instance names, camera_K / camera_T_world, occlusion), ``bddl_file_content``
+``obs/agentview_depth``, ``obs/agentview_seg`` and ``object_poses/<name>``; demo attrs (provenance)
+``init_stream`` ("demo"), ``init_stream_seed``, ``init_index``, ``init_fingerprint`` (the first simulator
+state, ``SimEnv.fingerprint``), ``seed`` (and ``occluded_fraction``); data attrs ``problem_info``
+(language), ``env_args`` (JSON: suite, task, image_size, cameras, ``render`` = the env's render settings,
+instance names, camera_K / camera_T_world, occlusion), ``bddl_file_content``
 (LIBERO), ``mindvla_attempts`` / ``mindvla_successes`` / ``mindvla_seed``.
 """
 
@@ -87,11 +90,13 @@ def _default_noise(suite: str, noise: float | None) -> float | None:
     return next((v for k, v in DEFAULT_NOISE.items() if suite.startswith(k)), None)
 
 
-def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
-                max_steps: int | None = None) -> tuple[bool, int, dict[str, Any] | None, dict[str, Any]]:
-    """One expert episode; returns (success, steps, recorded arrays or None, episode info)."""
-    obs = env.reset(init_state=init_state, seed=seed)
+def run_episode(env: Any, expert: Any, index: int, seed: int, record: bool, max_steps: int | None = None,
+                stream_seed: int = 0) -> tuple[bool, int, dict[str, Any] | None, dict[str, Any]]:
+    """One expert episode from fresh placement ``index`` of demo stream ``stream_seed``; returns
+    (success, steps, recorded arrays or None, episode info)."""
+    obs = env.reset_fresh(index, stream_seed=stream_seed, seed=seed)
     first = {k: obs[k] for k in ("camera_K", "camera_T_world") if k in obs}
+    fingerprint = env.fingerprint()
     expert.reset(obs, seed=seed)
     cap = min(max_steps or env.max_steps, env.max_steps)
     frames: dict[str, list] = {}
@@ -117,7 +122,8 @@ def run_episode(env: Any, expert: Any, init_state: int, seed: int, record: bool,
         contact = contact or bool(info.get("occluder_contact", False))
         if success or getattr(expert, "failed", False):  # an expert may give up early (LIBERO)
             break
-    ep_info = {"contact": contact, "occluded_fraction": obs.get("occluded_fraction"), "first_obs": first}
+    ep_info = {"contact": contact, "occluded_fraction": obs.get("occluded_fraction"), "first_obs": first,
+               "fingerprint": fingerprint}
     if not record:
         return success, len(actions), None, ep_info
     arrays = {"actions": np.stack(actions), "obs": {k: np.stack(v) for k, v in frames.items()},
@@ -134,7 +140,7 @@ def _env_args(env: Any, suite: str, task: str, obs: dict[str, Any], settings: di
         "env_kwargs": {"suite": suite, "task": task, "camera_heights": image_size, "camera_widths": image_size},
         "suite": suite, "task": task, **settings,
         "camera_names": getattr(env, "camera_names", {}), "action_dim": int(env.action_dim),
-        "max_steps": int(env.max_steps), "instance_names": {str(k): v for k, v in env.instance_names.items()},
+        "max_steps": int(env.max_steps), "render": env.render_settings(), "instance_names": {str(k): v for k, v in env.instance_names.items()},
     }
     if "camera_K" in obs:
         args["camera_K"] = np.asarray(obs["camera_K"]).tolist()
@@ -213,7 +219,7 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
         for attempt in range(cap):
             ep_seed = _episode_seed(seed, attempt)
             ok, steps, arrays, info = run_episode(env, expert, attempt, ep_seed, record=path is not None,
-                                                  max_steps=max_steps)
+                                                  max_steps=max_steps, stream_seed=seed)
             row.attempts += 1
             row.contacts += int(info["contact"])
             if info["occluded_fraction"] is not None:
@@ -227,7 +233,8 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
                     writer = DemoWriter(path, language=env.language, problem_name=env.task,
                                         env_args=_env_args(env, suite, env.task, info["first_obs"], settings),
                                         bddl=_bddl(env))
-                demo_attrs: dict[str, Any] = {"init_state": attempt, "seed": ep_seed}
+                demo_attrs: dict[str, Any] = {"init_stream": "demo", "init_stream_seed": seed, "init_index": attempt,
+                                              "init_fingerprint": info["fingerprint"], "seed": ep_seed}
                 if info["occluded_fraction"] is not None:
                     demo_attrs["occluded_fraction"] = float(info["occluded_fraction"])
                 writer.add(Demo(name="", actions=arrays["actions"], obs=arrays["obs"], states=arrays["states"],

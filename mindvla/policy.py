@@ -13,6 +13,12 @@ the instruction changes, as in a CALVIN-style chain); with ``model.temporal_ense
 chunk every step and executes the exponentially weighted mean of every chunk covering the step
 (ACT: weight exp(-ENSEMBLE_K * i), i = 0 for the oldest chunk). Normalised actions are clipped to
 [-1, 1] (the training range) before they are unnormalised.
+
+Randomness is per episode: each environment slot has its own ``torch.Generator``, reseeded by
+``reset_env(i, seed)`` at the start of every episode (the harness passes a seed derived from the plan
+entry), and each slot's diffusion noise is drawn from its own generator. An episode's actions therefore
+depend on its plan entry alone, not on which episodes ran before or beside it (worker count, shards,
+resume).
 """
 
 from __future__ import annotations
@@ -59,17 +65,20 @@ class Policy:
 
     # --- episode bookkeeping
     def reset(self, batch_size: int) -> None:
-        """Start ``batch_size`` new episodes: empty histories and action queues, a reseeded sampler."""
+        """Start ``batch_size`` new episodes: empty histories and action queues, slot i's sampler seeded
+        with (``seed``, i) until ``reset_env`` gives it its episode's seed."""
         self.batch_size = batch_size
-        self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
+        self._gens = [torch.Generator().manual_seed(self.seed * 1_000_003 + i) for i in range(batch_size)]
         self._hist: list[deque] = [deque(maxlen=self.config.model.history) for _ in range(batch_size)]
         self._queue: list[list[np.ndarray]] = [[] for _ in range(batch_size)]
         self._chunks: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(batch_size)]
         self._lang: list[str | None] = [None] * batch_size
         self._t = [0] * batch_size
 
-    def reset_env(self, i: int) -> None:
-        """Start a new episode in environment ``i`` only."""
+    def reset_env(self, i: int, seed: int | None = None) -> None:
+        """Start a new episode in environment ``i`` only; ``seed`` reseeds its sampler."""
+        if seed is not None:
+            self._gens[i] = torch.Generator().manual_seed(int(seed))
         self._hist[i].clear()
         self._queue[i] = []
         self._chunks[i] = []
@@ -137,7 +146,9 @@ class Policy:
         ensemble = self.config.model.temporal_ensemble
         plan = list(range(self.batch_size)) if ensemble else [i for i in range(self.batch_size) if not self._queue[i]]
         if plan:
-            chunk = self.model.sample_actions(self._window(plan), generator=self.generator)  # [b, chunk, A]
+            head = self.model.action_head
+            noise = torch.stack([torch.randn(head.chunk, head.action_dim, generator=self._gens[i]) for i in plan])
+            chunk = self.model.sample_actions(self._window(plan), noise=noise)  # [b, chunk, A]
             chunk = chunk.float().cpu().numpy()
             for j, i in enumerate(plan):
                 if ensemble:
@@ -180,7 +191,8 @@ def load_policy(run_dir: str | Path, device: str = "cpu", checkpoint: str | Path
     """The policy of a run directory (its ``last`` checkpoint unless ``checkpoint`` is given).
 
     Missing or corrupt config, statistics, tokenizer or weights raise a one-line RunError/UserError;
-    normalisation statistics are never skipped. ``seed`` seeds the diffusion sampler at every ``reset``.
+    normalisation statistics are never skipped. ``seed`` seeds each slot's sampler at ``reset`` (the harness
+reseeds it per episode with ``reset_env``).
     """
     from mindvla.train import _load_tokenizer, build_model
 

@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ev.add_argument("--max-steps", type=int, help="step cap per episode (overrides the protocol)")
     ev.add_argument("--chains", type=int, help="chains suite: the first N of the fixed 1000 chains")
     ev.add_argument("--workers", type=int, default=1, help="simulator worker processes per evaluation")
-    ev.add_argument("--image-size", type=int, default=128, help="rendered image size (square)")
+    ev.add_argument("--image-size", type=int, help="rendered image size (square; default: the training demos')")
     ev.add_argument("--seed", type=int, default=0, help="evaluation plan seed")
     p.add_argument("--table-only", action="store_true", help="only rebuild the tables from finished episodes")
 

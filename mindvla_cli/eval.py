@@ -46,7 +46,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan", action="store_true", help="print the plan as JSON lines and run nothing")
     p.add_argument("--videos", type=int, default=0, metavar="K", help="MP4 of the first K episodes")
     p.add_argument("--rrd", action="store_true", help="also rerun recordings of those K episodes")
-    p.add_argument("--image-size", type=int, default=128, help="rendered image size (square)")
+    p.add_argument("--image-size", type=int, help="rendered image size (square; default: the run's training "
+                   "demos' size, which is the only size a run accepts; 128 for expert / replay)")
+    p.add_argument("--allow-train-init-states", action="store_true",
+                   help="evaluate even where a training demo started on a planned init state (a deliberate "
+                        "fitting check; recorded in heldout.json and summary.json)")
     p.add_argument("--device", default="cpu", help="torch device of the policy")
     p.add_argument("--out", help="output folder (default RUN_DIR/eval/<suite>)")
     p.add_argument("--seed", type=int, default=0, help="global seed the per-episode seeds derive from")
@@ -130,7 +134,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else _default_out(args)
     run_plan(policy, args.suite, part, out, plan_hash=phash, full_plan=plan, shard=(i, n),
              workers=args.workers, videos=args.videos, rrd=args.rrd, image_size=args.image_size,
-             progress=False if args.no_progress else None,
+             progress=False if args.no_progress else None, allow_train_init_states=args.allow_train_init_states,
              extra={"policy": args.policy or "run", "protocol": P.protocol_for(args.suite, args.protocol).name})
     import os
 

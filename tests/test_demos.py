@@ -52,7 +52,17 @@ def test_demo_file_reads_back(recorded):
     n = min(len(demos[0]), len(demos[1]))
     assert not np.allclose(demos[0].actions[:n], demos[1].actions[:n])
     assert not np.allclose(demos[0].extra["object_poses/drawer"][0], demos[1].extra["object_poses/drawer"][0])
-    assert demos[0].attrs["init_state"] != demos[1].attrs["init_state"]
+    assert demos[0].attrs["init_index"] != demos[1].attrs["init_index"]
+    # provenance: the demo stream, never an evaluation init state
+    from mindvla.sims import init_fingerprints
+
+    evaluation = init_fingerprints("metaworld_mt10", TASK, list(range(50)))
+    for d in demos:
+        assert d.attrs["init_stream"] == "demo" and d.attrs["init_stream_seed"] == 0 and "init_state" not in d.attrs
+        fp = np.asarray(d.attrs["init_fingerprint"])
+        assert np.abs(evaluation - fp[None]).max(1).min() > 1e-5  # drawer-close draws one coordinate: near, not equal
+    assert args["render"] == {"image_size": 48, "camera_names": {"agentview": "corner2", "eye_in_hand": "behindGripper"},
+                              "agentview_fovy": 30.0}
     # report table written, no temporary files left
     md = (out / "experts.md").read_text()
     assert f"| {TASK} | {row.attempts} | {row.successes} |" in md
@@ -129,9 +139,12 @@ def test_episode_records_the_experts_label_and_executes_its_action():
     class Line:  # a 1-D world: the state moves by the executed action
         max_steps = 10
 
-        def reset(self, init_state=0, seed=0):
+        def reset_fresh(self, index, stream_seed=0, seed=0):
             self.x, self.executed = 0.0, []
             return {"ee_states": np.array([self.x])}
+
+        def fingerprint(self):
+            return np.array([self.x])
 
         def step(self, a):
             self.executed.append(float(a[0]))

@@ -57,7 +57,7 @@ class _Counting(ExpertPolicy):
     def __init__(self) -> None:
         self.resets = 0
 
-    def reset_env(self, i: int) -> None:
+    def reset_env(self, i: int, seed: int | None = None) -> None:
         self.resets += 1
 
 
@@ -207,7 +207,7 @@ class _Zero(ExpertPolicy):
         self.languages: list[str] = []
         self.resets = 0
 
-    def reset_env(self, i: int) -> None:
+    def reset_env(self, i: int, seed: int | None = None) -> None:
         self.resets += 1
 
     def act(self, obs_batch: list[dict]) -> np.ndarray:

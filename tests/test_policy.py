@@ -92,7 +92,7 @@ def test_chunks_are_executed_then_replanned(run_dir, demo_dir):
     p = load_policy(run_dir)
     calls = []
     orig = p.model.sample_actions
-    p.model.sample_actions = lambda batch, generator=None: calls.append(len(batch["valid"])) or orig(batch, generator)
+    p.model.sample_actions = lambda batch, **kw: calls.append(len(batch["valid"])) or orig(batch, **kw)
     p.reset(1)
     for t in range(7):
         p.act([demo_obs(demo_dir, t)])

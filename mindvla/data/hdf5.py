@@ -224,7 +224,7 @@ class DemoWriter:
         T = len(demo)
         g.attrs["num_samples"] = T
         for k, v in demo.attrs.items():
-            g.attrs[k] = v if isinstance(v, str | int | float) else json.dumps(v)
+            g.attrs[k] = v if isinstance(v, str | int | float | np.ndarray) else json.dumps(v)
         g.create_dataset("actions", data=np.asarray(demo.actions, np.float64))
         g.create_dataset("states", data=np.asarray(demo.states if demo.states is not None else np.zeros((T, 0))))
         rewards = demo.rewards if demo.rewards is not None else np.zeros(T)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -40,7 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mindvla.errors import UsageError, UserError
-from mindvla.evaluation.protocols import entry_key, entry_signature, goal_of
+from mindvla.evaluation.protocols import entry_key, entry_signature, goal_of, stable_seed
 
 EPISODES = "episodes.jsonl"
 
@@ -65,7 +66,7 @@ class ExpertPolicy:
     def reset(self, batch_size: int) -> None:
         pass
 
-    def reset_env(self, i: int) -> None:
+    def reset_env(self, i: int, seed: int | None = None) -> None:
         pass
 
     def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
@@ -130,7 +131,7 @@ class ReplayPolicy:
     def reset(self, batch_size: int) -> None:
         self._t = [0] * batch_size
 
-    def reset_env(self, i: int) -> None:
+    def reset_env(self, i: int, seed: int | None = None) -> None:
         self._t[i] = 0
 
     def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
@@ -263,8 +264,8 @@ class EpisodeRunner:
 
     def __init__(self, suite: str, *, image_size: int = 128, cameras: bool = True, needs_expert: bool = False,
                  out_dir: str | Path | None = None, keep_envs: bool = True,
-                 env_factory: Callable[..., Any] | None = None):
-        self.suite, self.image_size, self.cameras = suite, image_size, cameras
+                 env_factory: Callable[..., Any] | None = None, render: dict[str, Any] | None = None):
+        self.suite, self.image_size, self.cameras, self.render = suite, image_size, cameras, render
         self.needs_expert, self.keep_envs = needs_expert, keep_envs
         self.out_dir = Path(out_dir) if out_dir else None
         self.env_factory = env_factory
@@ -289,7 +290,12 @@ class EpisodeRunner:
             kw: dict[str, Any] = {"image_size": self.image_size, "cameras": self.cameras}
             if entry.get("occlusion") is not None:
                 kw["occlusion"] = entry["occlusion"]
-            self.envs[key] = factory(suite, task, **kw)
+            env = factory(suite, task, **kw)
+            if self.cameras and hasattr(env, "render_settings"):
+                from mindvla.evaluation.heldout import check_render
+
+                check_render(self.render, env.render_settings(), f"{suite}/{task}")
+            self.envs[key] = env
         return self.envs[key]
 
     def _language(self) -> str:
@@ -305,6 +311,7 @@ class EpisodeRunner:
         obs["eval_task"] = self.entry["subtasks"][self.sub] if self.suite == "chains" else self.entry["task"]
         obs["eval_episode"] = self.entry.get("episode", self.entry.get("chain"))
         obs["eval_init_state"] = self.entry.get("init_state")
+        obs["eval_seed"] = stable_seed("policy", self.entry["seed"], self.sub)  # the policy's seed for this (sub)task
         if self.needs_expert:
             obs["expert_action"] = np.asarray(self.expert.act(obs), np.float32)
         self.last_obs = obs
@@ -325,6 +332,7 @@ class EpisodeRunner:
         self.entry, self.sub, self.t, self.steps = entry, 0, 0, 0
         self.sub_steps: list[int] = []
         self.contact, self.occ = False, []
+        self.action_hash = hashlib.sha256()
         self.env = self._env_for(entry)
         if hasattr(self.env, "set_language") and self.suite == "chains":
             self.env.set_language(self._language())
@@ -341,7 +349,9 @@ class EpisodeRunner:
 
     def step(self, action: np.ndarray) -> tuple[str, Any]:
         """Apply one policy action. Returns ("obs", obs), ("subtask", obs) or ("done", record)."""
-        obs, _, success, info = self.env.step(np.asarray(action, np.float32))
+        action = np.asarray(action, np.float32)
+        self.action_hash.update(action.tobytes())
+        obs, _, success, info = self.env.step(action)
         self.t += 1
         self.steps += 1
         self._record(obs, action)
@@ -374,6 +384,7 @@ class EpisodeRunner:
     def _finish(self, success: bool) -> dict[str, Any]:
         rec: dict[str, Any] = {**self.entry, "key": entry_key(self.entry), "success": bool(success),
                                "steps": self.steps, "contact": self.contact,
+                               "actions_sha256": self.action_hash.hexdigest()[:16],
                                "occluded_fraction": float(np.mean(self.occ)) if self.occ else None}
         if self.suite == "chains":
             rec["completed"] = self.sub
@@ -562,18 +573,30 @@ def _dist_info() -> tuple[int, int]:
 
 def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: str | Path, *,
              plan_hash: str, full_plan: list[dict[str, Any]] | None = None, shard: tuple[int, int] = (0, 1),
-             workers: int = 1, videos: int = 0, rrd: bool = False, image_size: int = 128,
+             workers: int = 1, videos: int = 0, rrd: bool = False, image_size: int | None = None,
              progress: bool | None = None, env_factory: Callable[..., Any] | None = None,
-             extra: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+             extra: dict[str, Any] | None = None, allow_train_init_states: bool = False) -> list[dict[str, Any]]:
     """Evaluate ``entries`` (this shard of ``full_plan``) with ``policy``; returns the finished records.
 
     ``videos`` = MP4s of the first k entries of the full plan; ``workers`` = simulator processes
     (0 = run the simulator in this process); ``env_factory`` replaces ``mindvla.sims.make_env``.
-    Under torchrun (WORLD_SIZE > 1) each rank runs its part and rank 0 merges.
+    A trained policy (one with a ``run_dir``) is rendered as its training demos were (``image_size``
+    None = their size; another size is refused) and is refused a plan that starts where one of its
+    training demos started (``heldout.py``), unless ``allow_train_init_states``; the check's record goes to
+    ``heldout.json``. Under torchrun (WORLD_SIZE > 1) each rank runs its part and rank 0 merges.
     """
+    from mindvla.evaluation.heldout import check_held_out, resolve_image_size, training_render
+    from mindvla.runs import atomic_write_json
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     full_plan = full_plan if full_plan is not None else entries
+    run_dir = getattr(policy, "run_dir", None)
+    image_size = resolve_image_size(run_dir, image_size)
+    render = training_render(run_dir) if run_dir is not None else None
+    held = check_held_out(run_dir, full_plan, allow_train_init_states) if run_dir is not None else None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if held is not None:
+        atomic_write_json(out_dir / "heldout.json", held)
     rank, world = _dist_info()
     if world > 1:
         import torch.distributed as dist
@@ -605,7 +628,7 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
     if todo:
         _run_entries(policy, suite, todo, part, finished, ckpt=ckpt, plan_hash=plan_hash, workers=workers,
                      video_keys=video_keys, rrd=rrd, image_size=image_size, out_dir=out_dir,
-                     progress=progress, env_factory=env_factory, extra=extra or {},
+                     progress=progress, env_factory=env_factory, extra=extra or {}, render=render,
                      desc=f"eval {suite}" + (f" rank {rank}/{world}" if world > 1 else ""))
     if world > 1:
         import torch.distributed as dist
@@ -623,12 +646,13 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
 def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path,
                  finished: list[dict[str, Any]], *, ckpt: str, plan_hash: str, workers: int,
                  video_keys: set[str], rrd: bool, image_size: int, out_dir: Path, progress: bool | None,
-                 env_factory: Callable[..., Any] | None, extra: dict[str, Any], desc: str) -> None:
+                 env_factory: Callable[..., Any] | None, extra: dict[str, Any], desc: str,
+                 render: dict[str, Any] | None = None) -> None:
     n_slots = max(1, min(workers, len(todo)))
     needs_images = getattr(policy, "needs_images", True) or bool(video_keys) or rrd
     kwargs = {"suite": suite, "image_size": image_size, "cameras": needs_images,
               "needs_expert": getattr(policy, "needs_expert", False), "out_dir": str(out_dir),
-              "env_factory": env_factory}
+              "env_factory": env_factory, "render": render}
     if workers == 0:
         pool: list[Any] = [_InlineWorker(kwargs)]
     else:
@@ -666,7 +690,7 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                                 active[i] = True
                         for i in free:
                             if active[i]:
-                                policy.reset_env(i)
+                                policy.reset_env(i, seed=obs[i]["eval_seed"])
                     else:  # no per-slot reset: run in waves of len(pool) episodes
                         for i in free:
                             if queue:
@@ -699,7 +723,7 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                             reset.append(i)
                 if per_slot:  # a new chain subtask starts from a fresh policy, as in CALVIN
                     for i in reset:
-                        policy.reset_env(i)
+                        policy.reset_env(i, seed=obs[i]["eval_seed"])
     finally:
         bar.close()
         for w in pool:

@@ -147,14 +147,18 @@ class DiTActionHead(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None,
-               cfg_scale: float | None = None) -> torch.Tensor:
-        """DDIM sampling with classifier-free guidance: cond [N, Q, E] -> actions [N, chunk, A]."""
+               cfg_scale: float | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """DDIM sampling with classifier-free guidance: cond [N, Q, E] -> actions [N, chunk, A].
+
+        ``noise`` [N, chunk, A] is the starting sample (else drawn from ``generator``)."""
         s = self.cfg_scale if cfg_scale is None else cfg_scale
         N = cond.shape[0]
         sched = DDIMScheduler.from_config(self.infer_scheduler.config)
         sched.set_timesteps(self.infer_steps, device=cond.device)
-        gen_device = generator.device if generator is not None else cond.device
-        x = torch.randn(N, self.chunk, self.action_dim, generator=generator, device=gen_device).to(cond.device)
+        if noise is None:
+            gen_device = generator.device if generator is not None else cond.device
+            noise = torch.randn(N, self.chunk, self.action_dim, generator=generator, device=gen_device)
+        x = noise.to(cond.device, torch.float32)
         both = torch.cat([cond, self.null_cond.to(cond.dtype).expand_as(cond)], dim=0) if s != 1.0 else cond
         for t in sched.timesteps:
             tt = t.expand(both.shape[0]).to(cond.device)

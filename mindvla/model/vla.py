@@ -202,8 +202,9 @@ class MindVLA(nn.Module):
 
     @torch.no_grad()
     def sample_actions(self, batch_obs: dict[str, torch.Tensor], generator: torch.Generator | None = None,
-                       cfg_scale: float | None = None) -> torch.Tensor:
-        """Normalised action chunk [B, chunk, A] for the last valid step of each window (DDIM + CFG)."""
+                       cfg_scale: float | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised action chunk [B, chunk, A] for the last valid step of each window (DDIM + CFG);
+        ``noise`` [B, chunk, A] is the diffusion's starting sample (else drawn from ``generator``)."""
         was_training = self.training
         self.eval()
         try:
@@ -214,7 +215,7 @@ class MindVLA(nn.Module):
             T = valid.shape[1]
             last = T - 1 - valid.flip(1).long().argmax(1)  # [B]
             cond = out.action_cond[torch.arange(valid.shape[0]), last]  # [B, n_action, E]
-            return self.action_head.sample(cond, generator=generator, cfg_scale=cfg_scale)
+            return self.action_head.sample(cond, generator=generator, cfg_scale=cfg_scale, noise=noise)
         finally:
             self.train(was_training)
 

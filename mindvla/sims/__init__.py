@@ -17,6 +17,8 @@ from __future__ import annotations
 import os
 from typing import Any, Protocol
 
+import numpy as np
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from mindvla.sims.base import SimEnv, SimError  # noqa: E402
@@ -127,3 +129,21 @@ def make_expert(env: SimEnv, noise: float | None = None, seed: int = 0) -> Exper
 
     config = ExpertConfig() if noise is None else ExpertConfig(act_noise=noise)
     return LiberoExpert(env, seed=seed, config=config)
+
+
+def init_fingerprints(suite: str, task: int | str, init_states: list[int]) -> np.ndarray:
+    """[N, D] fingerprints (``SimEnv.fingerprint``) of the evaluation init states ``init_states``."""
+    name = resolve_task(suite, task)
+    if suite in LIBERO_SUITES:
+        from mindvla.sims.libero import init_fingerprints as libero_fingerprints
+
+        return libero_fingerprints(suite, name, init_states)
+    env = make_env(suite, name, cameras=False)
+    try:
+        out = []
+        for i in init_states:
+            env.reset(int(i), 0)
+            out.append(env.fingerprint())
+        return np.stack(out)
+    finally:
+        env.close()

@@ -13,6 +13,15 @@ Observation dict returned by ``reset`` and ``step`` (images upright, uint8)::
     agentview_depth  [H, W] float32       metric depth (metres)
     agentview_seg    [H, W] int32         instance ids; names in ``env.instance_names`` (id -> name)
     object_poses     dict name -> [7]     world position + quaternion (w, x, y, z)
+
+Two init-state streams, disjoint by construction:
+    evaluation   ``reset(init_state=i)``: the benchmark's fixed init states (LIBERO's init-state files,
+                 metaworld ``MT1(task, seed=0).train_tasks``); evaluation plans use only these.
+    demos        ``reset_fresh(index, stream_seed)``: fresh placements from a separate seeded stream
+                 (LIBERO: the BDDL placement sampler; metaworld: other ``MT1`` seeds); ``mindvla demos``
+                 records only from these, so a policy is never evaluated on a start it trained on.
+``fingerprint()`` is the first simulator state an episode starts from, as a flat vector: two episodes
+whose fingerprints agree within 1e-6 start from the same scene (``mindvla eval`` compares them).
 """
 
 from __future__ import annotations
@@ -40,6 +49,18 @@ class SimEnv(ABC):
     @abstractmethod
     def reset(self, init_state: int = 0, seed: int = 0) -> dict[str, Any]:
         """Start an episode from the suite's init state ``init_state`` with ``seed``; returns obs."""
+
+    @abstractmethod
+    def reset_fresh(self, index: int, stream_seed: int = 0, seed: int = 0) -> dict[str, Any]:
+        """Start an episode from fresh placement ``index`` of the demo stream ``stream_seed``; returns obs."""
+
+    @abstractmethod
+    def fingerprint(self) -> np.ndarray:
+        """The current scene as a flat float64 vector (object, goal and robot placement)."""
+
+    @abstractmethod
+    def render_settings(self) -> dict[str, Any]:
+        """What decides the rendered pixels: image size, camera names, field of view."""
 
     @abstractmethod
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, dict[str, Any]]:

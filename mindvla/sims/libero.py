@@ -30,6 +30,11 @@ reset so that F +- 0.05 of the target's agentview pixels are hidden (measured fr
 obs carry ``occluded_fraction``, step infos ``occluder_contact`` (arm or gripper touches the box).
 
 ``env.cameras`` / ``env.depth_seg`` may be switched off after construction for fast stepping.
+
+Demo stream (``reset_fresh(k, s)``): a soft reset with numpy's global RNG (which robosuite's placement
+samplers draw from) seeded by ``stable_seed("libero-demo", suite, task, s, k)``, so objects land where the
+task's BDDL regions allow, never on an official init state. ``fingerprint()`` = the flattened MuJoCo state
+without its time entry; for evaluation init states it is the init-state file's row (``init_fingerprints``).
 """
 
 from __future__ import annotations
@@ -133,6 +138,12 @@ def _parsed(path: str) -> dict[str, Any]:
 def goal_predicates(suite: str, task: int | str) -> list[list[str]]:
     """The task's BDDL ``:goal`` as a conjunction of predicates, e.g. [["on", "akita_black_bowl_1", "plate_1"]]."""
     return [list(p) for p in _parsed(bddl_path(suite, task))["goal_state"]]
+
+
+def init_fingerprints(suite: str, task: int | str, indices: list[int]) -> np.ndarray:
+    """[len(indices), D] fingerprints of evaluation init states (the file's rows without their time)."""
+    states = init_states(suite, task)
+    return np.stack([states[i % len(states)][1:] for i in indices]).astype(np.float64)
 
 
 def occlusion_target(suite: str, task: int | str) -> str:
@@ -253,6 +264,9 @@ class LiberoEnv(SimEnv):
         self.env.seed(seed)
         self._wrapper.reset()
         self.set_state(self._init_states[init_state % len(self._init_states)])
+        return self._after_reset()
+
+    def _after_reset(self) -> dict[str, Any]:
         if self._occluder is not None:
             from mindvla.sims import occlusion as occ
 
@@ -262,6 +276,22 @@ class LiberoEnv(SimEnv):
             self.sim.forward()
         self.t = 0
         return self.observe()
+
+    def reset_fresh(self, index: int, stream_seed: int = 0, seed: int = 0) -> dict[str, Any]:
+        """Soft reset onto a fresh placement from the BDDL placement sampler (demo stream)."""
+        from mindvla.evaluation.protocols import stable_seed
+
+        self.env.seed(stable_seed("libero-demo", self.suite, self.task, int(stream_seed), int(index)))
+        self._wrapper.reset()  # samples object placements from the BDDL regions (numpy's global RNG)
+        self.env.seed(seed)
+        return self._after_reset()
+
+    def fingerprint(self) -> np.ndarray:
+        return self.get_state()[1:].astype(np.float64)
+
+    def render_settings(self) -> dict[str, Any]:
+        return {"image_size": int(self.image_size), "camera_names": {"agentview": CAMERAS[0],
+                                                                     "eye_in_hand": CAMERAS[1]}}
 
     def set_state(self, flat_state: np.ndarray) -> None:
         """Load a flattened MuJoCo state (as stored in the init-state files / HDF5 ``states``)."""

@@ -4,7 +4,9 @@ Suites: ``metaworld_mt10`` (the ten MT10 tasks) and ``metaworld`` (all 50 v3 tas
 
 - Init states: ``reset(init_state=i)`` uses ``metaworld.MT1(task, seed=0).train_tasks[i % 50]`` (object and
   goal positions fixed per i, like LIBERO's 50 init states); ``seed`` seeds the env's RNG. MT1 and the
-  env are built once per task and reused across episodes.
+  env are built once per task and reused across episodes. ``reset_fresh(k, s)`` (demos) uses
+  ``MT1(task, seed=DEMO_MT1_SEED + 1000 * s + k // 50).train_tasks[k % 50]``, never the evaluation seed.
+  ``fingerprint()`` = metaworld's 39-D observation at the start (hand, object poses, goal).
 - Cameras: agentview = ``corner2`` narrowed to a 30° field of view (``AGENTVIEW_FOVY``; metaworld's 45°
   spends most pixels on the floor and leaves reach/pick-place goals at ~1 px in a 64² image; at 30° the
   workspace fills the frame; mounted upside down, so rotated 180 degrees), eye_in_hand = ``behindGripper``
@@ -110,7 +112,8 @@ ROBOT_ROOT = "base"  # root body of the Sawyer arm
 SCENE_ROOTS = ("world", "tablelink", "RetainingWall", "mocap")  # not task objects
 ARM_JOINTS = tuple(f"right_j{i}" for i in range(7))
 INIT_STATES = 50  # MT1 train tasks per task
-MT1_SEED = 0
+MT1_SEED = 0  # the evaluation stream: MT1(task, seed=0).train_tasks[i]
+DEMO_MT1_SEED = 10_000  # the demo stream: MT1(task, seed=DEMO_MT1_SEED + 1000 * stream_seed + index // 50)
 
 
 def all_tasks() -> list[str]:
@@ -164,6 +167,7 @@ class MetaworldEnv(SimEnv):
             _render.check_gl()  # fail fast, before the env is built
         self._env = _env_class(task, occlusion is not None)()
         self._tasks = metaworld.MT1(task, seed=MT1_SEED).train_tasks
+        self._demo_tasks: dict[int, list] = {}  # MT1 seed of the demo stream -> its train tasks
         self._env.set_task(self._tasks[0])  # MT1 tasks are fully observable: the goal is in sim_state
         self._env.reset(seed=seed)
         m = self.model
@@ -211,7 +215,27 @@ class MetaworldEnv(SimEnv):
     def reset(self, init_state: int = 0, seed: int = 0) -> dict[str, Any]:
         if self._occluder is not None:  # out of the way while metaworld settles the new scene
             occ.park_occluder(self.model, self.data, self._occluder)
-        self._env.set_task(self._tasks[init_state % len(self._tasks)])
+        return self._start(self._tasks[init_state % len(self._tasks)], seed)
+
+    def reset_fresh(self, index: int, stream_seed: int = 0, seed: int = 0) -> dict[str, Any]:
+        import metaworld
+
+        if self._occluder is not None:
+            occ.park_occluder(self.model, self.data, self._occluder)
+        mt1_seed = DEMO_MT1_SEED + 1000 * int(stream_seed) + int(index) // INIT_STATES
+        if mt1_seed not in self._demo_tasks:
+            self._demo_tasks[mt1_seed] = metaworld.MT1(self.task, seed=mt1_seed).train_tasks
+        return self._start(self._demo_tasks[mt1_seed][int(index) % INIT_STATES], seed)
+
+    def fingerprint(self) -> np.ndarray:
+        return np.asarray(self.sim_state, np.float64).copy()
+
+    def render_settings(self) -> dict[str, Any]:
+        return {"image_size": int(self.image_size), "camera_names": dict(self.camera_names),
+                "agentview_fovy": float(AGENTVIEW_FOVY)}
+
+    def _start(self, mt_task: Any, seed: int) -> dict[str, Any]:
+        self._env.set_task(mt_task)
         obs, _ = self._env.reset(seed=seed)
         self.sim_state = np.asarray(obs, np.float64)
         self._success, self.steps = False, 0

@@ -1,0 +1,165 @@
+"""Held-out evaluation: a run is evaluated on starts it never trained on, rendered as it trained.
+
+``check_held_out(run_dir, plan)`` compares the first simulator state of every training demo of the run
+(``meta.json`` lists its demo files; each demo's ``init_fingerprint`` attribute, written by ``mindvla
+demos``, or the first ``states`` row of an official LIBERO file) with the first simulator state of every
+init state in the plan (``mindvla.sims.init_fingerprints``). Any pair within ``TOLERANCE`` (max abs
+difference) is an overlap: ``mindvla eval`` refuses it with one line naming the demo and the plan entry,
+unless ``--allow-train-init-states`` asks for a deliberate fitting check (the summary records it).
+
+``training_render(run_dir)`` is what the training demos' images were rendered with (``env_args.render``,
+or ``image_size`` for older files): evaluation renders the same way and refuses a different size.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mindvla.errors import UsageError, UserError
+
+TOLERANCE = 1e-6
+
+
+class HeldOutError(UserError):
+    """Evaluation would run on an init state the policy trained on."""
+
+
+def _meta(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / "meta.json"
+    if not path.exists():
+        return {}
+    return json.loads(path.read_text())
+
+
+def demo_files(run_dir: str | Path) -> list[Path]:
+    """The HDF5 files the run trained on (from ``meta.json``), those that still exist."""
+    return [Path(f) for f in _meta(Path(run_dir)).get("demo_files", []) if Path(f).exists()]
+
+
+def training_render(run_dir: str | Path) -> dict[str, Any] | None:
+    """Render settings of the run's training demos (``meta.json`` ``render``, else the demo files)."""
+    meta = _meta(Path(run_dir))
+    if meta.get("render"):
+        return dict(meta["render"])
+    return files_render(demo_files(run_dir))
+
+
+def files_render(files: list[Path]) -> dict[str, Any] | None:
+    """Render settings the demo files were recorded with (the first file that says)."""
+    from mindvla.data.hdf5 import DemoFile
+
+    for f in files:
+        with DemoFile(f) as d:
+            args = d.env_args
+        if args.get("render"):
+            return dict(args["render"])
+        if args.get("image_size"):
+            return {"image_size": int(args["image_size"])}
+        kw = args.get("env_kwargs", {})
+        if kw.get("camera_heights"):
+            return {"image_size": int(kw["camera_heights"])}
+    return None
+
+
+def resolve_image_size(run_dir: str | Path | None, asked: int | None, default: int = 128) -> int:
+    """The image size to render at: the run's training size; a different ``asked`` size is refused."""
+    trained = training_render(run_dir) if run_dir is not None else None
+    if trained is None or "image_size" not in trained:
+        return asked or default
+    size = int(trained["image_size"])
+    if asked is not None and int(asked) != size:
+        raise UsageError(f"{run_dir}: trained on {size}x{size} demo images, --image-size {asked} differs; "
+                         f"evaluate at --image-size {size} (the policy is not size-invariant)")
+    return size
+
+
+def check_render(expected: dict[str, Any] | None, have: dict[str, Any], where: str) -> None:
+    """Refuse an env whose render settings differ from the training demos' (one line)."""
+    if not expected:
+        return
+    diff = [f"{k} {have.get(k)!r} (trained: {v!r})" for k, v in expected.items() if k in have and have[k] != v]
+    if diff:
+        raise UsageError(f"{where}: rendering differs from the run's training demos: " + "; ".join(diff))
+
+
+def _demo_fingerprints(path: Path) -> list[tuple[str, np.ndarray | None, int | None]]:
+    """(demo name, fingerprint or None, legacy evaluation init-state index or None) per demo."""
+    from mindvla.data.hdf5 import DemoFile
+
+    out = []
+    with DemoFile(path) as f:
+        for name in f.demo_names():
+            g = f.data[name]
+            fp = g.attrs.get("init_fingerprint")
+            if fp is not None:
+                out.append((name, np.asarray(fp, np.float64).reshape(-1), None))
+                continue
+            legacy = g.attrs.get("init_state") if "init_stream" not in g.attrs else None
+            if legacy is not None:  # recorded before the streams split: it started on evaluation init state i
+                out.append((name, None, int(legacy)))
+            elif "states" in g and g["states"].ndim == 2 and g["states"].shape[1] > 1:
+                out.append((name, np.asarray(g["states"][0], np.float64)[1:], None))  # official LIBERO file
+            else:
+                out.append((name, None, None))
+    return out
+
+
+def _plan_starts(plan: list[dict[str, Any]]) -> dict[tuple[str, str], list[int]]:
+    """(suite, task) -> the init-state indices the plan starts from (chains: the LIBERO-Goal scene)."""
+    from mindvla.sims.libero import CHAIN_SCENE_TASK
+
+    starts: dict[tuple[str, str], list[int]] = {}
+    for e in plan:
+        key = ("libero_goal", CHAIN_SCENE_TASK) if e["suite"] == "chains" else (e["suite"], e["task"])
+        lst = starts.setdefault(key, [])
+        if int(e["init_state"]) not in lst:
+            lst.append(int(e["init_state"]))
+    return starts
+
+
+def check_held_out(run_dir: str | Path, plan: list[dict[str, Any]], allow: bool = False) -> dict[str, Any]:
+    """Refuse (HeldOutError) a plan that starts where a training demo started; returns the check's record.
+
+    With ``allow`` the overlaps are counted and returned instead (a deliberate fitting check)."""
+    from mindvla.sims import init_fingerprints
+
+    files = demo_files(run_dir)
+    record: dict[str, Any] = {"demos_checked": 0, "plan_starts": 0, "overlaps": 0, "allowed": bool(allow),
+                              "tolerance": TOLERANCE}
+    if not files:
+        record["note"] = "the run's meta.json lists no demo files that exist here; nothing compared"
+        return record
+    demos = [(f, name, fp, legacy) for f in files for name, fp, legacy in _demo_fingerprints(f)]
+    record["demos_checked"] = len(demos)
+    unknown = [(f, n) for f, n, fp, legacy in demos if fp is None and legacy is None]
+    if unknown and not allow:
+        f, n = unknown[0]
+        raise HeldOutError(f"{f}: data/{n} records no first simulator state (init_fingerprint or states); "
+                           f"cannot show the plan is held out (--allow-train-init-states skips this check)")
+    first_overlap = None
+    for (suite, task), indices in _plan_starts(plan).items():
+        record["plan_starts"] += len(indices)
+        legacy_hits = [(f, n, i) for f, n, fp, i in demos if i is not None and f.stem == task and i in indices]
+        for f, n, i in legacy_hits:
+            record["overlaps"] += 1
+            first_overlap = first_overlap or f"{f}: data/{n} was recorded on {suite}/{task} init state {i}"
+        with_fp = [(f, n, fp) for f, n, fp, _ in demos if fp is not None]
+        if not with_fp:
+            continue
+        plan_fp = init_fingerprints(suite, task, indices)
+        for f, n, fp in with_fp:
+            if fp.shape[0] != plan_fp.shape[1]:
+                continue
+            close = np.flatnonzero(np.abs(plan_fp - fp[None]).max(1) <= TOLERANCE)
+            record["overlaps"] += len(close)
+            if len(close) and first_overlap is None:
+                first_overlap = f"{f}: data/{n} starts on {suite}/{task} init state {indices[close[0]]}"
+    if first_overlap and not allow:
+        raise HeldOutError(f"{first_overlap}, which the plan evaluates ({record['overlaps']} overlaps): "
+                           f"the policy trained on it; record demos with `mindvla demos` (fresh placements) or "
+                           f"pass --allow-train-init-states for a deliberate fitting check")
+    return record
