@@ -18,7 +18,11 @@ Randomness is per episode: each environment slot has its own ``torch.Generator``
 ``reset_env(i, seed)`` at the start of every episode (the harness passes a seed derived from the plan
 entry), and each slot's diffusion noise is drawn from its own generator. An episode's actions therefore
 depend on its plan entry alone, not on which episodes ran before or beside it (worker count, shards,
-resume).
+resume). For the same reason ``row_invariant`` (default on CPU) runs the network on one environment's
+window at a time: CPU kernels round a batch of one differently from a larger batch (measured: 4e-7 in
+the action condition), which after a few hundred closed-loop steps is a different episode. On a GPU
+the default batches all environments into one forward pass (faster; layout-invariance is then not
+promised).
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ class Policy:
     """A trained model, its statistics and tokenizer, with one history window per environment."""
 
     def __init__(self, model: torch.nn.Module, cfg: C.Config, stats: Stats, tokenizer: Any, run_dir: Path,
-                 checkpoint: Path, device: str = "cpu", seed: int = 0):
+                 checkpoint: Path, device: str = "cpu", seed: int = 0, row_invariant: bool | None = None):
         self.model = model.eval()
         self.config = cfg
         self.stats = stats
@@ -58,6 +62,7 @@ class Policy:
         self.checkpoint_hash = runs.file_sha256(checkpoint / "model.safetensors")
         self.device = torch.device(device)
         self.seed = seed
+        self.row_invariant = self.device.type == "cpu" if row_invariant is None else row_invariant
         self.action_dim = stats.action_dim
         self.state_dim = stats.state_dim
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
@@ -148,8 +153,10 @@ class Policy:
         if plan:
             head = self.model.action_head
             noise = torch.stack([torch.randn(head.chunk, head.action_dim, generator=self._gens[i]) for i in plan])
-            chunk = self.model.sample_actions(self._window(plan), noise=noise)  # [b, chunk, A]
-            chunk = chunk.float().cpu().numpy()
+            groups = [[j] for j in range(len(plan))] if self.row_invariant else [list(range(len(plan)))]
+            chunk = np.concatenate([  # [b, chunk, A]
+                self.model.sample_actions(self._window([plan[j] for j in g]), noise=noise[g]).float().cpu().numpy()
+                for g in groups])
             for j, i in enumerate(plan):
                 if ensemble:
                     self._chunks[i].append((self._t[i], chunk[j]))

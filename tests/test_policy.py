@@ -103,7 +103,24 @@ def test_chunks_are_executed_then_replanned(run_dir, demo_dir):
     p.config.model.temporal_ensemble = True
     p.reset(2)
     acts = [p.act([demo_obs(demo_dir, t)] * 2) for t in range(4)]
-    assert len(calls) == 8 and all(np.isfinite(a).all() for a in acts)
+    assert calls[4:] == [1] * 8 and all(np.isfinite(a).all() for a in acts)  # every step, one row at a time (CPU)
+    p.row_invariant = False  # one forward pass for both environments
+    p.reset(2)
+    p.act([demo_obs(demo_dir, 0)] * 2)
+    assert calls[-1] == 2
+
+
+def test_row_invariant_actions_do_not_depend_on_the_batch(run_dir, demo_dir):
+    """Slot 0's actions are the same whether it runs alone or beside another environment (same seed)."""
+    def actions(n_envs):
+        p = load_policy(run_dir)
+        p.reset(n_envs)
+        for i in range(n_envs):
+            p.reset_env(i, seed=7 + i)
+        return np.stack([p.act([demo_obs(demo_dir, t)] + [demo_obs(demo_dir, t + 1)] * (n_envs - 1))[0]
+                         for t in range(6)])
+
+    assert np.array_equal(actions(1), actions(3))
 
 
 def test_bad_observations(run_dir, demo_dir):

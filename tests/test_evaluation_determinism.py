@@ -1,0 +1,129 @@
+"""Per-episode randomness with a trained diffusion policy: an episode's outcome and executed actions are a
+function of its plan entry alone (worker count, shards and a killed-and-resumed run give identical lines),
+and evaluation refuses init states the run trained on and images of another size."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import TEST_OVERRIDES
+
+from mindvla.config import make_config
+from mindvla.demos import record_demos
+from mindvla.errors import UsageError
+from mindvla.evaluation import protocols as P
+from mindvla.evaluation.heldout import HeldOutError, check_held_out
+from mindvla.evaluation.rollout import read_episodes, run_plan
+from mindvla.policy import load_policy
+from mindvla.train import train
+
+pytestmark = pytest.mark.sim
+
+SUITE = "metaworld_mt10"
+TASKS = ["drawer-close-v3", "button-press-topdown-v3"]
+SIZE = 32  # = model.image_size of the test model
+KEYS = ("key", "success", "steps", "seed", "actions_sha256")
+
+
+def _plan() -> list[dict]:
+    return P.build_plan(SUITE, tasks=TASKS, rollouts_per_task=3, max_steps=12)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny diffusion policy trained for a few steps on real metaworld demos of the demo stream."""
+    root = tmp_path_factory.mktemp("determinism")
+    demos = root / "demos"
+    record_demos(SUITE, TASKS, per_task=2, out_dir=demos, image_size=SIZE, progress=False)
+    cfg = make_config("tiny", "A0", TEST_OVERRIDES + ["train.steps=6", "train.checkpoint_every=6"])
+    run = root / "run"
+    train(cfg, demos, run)
+    return run
+
+
+def _lines(out: Path) -> list[tuple]:
+    return [tuple(r[k] for k in KEYS) for r in read_episodes(out)]
+
+
+def _eval(run: Path, out: Path, **kw) -> list[tuple]:
+    plan = _plan()
+    entries = P.shard(plan, *kw.pop("shard", (0, 1)))
+    run_plan(load_policy(run), SUITE, entries, out, plan_hash=P.plan_hash(plan), full_plan=plan, progress=False,
+             **kw)
+    return _lines(out)
+
+
+def test_episodes_do_not_depend_on_worker_layout(trained: Path, tmp_path: Path) -> None:
+    one = _eval(trained, tmp_path / "w1", workers=1)
+    assert len(one) == 6 and len({line[4] for line in one}) == 6  # six different action sequences
+    assert _eval(trained, tmp_path / "w4", workers=4) == one
+    _eval(trained, tmp_path / "sh", workers=1, shard=(0, 2))
+    _eval(trained, tmp_path / "sh", workers=2, shard=(1, 2))
+    merged = {line[0]: line for line in _lines(tmp_path / "sh")}
+    assert [merged[line[0]] for line in one] == one
+    # a killed evaluation, resumed with another worker count
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "mindvla_cli", "eval", "--run", str(trained), "--suite", SUITE, "--tasks", *TASKS,
+           "--rollouts-per-task", "3", "--max-steps", "12", "--workers", "1", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "episodes.jsonl").exists() and (out / "episodes.jsonl").read_text().count("\n") >= 2:
+            break
+        time.sleep(0.05)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 1 <= len(read_episodes(out)) <= 6
+    done = subprocess.run([*cmd[:-5], "--workers", "3", "--no-progress", "--out", str(out)], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert _lines(out) == one
+    held = json.loads((out / "heldout.json").read_text())
+    assert held["demos_checked"] == 4 and held["overlaps"] == 0 and held["plan_starts"] == 6
+
+
+def test_eval_refuses_other_image_size(trained: Path, tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match=f"trained on {SIZE}x{SIZE}.*--image-size 64"):
+        _eval(trained, tmp_path / "e", workers=0, image_size=64)
+    done = subprocess.run([sys.executable, "-m", "mindvla_cli", "eval", "--run", str(trained), "--suite", SUITE,
+                           "--tasks", TASKS[0], "--rollouts-per-task", "1", "--image-size", "128",
+                           "--out", str(tmp_path / "cli")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert f"trained on {SIZE}x{SIZE}" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_eval_refuses_a_training_init_state(trained: Path) -> None:
+    """Demos recorded on evaluation init states (as mindvla did before the demo stream) are refused."""
+    import h5py
+
+    from mindvla.evaluation.heldout import demo_files
+    from mindvla.sims import init_fingerprints
+
+    path = demo_files(trained)[0]
+    task = path.stem
+    copy = path.with_name("copy.hdf5")
+    copy.write_bytes(path.read_bytes())
+    with h5py.File(copy, "r+") as f:
+        f["data/demo_1"].attrs["init_fingerprint"] = init_fingerprints(SUITE, task, [2])[0]
+    meta = json.loads((trained / "meta.json").read_text())
+    original = dict(meta)
+    meta["demo_files"] = [str(copy)]
+    (trained / "meta.json").write_text(json.dumps(meta))
+    try:
+        plan = [e for e in _plan() if e["task"] == task]
+        with pytest.raises(HeldOutError, match=rf"data/demo_1 starts on {SUITE}/{task} init state 2"):
+            check_held_out(trained, plan)
+        assert check_held_out(trained, plan, allow=True)["overlaps"] == 1
+        assert check_held_out(trained, [e for e in plan if e["init_state"] != 2])["overlaps"] == 0
+    finally:
+        (trained / "meta.json").write_text(json.dumps(original))
+        copy.unlink()
