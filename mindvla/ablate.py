@@ -11,7 +11,8 @@ Layout of ``OUT``::
     runs/<variant>/               one run dir per variant (one suite); runs/<suite>/<variant>/ (several)
         eval/<suite>/episodes.jsonl
     ablation.csv, ablation.md     the table: ID, configuration, L_tri, VGGT target, per suite, Avg
-    ablation_paired.csv           exact McNemar tests A3 vs A2, A5 vs A4, A6 vs A5 on identical episodes
+    ablation_paired.csv           exact McNemar tests of every variant vs A0, and A3 vs A2, A5 vs A4, A6 vs A5
+                                  (the seed's pairs), on identical episodes
 
 Every variant is ``make_config(preset, variant, overrides)``: same backbone, object queries, seed,
 base objective (L_act, L_pred, L_dyn) and optimiser; only the switches in ``config.VARIANTS`` differ.
@@ -48,6 +49,13 @@ from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint
 
 # The paired comparisons of the seed's §IV-C: (variant, reference).
 PAIRS: tuple[tuple[str, str], ...] = (("A3", "A2"), ("A5", "A4"), ("A6", "A5"))
+BASE = "A0"  # every other variant is also tested against the base
+
+
+def grid_pairs(variants: Sequence[str]) -> list[tuple[str, str]]:
+    """Every variant vs A0 (when A0 is in the grid), then the seed's pairs, each pair once."""
+    pairs = [(v, BASE) for v in variants if v != BASE] if BASE in variants else []
+    return pairs + [p for p in PAIRS if p not in pairs]
 GEO_TARGET_LABELS = {"canonical": "canonical views", "scene": "scene frame", "crop": "target crop"}
 GRID_FILE = "grid.json"
 
@@ -481,10 +489,11 @@ def ablation_rows(out: Path, spec: GridSpec) -> list[dict[str, Any]]:
     return rows
 
 
-def paired_tests(out: Path, spec: GridSpec, pairs: Sequence[tuple[str, str]] = PAIRS) -> list[dict[str, Any]]:
-    """Exact McNemar per pair (both variants in the grid) and suite, plus all suites pooled."""
+def paired_tests(out: Path, spec: GridSpec, pairs: Sequence[tuple[str, str]] | None = None) -> list[dict[str, Any]]:
+    """Exact McNemar per pair (both variants in the grid; default ``grid_pairs``) and suite, plus all suites
+    pooled."""
     results = []
-    for a, b in pairs:
+    for a, b in grid_pairs(spec.variants) if pairs is None else pairs:
         if a not in spec.variants or b not in spec.variants:
             continue
         pooled = [0, 0, 0, 0]
@@ -588,7 +597,8 @@ def _markdown(rows: list[dict[str, Any]], tests: list[dict[str, Any]], spec: Gri
                      + " | ".join(cells) + " |")
     lines += ["", "## Paired tests (identical episodes, exact McNemar)", ""]
     if not tests:
-        lines.append("No pair of the grid's variants is one of " + ", ".join(f"{a} vs {b}" for a, b in PAIRS) + ".")
+        lines.append("No pair of the grid's variants is one of " + ", ".join(f"{a} vs {b}" for a, b in PAIRS)
+                     + f" or has {BASE} as reference.")
     else:
         lines += ["| Pair | Suite | n | both | only variant | only reference | neither | Δ (pp) | p |",
                   "|---|---|---|---|---|---|---|---|---|"]

@@ -251,14 +251,131 @@ def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[st
     return "\n".join(lines)
 
 
+# ---------------------------------------------------------------- shipped episodes and re-derivable tables
+
+MANIFEST = "manifest.json"
+
+
+def _command(scale: Scale, out: Path, work: Path, seed: int) -> str:
+    return f"mindvla bench --scale {scale.name} --out {out} --work {work} --seed {seed}"
+
+
+def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sha: str,
+                  labels: dict[str, str]) -> Path:
+    """Copy each policy's ``episodes.jsonl`` to ``out/episodes/<key>.jsonl.gz`` (reproducible gzip) and write
+    ``out/manifest.json``: the command, git SHAs, each policy's label, checkpoint hash and training SHA."""
+    import gzip
+
+    from mindvla.runs import atomic_write_bytes
+
+    policies = {}
+    for key, eval_dir in sources.items():
+        raw = (eval_dir / "episodes.jsonl").read_bytes()
+        rel = f"episodes/{key}.jsonl.gz"
+        (out / "episodes").mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / rel, gzip.compress(raw, mtime=0))
+        run_meta = eval_dir.parent.parent / "meta.json"
+        recs = [json.loads(line) for line in raw.decode().splitlines() if line.strip()]
+        policies[key] = {"label": labels.get(key, key), "episodes": rel, "n_episodes": len(recs),
+                         "checkpoint_hashes": sorted({str(r.get("checkpoint_hash")) for r in recs}),
+                         "plan_hashes": sorted({str(r.get("plan_hash")) for r in recs}),
+                         "trained_at_git_sha": json.loads(run_meta.read_text()).get("git_sha")
+                         if run_meta.exists() else None}
+    path = out / MANIFEST
+    atomic_write_json(path, {"command": command, "bench_git_sha": bench_sha, "policies": policies})
+    return path
+
+
+def read_shipped(out: Path) -> tuple[dict[str, Any], dict[str, list[dict[str, Any]]]]:
+    """(manifest, policy key -> its episode records) of a results folder."""
+    import gzip
+
+    manifest = json.loads((out / MANIFEST).read_text())
+    recs = {k: [json.loads(line) for line in gzip.decompress((out / p["episodes"]).read_bytes()).decode().splitlines()
+                if line.strip()] for k, p in manifest["policies"].items()}
+    return manifest, recs
+
+
+def paired_table(recs: dict[str, list[dict[str, Any]]], labels: dict[str, str], base: str = "A0") -> tuple[str, str]:
+    """Exact McNemar of every policy against ``base`` (and the seed's A3-A2, A5-A4, A6-A5 pairs where both
+    are present), per task and over all tasks: CSV and Markdown."""
+    from mindvla.ablate import grid_pairs
+    from mindvla.evaluation.tables import compare, render
+
+    pairs = [(k, base) for k in recs if k != base] if base in recs else []
+    pairs += [p for p in grid_pairs(list(recs)) if p not in pairs and p[0] in recs and p[1] in recs]
+    csv_rows, md = [], []
+    for a, b in pairs:
+        tasks = list(dict.fromkeys(r.get("task", "chains") for r in recs[a]))
+        for t in [*tasks, "all"]:
+            ra = [r for r in recs[a] if t == "all" or r.get("task") == t]
+            rb = [r for r in recs[b] if t == "all" or r.get("task") == t]
+            res = compare(ra, rb)
+            csv_rows.append({"policy": a, "reference": b, "task": t, "n_paired": res["pairs"],
+                             "k_policy": res["a"]["k"], "k_reference": res["b"]["k"], "only_policy": res["a_only"],
+                             "only_reference": res["b_only"], "p_mcnemar_exact": f"{res['p_value']:.4g}"})
+            md.append([f"{labels.get(a, a)} vs {labels.get(b, b)}", t if t != "all" else "**all**", str(res["pairs"]),
+                       f"{res['a']['k']} vs {res['b']['k']}", str(res["a_only"]), str(res["b_only"]),
+                       f"{res['p_value']:.3g}"])
+    return render((csv_rows, md, ["pair", "task", "n", "successes", "only policy", "only reference", "p"]))
+
+
+def quick_tables(out: Path) -> dict[str, str]:
+    """Every table of a quick results folder, computed from its shipped episodes alone."""
+    from mindvla.evaluation.tables import summarize
+
+    manifest, recs = read_shipped(out)
+    labels = {k: p["label"] for k, p in manifest["policies"].items()}
+    csv_text, md = learning_table([(labels[k], summarize(rs)) for k, rs in recs.items()])
+    p_csv, p_md = paired_table(recs, labels)
+    return {"metaworld.csv": csv_text, "metaworld.md": md, "paired.csv": p_csv, "paired.md": p_md}
+
+
+def write_quick_tables(out: Path) -> dict[str, str]:
+    tables = quick_tables(out)
+    for name, text in tables.items():
+        atomic_write_text(out / name, text)
+    return tables
+
+
+def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base: str = "A0") -> tuple[str, str]:
+    """Per seed (one results folder each) every policy's success, the mean over seeds, and a pooled paired test
+    against ``base``: the exact McNemar test on the discordant pairs summed over seeds (under the null each
+    discordant pair is equally likely either way in every seed, so the pooled count is Binomial(b + c, 1/2))."""
+    from mindvla.evaluation.tables import compare, mcnemar_exact, render
+
+    shipped = [read_shipped(d) for d in dirs]
+    csv_rows, md = [], []
+    for key in policies:
+        rates, cells = [], []
+        b_sum = c_sum = 0
+        for _, recs in shipped:
+            rs = recs.get(key, [])
+            k, n = sum(bool(r["success"]) for r in rs), len(rs)
+            rates.append(k / n if n else float("nan"))
+            cells.append(f"{k}/{n} ({100 * k / max(n, 1):.0f}%)")
+            if key != base and base in recs:
+                res = compare(rs, recs[base])
+                b_sum += res["a_only"]
+                c_sum += res["b_only"]
+        mean = sum(rates) / len(rates)
+        p = mcnemar_exact(b_sum, c_sum) if key != base else None
+        csv_rows.append({"policy": key, **{f"seed_{i}": f"{r:.4f}" for i, r in enumerate(rates)},
+                         "mean": f"{mean:.4f}", "pooled_only_policy": b_sum if key != base else "",
+                         "pooled_only_base": c_sum if key != base else "",
+                         "pooled_p_mcnemar_exact": f"{p:.4g}" if p is not None else ""})
+        md.append([key, *cells, f"{100 * mean:.1f}%",
+                   f"{b_sum} vs {c_sum}, p = {p:.3g}" if p is not None else "(reference)"])
+    names = [d.name for d in dirs]
+    return render((csv_rows, md, ["policy", *names, "mean", f"pooled vs {base}: only policy vs only {base}, exact p"]))
+
+
 # ---------------------------------------------------------------- the quick scale
 
 
 def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, Any]:
     from mindvla.ablate import run_ablation
     from mindvla.evaluation import protocols
-    from mindvla.evaluation.rollout import read_episodes
-    from mindvla.evaluation.tables import write_tables
 
     t0 = time.perf_counter()
     sha = git_sha()  # before this run writes its results (into the work tree, when --out is results/)
@@ -287,22 +404,14 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         replay_dir = work / "replay" / "eval" / suite
         clock.run("open-loop replay baseline", _replay, demos, suite, plan, replay_dir, scale.workers,
                   scale.image_size)
-        rows = [("open-loop replay (blind)", _summary(replay_dir))]
-        for v in scale.variants:
-            eval_dir = work / "grid" / "runs" / v / "eval" / suite
-            write_tables(eval_dir, read_episodes(eval_dir))
-            rows.append((f"{v} (tiny, {scale.train_steps} steps)", _summary(eval_dir)))
-        csv_text, md = learning_table(rows)
-        atomic_write_text(out / "metaworld.csv", csv_text)
-        atomic_write_text(out / "metaworld.md", md)
-        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task, "
-                         f"{plan[0]['max_steps']}-step cap; "
-                         "n, Wilson 95%)", md))
-        for name in ("ablation.md", "ablation_paired.csv"):
-            if (grid / name).exists():
-                atomic_write_text(out / name, (grid / name).read_text())
-        if (grid / "ablation.md").exists():
-            sections.append(("A0 vs A6 (ablation layout)", (grid / "ablation.md").read_text()))
+        sources = {"replay": replay_dir, **{v: work / "grid" / "runs" / v / "eval" / suite for v in scale.variants}}
+        ship_episodes(out, sources, command=_command(scale, out, work, seed), bench_sha=sha,
+                      labels={"replay": "open-loop replay (blind)",
+                              **{v: f"{v} ({scale.preset}, {scale.train_steps} steps)" for v in scale.variants}})
+        tables = write_quick_tables(out)
+        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task on held-out init "
+                         f"states, {plan[0]['max_steps']}-step cap; n, Wilson 95%)", tables["metaworld.md"]))
+        sections.append(("Paired tests (identical episodes, exact McNemar)", tables["paired.md"]))
 
     if scale.libero_suite:
         ls = scale.libero_suite
@@ -374,8 +483,26 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     return {"out": str(out), "stages": clock.stages}
 
 
+def run_seeds(scale: Scale, out: Path, work: Path, seeds: list[int]) -> dict[str, Any]:
+    """The quick scale once per seed (``out/seed<k>``, work in ``work/seed<k>``), then ``out/seeds.md`` / ``.csv``:
+    each seed's rates, their mean and the pooled paired test (``seeds_table``)."""
+    res = {}
+    for k in seeds:
+        res[k] = run_quick(scale, out / f"seed{k}", work / f"seed{k}", k)
+    write_seeds_table(out, [out / f"seed{k}" for k in seeds])
+    return {"out": str(out), "seeds": res}
+
+
+def write_seeds_table(out: Path, dirs: list[Path]) -> str:
+    csv_text, md = seeds_table(dirs)
+    atomic_write_text(out / "seeds.csv", csv_text)
+    atomic_write_text(out / "seeds.md", md)
+    return md
+
+
 def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, seed: int = 0,
-              demos_root: str | Path | None = None, overrides: list[str] | None = None) -> dict[str, Any]:
+              demos_root: str | Path | None = None, overrides: list[str] | None = None,
+              seeds: list[int] | None = None) -> dict[str, Any]:
     if scale_name not in SCALES:
         raise UsageError(f"unknown scale {scale_name!r}; valid: {', '.join(SCALES)}")
     scale = SCALES[scale_name]
@@ -384,5 +511,7 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
     out = Path(out)
     work = Path(work) if work else out / "work"
     if scale_name == "quick":
+        if seeds:
+            return run_seeds(scale, out, work, seeds)
         return run_quick(scale, out, work, seed)
     return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed)

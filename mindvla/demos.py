@@ -140,7 +140,8 @@ def _env_args(env: Any, suite: str, task: str, obs: dict[str, Any], settings: di
         "env_kwargs": {"suite": suite, "task": task, "camera_heights": image_size, "camera_widths": image_size},
         "suite": suite, "task": task, **settings,
         "camera_names": getattr(env, "camera_names", {}), "action_dim": int(env.action_dim),
-        "max_steps": int(env.max_steps), "render": env.render_settings(), "instance_names": {str(k): v for k, v in env.instance_names.items()},
+        "max_steps": int(env.max_steps), "render": env.render_settings(),
+        "instance_names": {str(k): v for k, v in env.instance_names.items()},
     }
     if "camera_K" in obs:
         args["camera_K"] = np.asarray(obs["camera_K"]).tolist()

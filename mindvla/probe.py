@@ -389,7 +389,7 @@ def collect_samples(demo_dir: str | Path, supervision: str | Path, cameras: Sequ
                 if not len(keep):
                     continue
                 g = f.data[name]
-                imgs = np.stack([resize_images(np.asarray(f.require(name, f"obs/{c}")), image_size) for c in cameras])
+                imgs = np.stack([resize_images(f.frames(name, c), image_size) for c in cameras])
                 state = np.concatenate([np.asarray(g["obs"][k]).reshape(len(m), -1) for k in STATE_KEYS], -1)
                 idx = m[keep]
                 names = [object_name(store, tids[int(i)]) for i in idx]

@@ -317,7 +317,8 @@ def _write_run_files(cfg: C.Config, data: WindowDataset, run_dir: Path, demos: s
     from mindvla.evaluation.heldout import files_render
 
     runs.atomic_write_json(run_dir / "meta.json", runs.provenance(
-        seed=cfg.train.seed, demos=str(demos), demo_files=files, render=files_render([Path(f) for f in files]), n_demos=len(data.episodes),
+        seed=cfg.train.seed, demos=str(demos), demo_files=files, render=files_render([Path(f) for f in files]),
+        n_demos=len(data.episodes),
         n_windows=len(data), supervision=None if supervision is None else str(supervision),
         teachers=data.store.teachers if data.store is not None else None,
         action_dim=data.action_dim, state_dim=data.state_dim, n_params=n_params, world_size=world,

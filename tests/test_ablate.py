@@ -158,16 +158,17 @@ def test_tables_wilson_and_exact_mcnemar_on_identical_episodes(tmp_path):
     assert rows["A2"]["l_tri"] == "0" and rows["A2"]["vggt_target"] == "scene frame"
 
     tests = list(csv.DictReader(open(paths["paired"])))
-    assert len(tests) == 1  # only A3 vs A2 of the seed's pairs is in this grid
-    t = tests[0]
-    a, b = succ["A3"], succ["A2"]
-    assert (t["variant"], t["reference"], int(t["n_paired"])) == ("A3", "A2", 20)
-    assert int(t["only_variant"]) == int((a & ~b).sum()) and int(t["only_reference"]) == int((b & ~a).sum())
-    assert float(t["p_mcnemar_exact"]) == pytest.approx(mcnemar_exact(int((a & ~b).sum()), int((b & ~a).sum())),
-                                                        rel=1e-3)
+    # every variant against A0, then A3 vs A2 (the only one of the seed's pairs in this grid)
+    assert [(t["variant"], t["reference"]) for t in tests] == [("A2", "A0"), ("A3", "A0"), ("A3", "A2")]
+    for t in tests:
+        a, b = succ[t["variant"]], succ[t["reference"]]
+        assert int(t["n_paired"]) == 20
+        assert int(t["only_variant"]) == int((a & ~b).sum()) and int(t["only_reference"]) == int((b & ~a).sum())
+        assert float(t["p_mcnemar_exact"]) == pytest.approx(
+            mcnemar_exact(int((a & ~b).sum()), int((b & ~a).sum())), rel=1e-3)
     md = paths["md"].read_text()
     assert "| ID | Configuration | L_tri | VGGT target | MT10 (n=20) | Avg (n=20) |" in md
-    assert "A3 vs A2" in md
+    assert "A3 vs A2" in md and "A2 vs A0" in md and "A3 vs A0" in md
 
 
 def test_paired_test_uses_only_shared_episodes(tmp_path):

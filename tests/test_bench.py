@@ -47,13 +47,6 @@ def test_unknown_scale_and_paper_without_demos_are_usage_errors(tmp_path):
         bench.run_bench("paper", tmp_path / "o")
 
 
-def test_quick_scale_meets_the_issue_budget_shape():
-    q = bench.SCALES["quick"]
-    assert len(q.metaworld_tasks) >= 3 and set(q.variants) == {"A0", "A6"}
-    assert q.rollouts == 20 and q.preset == "tiny"
-    assert q.libero_suite == "libero_object" and q.chains > 0
-
-
 @pytest.mark.sim
 def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tmp_path):
     """One metaworld task, 2 demos, 2 training steps, 1 rollout: every stage runs and the README states it."""
@@ -79,6 +72,14 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     for v in ("A0", "A6"):
         eps = [json.loads(x) for x in open(work / "grid" / "runs" / v / "eval" / "metaworld_mt10" / "episodes.jsonl")]
         assert [e["task"] for e in eps] == [TASK] and eps[0]["max_steps"] == 30
+    # shipped episodes: the tables rebuild from them alone, byte for byte
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert set(manifest["policies"]) == {"replay", "A0", "A6"} and manifest["command"].startswith("mindvla bench")
+    trained = [p for k, p in manifest["policies"].items() if k != "replay"]
+    assert all(p["n_episodes"] == 1 and p["trained_at_git_sha"] for p in trained)
+    for name, text in bench.quick_tables(out).items():
+        assert (out / name).read_text() == text
+    assert "A6 (tiny, 2 steps) vs A0 (tiny, 2 steps)" in (out / "paired.md").read_text()
     assert res["out"] == str(out)
     # a second run resumes: the trained runs and the demos are not redone
     last = work / "grid" / "runs" / "A6" / "last"

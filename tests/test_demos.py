@@ -60,9 +60,10 @@ def test_demo_file_reads_back(recorded):
     for d in demos:
         assert d.attrs["init_stream"] == "demo" and d.attrs["init_stream_seed"] == 0 and "init_state" not in d.attrs
         fp = np.asarray(d.attrs["init_fingerprint"])
-        assert np.abs(evaluation - fp[None]).max(1).min() > 1e-5  # drawer-close draws one coordinate: near, not equal
-    assert args["render"] == {"image_size": 48, "camera_names": {"agentview": "corner2", "eye_in_hand": "behindGripper"},
-                              "agentview_fovy": 30.0}
+        # drawer-close draws one coordinate, so a fresh placement can be near an evaluation one, never equal
+        assert np.abs(evaluation - fp[None]).max(1).min() > 1e-5
+    cams = {"agentview": "corner2", "eye_in_hand": "behindGripper"}
+    assert args["render"] == {"image_size": 48, "camera_names": cams, "agentview_fovy": 30.0}
     # report table written, no temporary files left
     md = (out / "experts.md").read_text()
     assert f"| {TASK} | {row.attempts} | {row.successes} |" in md

@@ -150,3 +150,51 @@ def test_occluder_hides_requested_fraction():
         env.close()
     with pytest.raises(SimError, match="single target"):
         LiberoEnv("libero_10", 0, cameras=False, occlusion=0.3)
+
+
+def test_fresh_placements_are_not_official_init_states(obj_env):
+    from mindvla.sims.libero import init_fingerprints
+
+    official = init_fingerprints("libero_object", 0, list(range(50)))
+    fresh = []
+    for k in range(3):
+        obj_env.reset_fresh(k, stream_seed=0, seed=k)
+        fresh.append(obj_env.fingerprint())
+    fresh = np.stack(fresh)
+    assert np.abs(fresh[:, None] - official[None]).max(-1).min() > 1e-3  # none is an official start
+    assert np.abs(fresh[0] - fresh[1]).max() > 1e-3  # placements differ
+    obj_env.reset_fresh(1, stream_seed=0, seed=5)
+    assert np.array_equal(obj_env.fingerprint(), fresh[1])  # the stream is seeded, not the episode seed
+    obj_env.reset(4)
+    assert np.abs(obj_env.fingerprint() - official[4]).max() <= 1e-6
+
+
+def test_official_file_images_read_in_live_orientation(obj_env, tmp_path):
+    """An HDF5 written the way the official LIBERO datasets store images (robosuite's offscreen frames,
+    no orientation attribute) reads back in the orientation of a live observation of the same state."""
+    import h5py
+
+    from mindvla.data.hdf5 import DemoFile
+
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    obs = obj_env.reset(2)
+    size = obj_env.image_size
+    if obj_env.sim._render_context_offscreen is None:  # what robosuite's camera observables render with
+        MjRenderContextOffscreen(obj_env.sim, device_id=-1)
+    raw = np.asarray(obj_env.sim.render(camera_name="agentview", width=size, height=size))  # as robosuite stores it
+    obs = obj_env.observe()
+    path = tmp_path / "official.hdf5"
+    with h5py.File(path, "w") as f:
+        g = f.create_group("data/demo_0")
+        f["data"].attrs["problem_info"] = '{"language_instruction": "pick it"}'
+        g.create_dataset("actions", data=np.zeros((1, 7)))
+        g.create_dataset("obs/agentview_rgb", data=raw[None])
+    with DemoFile(path) as f:
+        assert not f.upright
+        read = f.frames("demo_0", "agentview_rgb")[0].astype(float)
+        assert np.array_equal(f.read("demo_0").obs["agentview_rgb"][0], read.astype(np.uint8))
+    live = obs["agentview_rgb"].astype(float)
+    err = np.abs(read - live).mean()
+    assert err < 0.5 * np.abs(read[::-1] - live).mean()  # matches the live view, not its upside-down copy
+    assert err < 20  # the two renderers differ in lighting details only

@@ -159,7 +159,7 @@ def read_episodes(path: Path, cameras: Sequence[str], image_size: int,
                 if ds.ndim != 4 or ds.shape[-1] != 3 or ds.dtype != np.uint8 or ds.shape[0] != T:
                     raise DemoFileError(f"{path}: data/{name}/obs/{cam} must be [T={T}, H, W, 3] uint8, got "
                                         f"{list(ds.shape)} {ds.dtype}")
-                imgs.append(resize_images(np.asarray(ds), image_size))
+                imgs.append(resize_images(f.frames(name, cam), image_size))
             parts = []
             for key in state_keys:
                 if key not in g["obs"]:

@@ -15,6 +15,11 @@ Layout (official LIBERO files read unchanged)::
 
 A file is written to a temporary name and renamed when closed, so a half-written file never has
 the final name.
+
+Image orientation: mindvla's files store images upright and say so (``data.attrs["image_orientation"] =
+"upright"``). Files without that attribute (the official LIBERO datasets, robomimic) store robosuite's
+offscreen frames as rendered, bottom row first; ``DemoFile.frames`` and ``DemoFile.read`` flip those rows
+so every reader sees images in the orientation of live observations.
 """
 
 from __future__ import annotations
@@ -124,6 +129,19 @@ class DemoFile:
         return str(lang).strip().strip('"')
 
     @property
+    def upright(self) -> bool:
+        """Images stored upright (mindvla's files); False: robosuite's raw frames (official LIBERO files)."""
+        if "image_orientation" in self.data.attrs:
+            return _decode(self.data.attrs["image_orientation"]) == "upright"
+        return "mindvla_seed" in self.data.attrs  # `mindvla demos` files written before the attribute existed
+
+    def frames(self, name: str, key: str, idx: Any = None) -> np.ndarray:
+        """``obs/<key>`` images ``[T, H, W(, C)]`` (or the ``idx`` selection), upright whatever the file stores."""
+        ds = self.require(name, f"obs/{key}")
+        arr = np.asarray(ds if idx is None else ds[idx])
+        return arr if self.upright or arr.ndim < 3 else np.ascontiguousarray(arr[:, ::-1])
+
+    @property
     def env_args(self) -> dict[str, Any]:
         raw = self.data.attrs.get("env_args")
         if raw is None:
@@ -164,7 +182,7 @@ class DemoFile:
         for k in keys:
             if k not in obs_group:
                 raise DemoFileError(f"{self.path}: data/{name}/obs has no '{k}'")
-            obs[k] = np.asarray(obs_group[k])
+            obs[k] = self.frames(name, k) if obs_group[k].ndim >= 3 else np.asarray(obs_group[k])
         extra: dict[str, np.ndarray] = {}
         if extras:
             for grp in ("object_poses",):
@@ -200,6 +218,7 @@ class DemoWriter:
         data.attrs["problem_info"] = json.dumps(
             {"problem_name": problem_name, "domain_name": "robosuite", "language_instruction": language})
         data.attrs["env_args"] = json.dumps(env_args or {})
+        data.attrs["image_orientation"] = "upright"  # see the module docstring
         if bddl is not None:
             data.attrs["bddl_file_content"] = bddl
         for k, v in (attrs or {}).items():

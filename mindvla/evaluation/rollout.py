@@ -32,6 +32,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
@@ -626,10 +627,15 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
     video_keys = {entry_key(e) for e in full_plan[:videos]}
 
     if todo:
+        t0 = time.perf_counter()
         _run_entries(policy, suite, todo, part, finished, ckpt=ckpt, plan_hash=plan_hash, workers=workers,
                      video_keys=video_keys, rrd=rrd, image_size=image_size, out_dir=out_dir,
                      progress=progress, env_factory=env_factory, extra=extra or {}, render=render,
                      desc=f"eval {suite}" + (f" rank {rank}/{world}" if world > 1 else ""))
+        if rank == 0:  # wall seconds of every invocation that ran episodes (lerobot's eval_s)
+            timing = out_dir / "eval_time.json"
+            spent = json.loads(timing.read_text()).get("eval_s", 0.0) if timing.exists() else 0.0
+            atomic_write_json(timing, {"eval_s": round(spent + time.perf_counter() - t0, 1)})
     if world > 1:
         import torch.distributed as dist
 

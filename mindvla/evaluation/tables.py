@@ -6,8 +6,10 @@ Layouts
     occlusion  one row per (run, task): normal vs each occluded fraction, and the drop (Table IV)
     tasks      one row per (run, suite, task) (per-task breakdown)
 
-Each layout is written as CSV (csv module) and Markdown; ``summary.json`` holds every number.
-``compare`` pairs two runs' episodes on identical plan entries and runs an exact McNemar test.
+Each layout is written as CSV (csv module) and Markdown; ``summary.json`` holds every number (and the
+held-out check of ``heldout.json``); ``eval_info.json`` holds the same episodes in lerobot's shape (see
+``eval_info``). ``compare`` pairs two runs' episodes on identical plan entries and runs an exact McNemar
+test.
 """
 
 from __future__ import annotations
@@ -301,7 +303,12 @@ def write_tables(out_dir: str | Path, records: list[dict[str, Any]], layout: str
     label = run_label(out_dir)
     layout = layout or default_layout([summ])
     csv_text, md = render(LAYOUT_FUNCS[layout]([(label, summ)]))
-    atomic_write_json(out_dir / "summary.json", {**summ, "layout": layout})
+    held = out_dir / "heldout.json"
+    extra = {"held_out": json.loads(held.read_text())} if held.exists() else {}
+    atomic_write_json(out_dir / "summary.json", {**summ, "layout": layout, **extra})
+    timing = out_dir / "eval_time.json"
+    eval_s = json.loads(timing.read_text()).get("eval_s") if timing.exists() else None
+    atomic_write_json(out_dir / "eval_info.json", eval_info(records, eval_s))
     atomic_write_text(out_dir / "table.csv", csv_text)
     atomic_write_text(out_dir / "table.md", md)
     if layout != "tasks":
@@ -309,6 +316,50 @@ def write_tables(out_dir: str | Path, records: list[dict[str, Any]], layout: str
         atomic_write_text(out_dir / "tasks.csv", t_csv)
         atomic_write_text(out_dir / "tasks.md", t_md)
     return summ
+
+
+def eval_info(records: list[dict[str, Any]], eval_s: float | None = None) -> dict[str, Any]:
+    """The episodes in lerobot's ``eval_info.json`` shape.
+
+    Mapping: one episode (a chain counts as one) = one lerobot episode; ``sum_reward`` = ``max_reward`` =
+    1.0 for a success, else 0.0 (our suites have a sparse success reward); ``episode_ix`` = plan order;
+    ``seed`` = the plan entry's seed; ``task_group`` = suite, ``task_id`` = the task's index in the suite
+    (chains: 0); ``pc_success`` in percent, with its Wilson 95% interval as ``pc_success_ci95``;
+    ``eval_s`` = wall seconds the evaluation invocations spent (null when unknown); videos are not listed.
+    """
+    from mindvla.evaluation.protocols import task_names
+
+    def agg(rs: list[dict[str, Any]]) -> dict[str, Any]:
+        k, n = sum(bool(r["success"]) for r in rs), len(rs)
+        lo, hi = wilson(k, n)
+        return {"avg_sum_reward": k / n if n else None, "avg_max_reward": k / n if n else None,
+                "pc_success": 100 * k / n if n else None, "pc_success_ci95": [100 * lo, 100 * hi],
+                "n_episodes": n, "video_paths": []}
+
+    per_episode = [{"episode_ix": i, "sum_reward": float(bool(r["success"])), "max_reward": float(bool(r["success"])),
+                    "success": bool(r["success"]), "seed": r.get("seed"), "key": entry_key(r)}
+                   for i, r in enumerate(records)]
+    tasks: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        tasks[(r["suite"], r.get("task", "chains"))].append(r)
+    per_task = []
+    for (suite, task), rs in tasks.items():
+        try:
+            task_id = task_names(suite).index(task) if suite != "chains" else 0
+        except (ValueError, UserError):
+            task_id = None
+        per_task.append({"task_group": suite, "task_id": task_id, "task": task,
+                         "metrics": {"sum_rewards": [float(bool(r["success"])) for r in rs],
+                                     "max_rewards": [float(bool(r["success"])) for r in rs],
+                                     "successes": [bool(r["success"]) for r in rs], "video_paths": []}})
+    groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        groups[r["suite"]].append(r)
+    overall = agg(records)
+    overall["eval_s"] = eval_s
+    overall["eval_ep_s"] = eval_s / len(records) if eval_s is not None and records else None
+    return {"per_episode": per_episode, "per_task": per_task,
+            "per_group": {g: agg(rs) for g, rs in groups.items()}, "overall": overall}
 
 
 # ---------------------------------------------------------------- paired comparison

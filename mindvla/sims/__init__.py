@@ -14,12 +14,48 @@ Importing this package sets ``MUJOCO_GL=egl`` when it is unset (before mujoco is
 
 from __future__ import annotations
 
+import logging
 import os
+import warnings
 from typing import Any, Protocol
 
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Third-party messages that tell a user nothing, silenced where the simulators are built (counted in
+# SILENCED): robosuite's "no private macro file" advice at import, and metaworld's scripted policies'
+# "Constant(s) may be too high" on every action (the env clips actions to [-1, 1], as we do).
+SILENCED: dict[str, int] = {}
+_KNOWN = {"robosuite macro file": ("private macro file", "setup_macros.py"),
+          "metaworld policy constants": ("Constant(s) may be too high",)}
+
+
+def _known(text: str) -> str | None:
+    return next((name for name, parts in _KNOWN.items() if any(p in text for p in parts)), None)
+
+
+class _Silence(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        name = _known(record.getMessage())
+        if name:
+            SILENCED[name] = SILENCED.get(name, 0) + 1
+        return name is None
+
+
+def _showwarning(message: Any, category: type, filename: str, lineno: int, file: Any = None,
+                 line: str | None = None) -> None:
+    name = _known(str(message))
+    if name:
+        SILENCED[name] = SILENCED.get(name, 0) + 1
+        return
+    _default_showwarning(message, category, filename, lineno, file, line)
+
+
+logging.getLogger("robosuite_logs").addFilter(_Silence())
+warnings.filterwarnings("ignore", message=r"The 'warn' method is deprecated", category=DeprecationWarning)
+_default_showwarning = warnings.showwarning
+warnings.showwarning = _showwarning
 
 from mindvla.sims.base import SimEnv, SimError  # noqa: E402
 

@@ -198,8 +198,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         a = assign_mod.assign(view.T, inst, view.closed, positions, view.ee if world else None,
                               move_min=assign_mod.MOVE_MIN * scale, push_speed=assign_mod.PUSH_SPEED * scale)
         rgb_all = np.asarray(view.rgb_all)
-        depth_all = (np.asarray(f.data[name]["obs"]["agentview_depth"]) if "agentview_depth" in f.data[name]["obs"]
-                     else None)
+        depth_all = f.frames(name, "agentview_depth") if "agentview_depth" in f.data[name]["obs"] else None
         dyn = dynamic_masks(rgb_all, depth_all, out_size=DYN_SIZE)
         gk = np.unique(np.linspace(0, len(view.frames) - 1, min(GEO_FRAMES, len(view.frames))).round().astype(int))
         steps = view.frames[gk]

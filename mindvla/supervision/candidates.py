@@ -52,7 +52,7 @@ class DemoView:
     K: np.ndarray | None  # [3, 3]
     T_world: np.ndarray | None  # [4, 4] world -> camera (OpenCV)
     instance_names: dict[int, str]
-    rgb_all: Any = None  # lazily read full-rate frames (h5py dataset) for tracking
+    rgb_all: Any = None  # full-rate frames [T, H, W, 3] (upright) for tracking
 
     @property
     def hw(self) -> tuple[int, int]:
@@ -121,9 +121,9 @@ def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: in
                 "seg") else ""
             raise DemoFileError(f"{f.path}: data/{name}/obs has no '{key}'{hint}")
     idx = key_frame_indices(T, key_frames)
-    rgb = np.asarray(obs["agentview_rgb"][idx])
-    depth = np.asarray(obs["agentview_depth"][idx], np.float32) if "agentview_depth" in obs else None
-    seg = np.asarray(obs["agentview_seg"][idx], np.int32) if "agentview_seg" in obs else None
+    rgb = f.frames(name, "agentview_rgb", idx)
+    depth = f.frames(name, "agentview_depth", idx).astype(np.float32) if "agentview_depth" in obs else None
+    seg = f.frames(name, "agentview_seg", idx).astype(np.int32) if "agentview_seg" in obs else None
     ee = np.asarray(obs["ee_states"], np.float64)[:, :3] if "ee_states" in obs else None
     actions = np.asarray(f.require(name, "actions"))
     closed = actions[:, -1] > CLOSED_ABOVE
@@ -143,7 +143,7 @@ def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: in
     if seg is not None and not names and need_seg:
         raise DemoFileError(f"{f.path}: data.env_args has no 'instance_names' (needed to name segmentation ids)")
     return DemoView(f.path, name, T, idx, rgb, depth, seg, ee, closed, poses, K, Tw, names,
-                    rgb_all=obs["agentview_rgb"])
+                    rgb_all=f.frames(name, "agentview_rgb"))
 
 
 # ---------------------------------------------------------------------------- candidates

@@ -1,0 +1,63 @@
+"""Every table committed under results/ rebuilds, byte for byte, from the episodes shipped beside it."""
+
+from __future__ import annotations
+
+import gzip
+import json
+from pathlib import Path
+
+import pytest
+
+from mindvla import bench
+from mindvla.evaluation.protocols import build_plan, entry_key
+from mindvla.evaluation.tables import mcnemar_exact
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+SHIPPED = sorted(p.parent for p in RESULTS.rglob(bench.MANIFEST))
+
+
+@pytest.mark.parametrize("folder", SHIPPED, ids=[str(p.relative_to(RESULTS)) for p in SHIPPED])
+def test_committed_tables_rebuild_from_their_episodes(folder: Path) -> None:
+    manifest = json.loads((folder / bench.MANIFEST).read_text())
+    assert manifest["command"] and manifest["bench_git_sha"]
+    for key, p in manifest["policies"].items():
+        assert (folder / p["episodes"]).exists() and p["checkpoint_hashes"], key
+    for name, text in bench.quick_tables(folder).items():
+        assert (folder / name).read_text() == text, f"{folder / name} differs from its episodes"
+
+
+def test_committed_seed_tables_rebuild() -> None:
+    for table in RESULTS.rglob("seeds.md"):
+        dirs = sorted(d for d in table.parent.glob("seed*") if (d / bench.MANIFEST).exists())
+        csv_text, md = bench.seeds_table(dirs)
+        assert table.read_text() == md and (table.parent / "seeds.csv").read_text() == csv_text
+
+
+def _ship(folder: Path, outcomes: dict[str, list[bool]]) -> None:
+    plan = build_plan("metaworld_mt10", tasks=["reach-v3"], rollouts_per_task=len(next(iter(outcomes.values()))))
+    (folder / "episodes").mkdir(parents=True)
+    policies = {}
+    for key, succ in outcomes.items():
+        lines = "".join(json.dumps({**e, "key": entry_key(e), "success": s, "checkpoint_hash": key}) + "\n"
+                        for e, s in zip(plan, succ))
+        (folder / "episodes" / f"{key}.jsonl.gz").write_bytes(gzip.compress(lines.encode(), mtime=0))
+        policies[key] = {"label": key, "episodes": f"episodes/{key}.jsonl.gz", "checkpoint_hashes": [key]}
+    (folder / bench.MANIFEST).write_text(json.dumps({"command": "x", "bench_git_sha": "y", "policies": policies}))
+
+
+def test_seeds_table_pools_discordant_pairs(tmp_path: Path) -> None:
+    _ship(tmp_path / "seed0", {"A0": [True, False, False, True], "A6": [True, True, True, True]})
+    _ship(tmp_path / "seed1", {"A0": [False, False, True, True], "A6": [False, True, True, False]})
+    csv_text, md = bench.seeds_table([tmp_path / "seed0", tmp_path / "seed1"])
+    rows = {line.split(",")[0]: line.split(",") for line in csv_text.splitlines()[1:]}
+    # seed 0: A6 alone succeeds twice; seed 1: A6 alone once, A0 alone once -> pooled 3 vs 1
+    assert rows["A6"][1:4] == ["1.0000", "0.5000", "0.7500"]
+    assert rows["A6"][4:6] == ["3", "1"] and float(rows["A6"][6]) == pytest.approx(mcnemar_exact(3, 1), rel=1e-3)
+    assert "| A6 | 4/4 (100%) | 2/4 (50%) | 75.0% | 3 vs 1, p = 0.625 |" in md
+    assert "(reference)" in md.splitlines()[2]
+
+
+def test_paired_table_compares_with_a0_per_task_and_overall(tmp_path: Path) -> None:
+    _ship(tmp_path, {"replay": [False] * 4, "A0": [True, False, False, True], "A6": [True, True, True, True]})
+    _, md = bench.paired_table(bench.read_shipped(tmp_path)[1], {"A0": "A0", "A6": "A6", "replay": "replay"})
+    assert "| A6 vs A0 | reach-v3 | 4 | 4 vs 2 | 2 | 0 | 0.5 |" in md and "| replay vs A0 | **all** |" in md
