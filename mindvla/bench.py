@@ -1,6 +1,7 @@
 """The whole chain at a named scale: demos → supervision → train → eval → tables (``mindvla bench``).
 
-    mindvla bench --scale quick --out results/quick          # CPU, embedded teachers, 25.6 min on 2 cores (measured)
+    mindvla bench --scale quick --out results/quick               # CPU, embedded teachers: results/quick/seed0
+    mindvla bench --scale quick --seeds 0,1,2 --out results/quick # three seeds (seed 0 resumed) + seeds.md
     mindvla bench --scale paper --out results/paper --demos-root /data/libero   # many GPUs (see README)
 
 ``quick`` records scripted metaworld demos from the demo stream of fresh placements (never an evaluation
@@ -232,12 +233,12 @@ def _teachers(sup: Path) -> dict[str, str]:
 
 
 def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[str, str], seed: int,
-            sections: list[tuple[str, str]], wall: float, sha: str) -> str:
+            sections: list[tuple[str, str]], wall: float, sha: str, command: str) -> str:
     hw = hardware()
     lines = [
         f"# mindvla bench — scale `{scale.name}`", "",
-        "Produced by `mindvla bench --scale " + scale.name + f" --out {out}` (every figure below comes from "
-        "the episodes.jsonl files this run wrote; rerun the command to reproduce).", "",
+        f"Produced by `{command}` (every figure below comes from the episodes shipped in `episodes/`, listed "
+        "in `manifest.json`; rerun the command to reproduce).", "",
         f"- git SHA: `{sha}` (when the run started); seed: {seed}; preset: `{scale.preset}`",
         f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
         f"- versions: {', '.join(f'{k} {v}' for k, v in package_versions().items() if v)}",
@@ -373,7 +374,7 @@ def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base
 # ---------------------------------------------------------------- the quick scale
 
 
-def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, Any]:
+def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str | None = None) -> dict[str, Any]:
     from mindvla.ablate import run_ablation
     from mindvla.evaluation import protocols
 
@@ -405,7 +406,7 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
         clock.run("open-loop replay baseline", _replay, demos, suite, plan, replay_dir, scale.workers,
                   scale.image_size)
         sources = {"replay": replay_dir, **{v: work / "grid" / "runs" / v / "eval" / suite for v in scale.variants}}
-        ship_episodes(out, sources, command=_command(scale, out, work, seed), bench_sha=sha,
+        ship_episodes(out, sources, command=command or _command(scale, out, work, seed), bench_sha=sha,
                       labels={"replay": "open-loop replay (blind)",
                               **{v: f"{v} ({scale.preset}, {scale.train_steps} steps)" for v in scale.variants}})
         tables = write_quick_tables(out)
@@ -444,7 +445,8 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0) -> dict[str, A
             sections.append((f"CALVIN-style chains: first {scale.chains} of the fixed 1000 (path check)", table))
 
     wall = sum(clock.stages.values())
-    readme = _readme(scale, out, clock.stages, teachers, seed, sections, wall, sha)
+    readme = _readme(scale, out, clock.stages, teachers, seed, sections, wall, sha,
+                     command or _command(scale, out, work, seed))
     atomic_write_text(out / "README.md", readme)
     return {"out": str(out), "stages": clock.stages, "wall_s": round(time.perf_counter() - t0, 1)}
 
@@ -479,17 +481,35 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     if (grid / "ablation.md").exists():
         sections.append(("Ablation (Table III layout)", (grid / "ablation.md").read_text()))
     wall = sum(clock.stages.values())
-    atomic_write_text(out / "README.md", _readme(scale, out, clock.stages, {}, seed, sections, wall, sha))
+    atomic_write_text(out / "README.md", _readme(scale, out, clock.stages, {}, seed, sections, wall, sha,
+                                                 f"mindvla bench --scale {scale.name} --out {out}"))
     return {"out": str(out), "stages": clock.stages}
 
 
 def run_seeds(scale: Scale, out: Path, work: Path, seeds: list[int]) -> dict[str, Any]:
-    """The quick scale once per seed (``out/seed<k>``, work in ``work/seed<k>``), then ``out/seeds.md`` / ``.csv``:
-    each seed's rates, their mean and the pooled paired test (``seeds_table``)."""
+    """The quick scale once per seed (``out/seed<k>``, work in ``work/seed<k>``; a seed already finished is
+    only re-tabulated), then ``out/seeds.md`` / ``.csv`` over every ``out/seed*`` folder: each seed's rates,
+    their mean and the pooled paired test (``seeds_table``)."""
     res = {}
     for k in seeds:
-        res[k] = run_quick(scale, out / f"seed{k}", work / f"seed{k}", k)
-    write_seeds_table(out, [out / f"seed{k}" for k in seeds])
+        res[k] = run_quick(scale, out / f"seed{k}", work / f"seed{k}", k,
+                           command=f"mindvla bench --scale {scale.name} --seeds {k} --out {out}")
+    dirs = sorted((d for d in out.glob("seed*") if (d / MANIFEST).exists()), key=lambda d: int(d.name[4:]))
+    md = write_seeds_table(out, dirs)
+    walls = {d.name: sum(json.loads((d / "timings.json").read_text()).values()) / 60 for d in dirs
+             if (d / "timings.json").exists()}
+    hw = hardware()
+    atomic_write_text(out / "README.md", "\n".join([
+        f"# mindvla bench — scale `{scale.name}`, {len(dirs)} seed(s)", "",
+        f"Produced by `mindvla bench --scale {scale.name} --seeds {','.join(d.name[4:] for d in dirs)} --out {out}`; "
+        "each `seed<k>/` holds its tables, README (scale, versions, stage times), `manifest.json` and the "
+        "episodes every figure comes from. Evaluation runs on the benchmark's init states; every demo was recorded "
+        "from the separate stream of fresh placements (held out by construction, checked in each "
+        "`heldout.json`).", "",
+        f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
+        "- wall time per seed: " + ", ".join(f"{k} {v:.1f} min" for k, v in walls.items()), "",
+        "## Success over all tasks per seed (n per cell in the cell), mean over seeds, pooled paired test", "",
+        md, "Per-task tables and per-task paired tests: `seed<k>/metaworld.md`, `seed<k>/paired.md`.", ""]))
     return {"out": str(out), "seeds": res}
 
 
@@ -511,7 +531,5 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
     out = Path(out)
     work = Path(work) if work else out / "work"
     if scale_name == "quick":
-        if seeds:
-            return run_seeds(scale, out, work, seeds)
-        return run_quick(scale, out, work, seed)
+        return run_seeds(scale, out, work, seeds or [seed])
     return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed)

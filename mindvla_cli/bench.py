@@ -29,8 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="results folder (default results/<scale>)")
     p.add_argument("--work", default=None, help="folder for demos, supervision and runs (default <out>/work)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seeds", help="quick scale: comma-separated seeds, each into <out>/seed<k>, then "
-                   "<out>/seeds.md (per-seed rates, mean, pooled paired test)")
+    p.add_argument("--seeds", help="quick scale: comma-separated seeds (default: --seed), each into "
+                   "<out>/seed<k>, then <out>/seeds.md over every seed there (rates, mean, pooled paired test)")
     p.add_argument("--demos-root", default=None, help="paper scale: folder with <suite>/*.hdf5 demos")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override applied to every training run")
@@ -55,5 +55,5 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     res = run_bench(args.scale, out, work=args.work, seed=args.seed, demos_root=args.demos_root,
                     overrides=args.overrides, seeds=seeds)
-    print(f"wrote {res['out']}/" + ("seeds.md" if seeds else "README.md"))
+    print(f"wrote {res['out']}/" + ("seeds.md" if args.scale == "quick" else "README.md"))
     return 0

@@ -61,8 +61,12 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
                                                                              "model.teacher_layers"))]
                     + ["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3", "model.teacher_layers=4,11,17,23",
                        "model.teacher_dim=2048", "model.n_layer=4"])
-    out, work = tmp_path / "out", tmp_path / "work"
-    res = bench.run_quick(scale, out, work)
+    root, work_root = tmp_path / "out", tmp_path / "work"
+    res = bench.run_seeds(scale, root, work_root, [0])
+    out, work = root / "seed0", work_root / "seed0"
+    seeds_md = (root / "seeds.md").read_text()
+    assert "| A6 | 0/1 (0%) |" in seeds_md or "| A6 | 1/1 (100%) |" in seeds_md
+    assert "--seeds 0 --out" in (root / "README.md").read_text()
     readme = (out / "README.md").read_text()
     assert "scale `micro`" in readme and "git SHA" in readme and "teachers:" in readme and "30-step cap" in readme
     stages = json.loads((out / "timings.json").read_text())
@@ -80,12 +84,12 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     for name, text in bench.quick_tables(out).items():
         assert (out / name).read_text() == text
     assert "A6 (tiny, 2 steps) vs A0 (tiny, 2 steps)" in (out / "paired.md").read_text()
-    assert res["out"] == str(out)
+    assert res["out"] == str(root)
     # a second run resumes: the trained runs and the demos are not redone
     last = work / "grid" / "runs" / "A6" / "last"
     demo = work / "demos" / "metaworld_mt10" / f"{TASK}.hdf5"
     stamp = (last.stat().st_mtime_ns, demo.stat().st_mtime_ns)
-    bench.run_quick(scale, out, work)
+    bench.run_seeds(scale, root, work_root, [0])
     assert (last.stat().st_mtime_ns, demo.stat().st_mtime_ns) == stamp
 
 

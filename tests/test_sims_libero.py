@@ -173,10 +173,9 @@ def test_official_file_images_read_in_live_orientation(obj_env, tmp_path):
     """An HDF5 written the way the official LIBERO datasets store images (robosuite's offscreen frames,
     no orientation attribute) reads back in the orientation of a live observation of the same state."""
     import h5py
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
 
     from mindvla.data.hdf5 import DemoFile
-
-    from robosuite.utils.binding_utils import MjRenderContextOffscreen
 
     obs = obj_env.reset(2)
     size = obj_env.image_size
