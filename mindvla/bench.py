@@ -69,7 +69,7 @@ SCALES: dict[str, Scale] = {
         libero_suite=None, libero_tasks=[], libero_demos=0, libero_train_steps=0,
         libero_rollouts=0, libero_max_steps=None, chains=0, chain_max_steps=None, workers=4,
         record_workers=5,  # one process per task (measured: demos 245 s vs 247 s with 4, supervision 65 vs 75 s)
-        # Chosen from measurements (README, *Measured figures*) to train both variants side by side in ~15 min: a
+        # Chosen from measurements (results/NOTES.md) to train both variants side by side in ~15 min: a
         # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.16 s per
         # step instead of 1.6 s), x0 prediction in the DiT (the epsilon head, all else equal, fit the demos less
         # after 1800 steps than this one after 600), no shift (it moves a 2-4 px goal by as much as the goal

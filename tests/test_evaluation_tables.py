@@ -144,3 +144,28 @@ def test_write_tables_and_truncated_last_line(tmp_path: Path) -> None:
     (d / "episodes.jsonl").write_text("not json\n")
     with pytest.raises(Exception, match="episodes.jsonl:1: corrupt"):
         read_episodes(d)
+
+
+def test_eval_info_has_lerobots_shape(tmp_path: Path) -> None:
+    recs = _libero_records("metaworld_mt10", {"reach-v3": [True, False, True], "push-v3": [False, False]})
+    d = _write(tmp_path / "e", recs)
+    (d / "eval_time.json").write_text(json.dumps({"eval_s": 10.0}))
+    (d / "heldout.json").write_text(json.dumps({"overlaps": 0, "allowed": False}))
+    T.write_tables(d, recs)
+    info = json.loads((d / "eval_info.json").read_text())
+    assert set(info) == {"per_episode", "per_task", "per_group", "overall"}
+    assert [e["episode_ix"] for e in info["per_episode"]] == [0, 1, 2, 3, 4]
+    assert info["per_episode"][0] == {"episode_ix": 0, "sum_reward": 1.0, "max_reward": 1.0, "success": True,
+                                      "seed": recs[0]["seed"], "key": recs[0]["key"]}
+    tasks = {t["task"]: t for t in info["per_task"]}
+    names = P.task_names("metaworld_mt10")
+    assert tasks["reach-v3"]["task_group"] == "metaworld_mt10"
+    assert tasks["reach-v3"]["task_id"] == names.index("reach-v3")
+    assert tasks["reach-v3"]["metrics"]["successes"] == [True, False, True]
+    overall = info["overall"]
+    assert overall["n_episodes"] == 5 and overall["pc_success"] == pytest.approx(40.0)
+    lo, hi = T.wilson(2, 5)
+    assert overall["pc_success_ci95"] == pytest.approx([100 * lo, 100 * hi])
+    assert overall["eval_s"] == 10.0 and overall["eval_ep_s"] == pytest.approx(2.0)
+    assert info["per_group"]["metaworld_mt10"]["pc_success"] == pytest.approx(40.0)
+    assert json.loads((d / "summary.json").read_text())["held_out"] == {"overlaps": 0, "allowed": False}
