@@ -3,6 +3,8 @@
     mindvla demos --suite metaworld_mt10 --tasks all --per-task 50 --out demos/metaworld_mt10 --workers 2
     mindvla demos --suite libero_object --tasks 0,3 --per-task 20 --out demos/libero_object --with-depth-seg
     mindvla demos --suite metaworld_mt10 --tasks all --per-task 10 --out results/mt10 --table-only
+    mindvla demos export-lerobot demos/libero_goal --out lerobot/libero_goal     # LeRobot v3 dataset
+    mindvla demos import-lerobot /data/lerobot/libero --out demos/lerobot_libero # one HDF5 per task string
 """
 
 from __future__ import annotations
@@ -13,10 +15,15 @@ import sys
 
 from mindvla.errors import UsageError
 
+ACTIONS = ("import-lerobot", "export-lerobot")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", required=True, help="metaworld_mt10, metaworld, libero_spatial, libero_object, "
-                   "libero_goal, libero_10 or libero_90")
+    p.add_argument("action", nargs="*", metavar="import-lerobot|export-lerobot DIR",
+                   help="convert: 'import-lerobot DATASET' (LeRobot v3 -> <out>/<task>.hdf5) or "
+                        "'export-lerobot DEMO_DIR' (-> a LeRobot v3 dataset in <out>); omit to record demos")
+    p.add_argument("--suite", help="metaworld_mt10, metaworld, libero_spatial, libero_object, "
+                   "libero_goal, libero_10 or libero_90 (import: the suite name recorded in the files)")
     p.add_argument("--tasks", default="all", help="'all', indices (0,3) or task names (comma separated)")
     p.add_argument("--per-task", type=int, default=50, help="successful demos to keep per task "
                    "(with --table-only: attempts per task)")
@@ -34,6 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the suite's)")
     p.add_argument("--table-only", "--no-cameras", dest="table_only", action="store_true",
                    help="render nothing, write no HDF5: N attempts per task, expert table only")
+    lr = p.add_argument_group("LeRobot conversion")
+    lr.add_argument("--images", choices=["libero", "upright"], help="stored image orientation (default: "
+                    "export 'libero' for LIBERO suites, else 'upright'; import: the dataset's own record, else "
+                    "'libero', how the LIBERO LeRobot ports store frames)")
+    lr.add_argument("--fps", type=int, help="export: frames per second (default: the suite's control rate)")
+    lr.add_argument("--gripper-dims", type=int, help="import: trailing observation.state columns that are the "
+                    "gripper (default 2 for an 8-D state, LIBERO's layout, else 1)")
 
 
 def _command(args: argparse.Namespace) -> str:
@@ -53,9 +67,32 @@ def _command(args: argparse.Namespace) -> str:
     return " ".join(shlex.quote(p) for p in parts)
 
 
+def _convert(args: argparse.Namespace) -> int:
+    if args.action[0] not in ACTIONS or len(args.action) != 2:
+        raise UsageError(f"unknown demos action {' '.join(args.action)!r}; valid: import-lerobot DATASET, "
+                         f"export-lerobot DEMO_DIR")
+    from mindvla.data import lerobot
+
+    what, src = args.action
+    if what == "export-lerobot":
+        out = lerobot.export_lerobot(src, args.out, images=args.images, fps=args.fps)
+        info = lerobot.read_info(out)
+        print(f"wrote {out}: {info['total_episodes']} episodes, {info['total_frames']} frames, "
+              f"{info['total_tasks']} tasks (LeRobot {info['codebase_version']})")
+    else:
+        files = lerobot.import_lerobot(src, args.out, images=args.images, gripper_dims=args.gripper_dims,
+                                       suite=args.suite or "")
+        print(f"wrote {len(files)} task files to {args.out}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from mindvla.demos import record_demos
 
+    if args.action:
+        return _convert(args)
+    if not args.suite:
+        raise UsageError("--suite is required to record demos")
     if args.occlusion is not None and not 0.0 < args.occlusion < 1.0:
         raise UsageError(f"--occlusion must be in (0, 1), got {args.occlusion}")
     if args.image_size < 8:
