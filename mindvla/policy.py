@@ -28,6 +28,7 @@ promised).
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +49,22 @@ class PolicyError(UserError, ValueError):
     """An observation the policy cannot use; one line naming the environment and the key."""
 
 
+@dataclass
+class Slot:
+    """One environment's episode: its history window, planned actions and sampler."""
+
+    hist: deque  # (images [n_cams, 3, s, s], normalised state) per step, at most model.history
+    gen: torch.Generator  # the diffusion noise of this episode
+    queue: list[np.ndarray] = field(default_factory=list)  # normalised actions still to execute
+    chunks: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (start step, chunk) for ensembling
+    lang: str | None = None  # the instruction seen last
+    t: int = 0  # steps acted in this episode
+
+
 class Policy:
-    """A trained model, its statistics and tokenizer, with one history window per environment."""
+    """A trained model, its statistics and tokenizer, with one ``Slot`` (history window, sampler) per
+    environment. ``act`` serves a batch of environments step by step; ``observe`` + ``plan`` serve callers
+    that execute whole chunks themselves (the policy server)."""
 
     def __init__(self, model: torch.nn.Module, cfg: C.Config, stats: Stats, tokenizer: Any, run_dir: Path,
                  checkpoint: Path, device: str = "cpu", seed: int = 0, row_invariant: bool | None = None):
@@ -66,29 +81,24 @@ class Policy:
         self.action_dim = stats.action_dim
         self.state_dim = stats.state_dim
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.slots: list[Slot] = []
         self.batch_size = 0
 
     # --- episode bookkeeping
+    def new_slot(self, seed: int) -> Slot:
+        """A fresh episode whose diffusion noise is drawn from ``seed``."""
+        return Slot(hist=deque(maxlen=self.config.model.history), gen=torch.Generator().manual_seed(int(seed)))
+
     def reset(self, batch_size: int) -> None:
         """Start ``batch_size`` new episodes: empty histories and action queues, slot i's sampler seeded
         with (``seed``, i) until ``reset_env`` gives it its episode's seed."""
         self.batch_size = batch_size
-        self._gens = [torch.Generator().manual_seed(self.seed * 1_000_003 + i) for i in range(batch_size)]
-        self._hist: list[deque] = [deque(maxlen=self.config.model.history) for _ in range(batch_size)]
-        self._queue: list[list[np.ndarray]] = [[] for _ in range(batch_size)]
-        self._chunks: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(batch_size)]
-        self._lang: list[str | None] = [None] * batch_size
-        self._t = [0] * batch_size
+        self.slots = [self.new_slot(self.seed * 1_000_003 + i) for i in range(batch_size)]
 
     def reset_env(self, i: int, seed: int | None = None) -> None:
         """Start a new episode in environment ``i`` only; ``seed`` reseeds its sampler."""
-        if seed is not None:
-            self._gens[i] = torch.Generator().manual_seed(int(seed))
-        self._hist[i].clear()
-        self._queue[i] = []
-        self._chunks[i] = []
-        self._lang[i] = None
-        self._t[i] = 0
+        gen = self.slots[i].gen if seed is None else torch.Generator().manual_seed(int(seed))
+        self.slots[i] = Slot(hist=deque(maxlen=self.config.model.history), gen=gen)
 
     def _text(self, language: str) -> tuple[torch.Tensor, torch.Tensor]:
         if language not in self._text_cache:
@@ -96,50 +106,66 @@ class Policy:
             self._text_cache[language] = (ids[0], mask[0])
         return self._text_cache[language]
 
-    def _observe(self, i: int, obs: dict[str, Any]) -> None:
+    def observe(self, slot: Slot, obs: dict[str, Any], who: str = "env 0") -> None:
+        """Append one observation to ``slot``'s history (a new instruction drops its planned actions)."""
         m = self.config.model
         cams = []
         for cam in m.cameras:
             if cam not in obs:
-                raise PolicyError(f"observation of env {i} has no {cam!r} (model.cameras: {', '.join(m.cameras)})")
+                raise PolicyError(f"observation of {who} has no {cam!r} (model.cameras: {', '.join(m.cameras)})")
             img = np.asarray(obs[cam])
             if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
-                raise PolicyError(f"observation of env {i}: {cam} must be [H, W, 3] uint8, got "
+                raise PolicyError(f"observation of {who}: {cam} must be [H, W, 3] uint8, got "
                                   f"{list(img.shape)} {img.dtype}")
             cams.append(resize_images(img[None], m.image_size)[0])
         if "state" not in obs:
-            raise PolicyError(f"observation of env {i} has no 'state'")
+            raise PolicyError(f"observation of {who} has no 'state'")
         state = np.asarray(obs["state"], np.float32).reshape(-1)
         if state.shape[0] != self.state_dim:
-            raise PolicyError(f"observation of env {i}: state has {state.shape[0]} dims, the run was trained on "
+            raise PolicyError(f"observation of {who}: state has {state.shape[0]} dims, the run was trained on "
                               f"{self.state_dim}")
+        if not np.isfinite(state).all():
+            raise PolicyError(f"observation of {who}: state has non-finite values")
         lang = str(obs.get("language", ""))
-        if self._lang[i] is not None and lang != self._lang[i]:
-            self._queue[i] = []  # a new instruction (CALVIN-style chain): re-plan now
-            self._chunks[i] = []
-        self._lang[i] = lang
+        if slot.lang is not None and lang != slot.lang:
+            slot.queue, slot.chunks = [], []  # a new instruction (CALVIN-style chain): re-plan now
+        slot.lang = lang
         imgs = torch.from_numpy(np.stack(cams)).permute(0, 3, 1, 2).float().div_(255.0)  # [n_cams, 3, s, s]
-        self._hist[i].append((imgs, torch.from_numpy(self.stats.state.normalize(state))))
+        slot.hist.append((imgs, torch.from_numpy(self.stats.state.normalize(state))))
 
-    def _window(self, envs: list[int]) -> dict[str, torch.Tensor]:
+    def _window(self, slots: list[Slot]) -> dict[str, torch.Tensor]:
         T = self.config.model.history
         images, states, valid, text, tmask = [], [], [], [], []
-        for i in envs:
-            h = list(self._hist[i])
+        for slot in slots:
+            h = list(slot.hist)
             pad = T - len(h)
             h = [h[0]] * pad + h  # padding repeats the first frame, as in training
             images.append(torch.stack([x[0] for x in h]))
             states.append(torch.stack([x[1] for x in h]))
             valid.append(torch.arange(T) >= pad)
-            ids, mask = self._text(self._lang[i])
+            ids, mask = self._text(slot.lang)
             text.append(ids)
             tmask.append(mask)
         batch = {"images": torch.stack(images), "state": torch.stack(states), "valid": torch.stack(valid),
                  "text": torch.stack(text), "text_mask": torch.stack(tmask)}
         return {k: v.to(self.device) for k, v in batch.items()}
 
-    # --- acting
     @torch.no_grad()
+    def plan(self, slots: list[Slot]) -> np.ndarray:
+        """Normalised action chunks ``[len(slots), chunk, A]`` for the slots' current windows: each slot's noise
+        from its own generator; one forward pass per slot when ``row_invariant``, else one for all."""
+        head = self.model.action_head
+        noise = torch.stack([torch.randn(head.chunk, head.action_dim, generator=s.gen) for s in slots])
+        groups = [[j] for j in range(len(slots))] if self.row_invariant else [list(range(len(slots)))]
+        return np.concatenate([
+            self.model.sample_actions(self._window([slots[j] for j in g]), noise=noise[g]).float().cpu().numpy()
+            for g in groups])
+
+    def unnormalize(self, slot: Slot, actions: np.ndarray) -> np.ndarray:
+        """Normalised actions ``[..., A]`` -> raw units (clipped to [-1, 1], the training range, first)."""
+        return self.stats.action_for(slot.lang).unnormalize(np.clip(actions, -1.0, 1.0)).astype(np.float32)
+
+    # --- acting
     def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
         """One action per environment, ``[B, action_dim]`` float32 in raw (unnormalised) units."""
         if self.batch_size == 0:
@@ -147,34 +173,27 @@ class Policy:
         if len(obs_batch) != self.batch_size:
             raise PolicyError(f"act got {len(obs_batch)} observations, reset was for {self.batch_size}")
         for i, obs in enumerate(obs_batch):
-            self._observe(i, obs)
+            self.observe(self.slots[i], obs, f"env {i}")
         ensemble = self.config.model.temporal_ensemble
-        plan = list(range(self.batch_size)) if ensemble else [i for i in range(self.batch_size) if not self._queue[i]]
-        if plan:
-            head = self.model.action_head
-            noise = torch.stack([torch.randn(head.chunk, head.action_dim, generator=self._gens[i]) for i in plan])
-            groups = [[j] for j in range(len(plan))] if self.row_invariant else [list(range(len(plan)))]
-            chunk = np.concatenate([  # [b, chunk, A]
-                self.model.sample_actions(self._window([plan[j] for j in g]), noise=noise[g]).float().cpu().numpy()
-                for g in groups])
-            for j, i in enumerate(plan):
+        todo = [s for s in self.slots if ensemble or not s.queue]
+        if todo:
+            for slot, chunk in zip(todo, self.plan(todo)):
                 if ensemble:
-                    self._chunks[i].append((self._t[i], chunk[j]))
+                    slot.chunks.append((slot.t, chunk))
                 else:
-                    self._queue[i] = list(chunk[j])
+                    slot.queue = list(chunk)
         out = np.empty((self.batch_size, self.action_dim), np.float32)
-        for i in range(self.batch_size):
+        for i, slot in enumerate(self.slots):
             if ensemble:
-                t = self._t[i]
-                live = [(s, c) for s, c in self._chunks[i] if s <= t < s + len(c)]
-                self._chunks[i] = live
-                w = np.exp(-ENSEMBLE_K * np.arange(len(live)))
-                a = sum(wk * c[t - s] for wk, (s, c) in zip(w, live)) / w.sum()
+                t = slot.t
+                slot.chunks = [(s, c) for s, c in slot.chunks if s <= t < s + len(c)]
+                w = np.exp(-ENSEMBLE_K * np.arange(len(slot.chunks)))
+                a = sum(wk * c[t - s] for wk, (s, c) in zip(w, slot.chunks)) / w.sum()
             else:
-                a = self._queue[i].pop(0)
-            self._t[i] += 1
+                a = slot.queue.pop(0)
+            slot.t += 1
             # the head is trained on [-1, 1]; clip before unnormalising so no action leaves the demos' range
-            out[i] = self.stats.action_for(self._lang[i]).unnormalize(np.clip(a, -1.0, 1.0))
+            out[i] = self.unnormalize(slot, a)
         return out
 
 

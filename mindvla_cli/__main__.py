@@ -7,6 +7,7 @@
     mindvla ablate     the A0-A6 ablation grid
     mindvla probe      layer-wise linear probes
     mindvla bench      the quick / paper pipeline and performance benchmarks
+    mindvla serve      a run's policy behind openpi's websocket protocol
     mindvla doctor     check this machine: versions, GL backend, suites, teacher weights, disk
 """
 
@@ -26,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ablate": ("mindvla_cli.ablate", "run the A0-A6 ablation grid (train + identical evaluation plan)"),
     "probe": ("mindvla_cli.probe", "layer-wise linear probes of geometry and target association"),
     "bench": ("mindvla_cli.bench", "the quick/paper pipeline and performance benchmarks"),
+    "serve": ("mindvla_cli.serve", "serve a run's policy over openpi's websocket protocol (batched)"),
     "doctor": ("mindvla_cli.doctor", "check versions, GL backend, suites, teacher weights and disk"),
 }
 

@@ -32,8 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_argument_group("policy (one of)")
     src.add_argument("--run", help="run directory whose last checkpoint is evaluated")
     src.add_argument("--checkpoint", help="checkpoint of --run to use instead of 'last' (name or path)")
-    src.add_argument("--policy", help="'expert' (the suite's scripted expert) or 'replay:DEMO_HDF5' "
-                     "(open-loop replay of demo actions; a file or a folder of <task>.hdf5)")
+    src.add_argument("--policy", help="'expert' (the suite's scripted expert), 'replay:DEMO_HDF5' "
+                     "(open-loop replay of demo actions; a file or a folder of <task>.hdf5) or "
+                     "'ws://HOST:PORT[?replan=N]' (a policy server speaking openpi's protocol)")
     p.add_argument("--suite", help=f"one of: {', '.join(SUITES)}")
     p.add_argument("--tasks", nargs="+", help="only these tasks (chains: chains starting with them)")
     p.add_argument("--protocol", default="dreamvla", help=f"LIBERO protocol: {', '.join(PROTOCOLS)}")
@@ -97,7 +98,13 @@ def _default_out(args: argparse.Namespace) -> Path:
     name = args.suite + (f"-occ{args.occlusion:g}" if args.occlusion is not None else "")
     if args.run:
         return Path(args.run) / "eval" / name
-    who = "expert" if args.policy == "expert" else "replay_" + Path(args.policy.split(":", 1)[-1]).stem
+    if args.policy.startswith(("ws://", "wss://")):
+        from urllib.parse import urlparse
+
+        u = urlparse(args.policy)
+        who = f"remote_{u.hostname}_{u.port or 8000}"
+    else:
+        who = "expert" if args.policy == "expert" else "replay_" + Path(args.policy.split(":", 1)[-1]).stem
     return Path("runs") / who / "eval" / name
 
 
@@ -135,7 +142,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     run_plan(policy, args.suite, part, out, plan_hash=phash, full_plan=plan, shard=(i, n),
              workers=args.workers, videos=args.videos, rrd=args.rrd, image_size=args.image_size,
              progress=False if args.no_progress else None, allow_train_init_states=args.allow_train_init_states,
-             extra={"policy": args.policy or "run", "protocol": P.protocol_for(args.suite, args.protocol).name})
+             extra={"policy": args.policy or "run", "protocol": P.protocol_for(args.suite, args.protocol).name,
+                    **({"server_metadata": policy.metadata} if hasattr(policy, "metadata") else {})})
     import os
 
     if int(os.environ.get("RANK", "0")) != 0:

@@ -75,8 +75,8 @@ def test_policy_window_matches_training_window(run_dir, demo_dir):
     ds = build_dataset(cfg_noaug, demo_dir, stats=p.stats, tokenizer=p.tokenizer)
     e = [i for i, ep in enumerate(ds.episodes) if ep.task == "task_0" and ep.demo == "demo_0"][0]
     for t in range(3):
-        p._observe(0, demo_obs(demo_dir, t, size=2 if t == 2 else None))  # a 64x64 camera is resized
-        win = p._window([0])
+        p.observe(p.slots[0], demo_obs(demo_dir, t, size=2 if t == 2 else None))  # a 64x64 camera is resized
+        win = p._window(p.slots[:1])
         ref = ds.sample([int(np.where((ds.index[:, 0] == e) & (ds.index[:, 1] == t))[0][0])])
         for k in ("valid", "state", "text", "text_mask"):
             assert torch.equal(win[k], ref[k]), k

@@ -153,14 +153,19 @@ def _int_or_none(v: Any) -> int | None:
 
 def make_policy(run: str | None = None, policy: str | None = None, device: str = "cpu",
                 checkpoint: str | None = None, seed: int = 0) -> Any:
-    """The policy named on the command line: ``--run RUN_DIR [--checkpoint C]``, ``expert`` or ``replay:FILE``."""
+    """The policy named on the command line: ``--run RUN_DIR [--checkpoint C]``, ``expert``, ``replay:FILE`` or
+    ``ws://HOST:PORT`` (a policy server, ``mindvla.remote``)."""
     if (run is None) == (policy is None):
-        raise UsageError("give exactly one of --run RUN_DIR or --policy expert|replay:FILE")
+        raise UsageError("give exactly one of --run RUN_DIR or --policy expert|replay:FILE|ws://HOST:PORT")
     if policy == "expert":
         return ExpertPolicy()
+    if policy is not None and policy.startswith(("ws://", "wss://")):
+        from mindvla.remote import RemotePolicy
+
+        return RemotePolicy(policy)
     if policy is not None:
         if not policy.startswith("replay:") or len(policy) == len("replay:"):
-            raise UsageError(f"unknown --policy {policy!r}; valid: expert, replay:DEMO_HDF5")
+            raise UsageError(f"unknown --policy {policy!r}; valid: expert, replay:DEMO_HDF5, ws://HOST:PORT")
         return ReplayPolicy(policy[len("replay:"):])
     from mindvla.policy import load_policy
 
