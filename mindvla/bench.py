@@ -232,6 +232,15 @@ def _teachers(sup: Path) -> dict[str, str]:
         return {}
 
 
+def _trained_at(out: Path) -> list[str]:
+    """The README line naming the git SHA each shipped policy was trained at (none without a manifest)."""
+    if not (out / MANIFEST).exists():
+        return []
+    pols = json.loads((out / MANIFEST).read_text())["policies"].items()
+    return ["- trained at: " + ", ".join(f"{k} `{p['trained_at_git_sha']}`" for k, p in pols
+                                         if p.get("trained_at_git_sha"))]
+
+
 def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[str, str], seed: int,
             sections: list[tuple[str, str]], wall: float, sha: str, command: str) -> str:
     hw = hardware()
@@ -239,7 +248,8 @@ def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[st
         f"# mindvla bench — scale `{scale.name}`", "",
         f"Produced by `{command}` (every figure below comes from the episodes shipped in `episodes/`, listed "
         "in `manifest.json`; rerun the command to reproduce).", "",
-        f"- git SHA: `{sha}` (when the run started); seed: {seed}; preset: `{scale.preset}`",
+        f"- git SHA: `{sha}` (when this invocation started); seed: {seed}; preset: `{scale.preset}`",
+        *_trained_at(out),
         f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
         f"- versions: {', '.join(f'{k} {v}' for k, v in package_versions().items() if v)}",
         f"- teachers: {', '.join(f'{k} = `{v}`' for k, v in teachers.items()) or 'unknown'}",

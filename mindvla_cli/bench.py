@@ -6,6 +6,7 @@
     mindvla bench train-overhead [--json]                          # L_tri + L_geo vs base vs online VGGT
     mindvla bench eval-throughput [--json]                         # harness vs serial loop
     mindvla bench gpu-throughput [--json]                          # paper preset bf16 step throughput and MFU (GPU)
+    mindvla bench server-throughput [--run R] [--json]             # one batched policy server vs a copy per worker
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ BENCHMARKS = {
     "train-overhead": "benchmarks.train_overhead",
     "eval-throughput": "benchmarks.eval_throughput",
     "gpu-throughput": "benchmarks.gpu_throughput",
+    "server-throughput": "benchmarks.server_throughput",
 }
 
 
