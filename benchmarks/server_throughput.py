@@ -37,6 +37,18 @@ def _tiny_run(root: Path, suite: str, tasks: list[str], image_size: int) -> Path
     return root / "run"
 
 
+def _timed(fn: Any, spent: list[float]) -> Any:
+    """``fn`` that adds its wall seconds to ``spent[0]``."""
+    def wrapper(*args: Any) -> Any:
+        t = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            spent[0] += time.perf_counter() - t
+
+    return wrapper
+
+
 def _shard(args: argparse.Namespace) -> None:
     """One per-worker process: its shard with its own policy copy, simulator in process; prints JSON."""
     import torch
@@ -50,15 +62,7 @@ def _shard(args: argparse.Namespace) -> None:
     plan = build_plan(args.suite, tasks=args.tasks, rollouts_per_task=args.episodes, max_steps=args.max_steps)
     policy = load_policy(args.run)
     spent = [0.0]
-    act = policy.act
-
-    def timed(obs: list) -> Any:
-        t = time.perf_counter()
-        out = act(obs)
-        spent[0] += time.perf_counter() - t
-        return out
-
-    policy.act = timed  # type: ignore[method-assign]
+    policy.act = _timed(policy.act, spent)  # type: ignore[method-assign]
     with tempfile.TemporaryDirectory(prefix="mindvla-bench-") as d:
         t0 = time.perf_counter()
         recs = run_plan(policy, args.suite, shard(plan, i, n), d, plan_hash=plan_hash(plan), full_plan=plan,
@@ -100,15 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         server = PolicyServer(load_policy(run), "127.0.0.1", 0, images="upright")
         server.start_in_thread()
         infer = [0.0]
-        serve_batch = server._serve_batch
-
-        def timed_batch(batch: list) -> list:
-            t = time.perf_counter()
-            out = serve_batch(batch)
-            infer[0] += time.perf_counter() - t
-            return out
-
-        server._serve_batch = timed_batch  # type: ignore[method-assign]
+        server._serve_batch = _timed(server._serve_batch, infer)  # type: ignore[method-assign]
         try:
             with tempfile.TemporaryDirectory(prefix="mindvla-bench-") as d:
                 t0 = time.perf_counter()

@@ -504,7 +504,7 @@ def run_seeds(scale: Scale, out: Path, work: Path, seeds: list[int]) -> dict[str
     for k in seeds:
         res[k] = run_quick(scale, out / f"seed{k}", work / f"seed{k}", k,
                            command=f"mindvla bench --scale {scale.name} --seeds {k} --out {out}")
-    dirs = sorted((d for d in out.glob("seed*") if (d / MANIFEST).exists()), key=lambda d: int(d.name[4:]))
+    dirs = seed_dirs(out)
     md = write_seeds_table(out, dirs)
     walls = {d.name: sum(json.loads((d / "timings.json").read_text()).values()) / 60 for d in dirs
              if (d / "timings.json").exists()}
@@ -521,6 +521,12 @@ def run_seeds(scale: Scale, out: Path, work: Path, seeds: list[int]) -> dict[str
         "## Success over all tasks per seed (n per cell in the cell), mean over seeds, pooled paired test", "",
         md, "Per-task tables and per-task paired tests: `seed<k>/metaworld.md`, `seed<k>/paired.md`.", ""]))
     return {"out": str(out), "seeds": res}
+
+
+def seed_dirs(out: Path) -> list[Path]:
+    """``out/seed<k>`` folders that hold shipped results, in seed order."""
+    return sorted((d for d in out.glob("seed*") if d.name[4:].isdigit() and (d / MANIFEST).exists()),
+                  key=lambda d: int(d.name[4:]))
 
 
 def write_seeds_table(out: Path, dirs: list[Path]) -> str:

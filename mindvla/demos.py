@@ -291,6 +291,8 @@ def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_d
 
     if per_task < 1:
         raise UsageError(f"--per-task must be at least 1, got {per_task}")
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0 (negative streams are reserved for validation), got {seed}")
     if workers < 1:
         raise UsageError(f"--workers must be at least 1, got {workers}")
     names = resolve_tasks(suite, tasks)

@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="torch device of the policy")
     p.add_argument("--out", help="output folder (default RUN_DIR/eval/<suite>)")
     p.add_argument("--seed", type=int, default=0, help="global seed the per-episode seeds derive from")
+    p.add_argument("--init-stream", choices=["benchmark", "validation"], default="benchmark",
+                   help="where episodes start: the benchmark's init states (the protocol, default) or fresh "
+                        "validation placements (choose scales and settings there, never on the protocol's plan)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     tab = p.add_argument_group("tables (eval table ...)")
     tab.add_argument("--layout", help=f"table layout: {', '.join(LAYOUTS)} (default: from the suites)")
@@ -96,6 +99,7 @@ def _table(args: argparse.Namespace, paths: list[str]) -> int:
 
 def _default_out(args: argparse.Namespace) -> Path:
     name = args.suite + (f"-occ{args.occlusion:g}" if args.occlusion is not None else "")
+    name += "-validation" if args.init_stream == "validation" else ""
     if args.run:
         return Path(args.run) / "eval" / name
     if args.policy.startswith(("ws://", "wss://")):
@@ -122,7 +126,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise UsageError(f"--occlusion must be in (0, 1), got {args.occlusion}")
     plan = P.build_plan(args.suite, tasks=args.tasks, protocol=args.protocol,
                         rollouts_per_task=args.rollouts_per_task, chains=args.chains, max_steps=args.max_steps,
-                        occlusion=args.occlusion, seed=args.seed)
+                        occlusion=args.occlusion, seed=args.seed, init_stream=args.init_stream)
     i, n = P.parse_shard(args.shard)
     part = P.shard(plan, i, n)
     phash = P.plan_hash(plan)

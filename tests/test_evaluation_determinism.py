@@ -127,3 +127,27 @@ def test_eval_refuses_a_training_init_state(trained: Path) -> None:
     finally:
         (trained / "meta.json").write_text(json.dumps(original))
         copy.unlink()
+
+
+def test_validation_stream_is_neither_benchmark_nor_demo(trained: Path, tmp_path: Path) -> None:
+    """--init-stream validation: fresh placements disjoint from the benchmark's and the demos' starts; the
+    scripted expert solves them through the harness."""
+    import numpy as np
+
+    from mindvla.evaluation.heldout import _demo_fingerprints, demo_files
+    from mindvla.evaluation.rollout import ExpertPolicy
+    from mindvla.sims import init_fingerprints
+
+    plan = P.build_plan(SUITE, tasks=TASKS[:1], rollouts_per_task=3, init_stream="validation")
+    assert all(e["init_stream"] == "validation" for e in plan) and [e["init_state"] for e in plan] == [0, 1, 2]
+    assert P.plan_hash(plan) != P.plan_hash(P.build_plan(SUITE, tasks=TASKS[:1], rollouts_per_task=3))
+    val = init_fingerprints(SUITE, TASKS[0], [0, 1, 2], P.VALIDATION_STREAM)
+    bench = init_fingerprints(SUITE, TASKS[0], list(range(50)))
+    demos = np.stack([fp for f in demo_files(trained) for _, fp, _ in _demo_fingerprints(f)
+                      if f.stem == TASKS[0]])
+    for other in (bench, demos):
+        assert np.abs(val[:, None] - other[None]).max(-1).min() > 1e-6
+    assert check_held_out(trained, plan)["overlaps"] == 0
+    recs = run_plan(ExpertPolicy(), SUITE, plan, tmp_path / "v", plan_hash=P.plan_hash(plan), workers=0,
+                    progress=False)
+    assert all(r["success"] for r in recs) and {r["init_stream"] for r in recs} == {"validation"}

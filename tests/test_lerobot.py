@@ -51,7 +51,8 @@ def test_layout_is_lerobot_v3(exported: tuple[Path, Path]) -> None:
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # pandas reads it as the index
     assert len(lerobot.read_video(ds / "videos" / key / "chunk-000" / "file-000.mp4")) == info["total_frames"]
     stats = json.loads((ds / "meta" / "stats.json").read_text())
-    assert len(stats["action"]["mean"]) == 7 and np.asarray(stats["observation.images.image"]["mean"]).shape == (3, 1, 1)
+    assert len(stats["action"]["mean"]) == 7
+    assert np.asarray(stats["observation.images.image"]["mean"]).shape == (3, 1, 1)
 
 
 def test_round_trip_is_exact_up_to_the_codec(exported: tuple[Path, Path], tmp_path: Path) -> None:

@@ -28,8 +28,7 @@ def test_committed_tables_rebuild_from_their_episodes(folder: Path) -> None:
 
 def test_committed_seed_tables_rebuild() -> None:
     for table in RESULTS.rglob("seeds.md"):
-        dirs = sorted(d for d in table.parent.glob("seed*") if (d / bench.MANIFEST).exists())
-        csv_text, md = bench.seeds_table(dirs)
+        csv_text, md = bench.seeds_table(bench.seed_dirs(table.parent))
         assert table.read_text() == md and (table.parent / "seeds.csv").read_text() == csv_text
 
 

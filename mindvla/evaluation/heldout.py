@@ -108,13 +108,14 @@ def _demo_fingerprints(path: Path) -> list[tuple[str, np.ndarray | None, int | N
     return out
 
 
-def _plan_starts(plan: list[dict[str, Any]]) -> dict[tuple[str, str], list[int]]:
-    """(suite, task) -> the init-state indices the plan starts from (chains: the LIBERO-Goal scene)."""
+def _plan_starts(plan: list[dict[str, Any]]) -> dict[tuple[str, str, str], list[int]]:
+    """(suite, task, init stream) -> the init-state indices the plan starts from (chains: the LIBERO-Goal scene)."""
     from mindvla.sims.libero import CHAIN_SCENE_TASK
 
-    starts: dict[tuple[str, str], list[int]] = {}
+    starts: dict[tuple[str, str, str], list[int]] = {}
     for e in plan:
-        key = ("libero_goal", CHAIN_SCENE_TASK) if e["suite"] == "chains" else (e["suite"], e["task"])
+        stream = e.get("init_stream", "benchmark")
+        key = ("libero_goal", CHAIN_SCENE_TASK, stream) if e["suite"] == "chains" else (e["suite"], e["task"], stream)
         lst = starts.setdefault(key, [])
         if int(e["init_state"]) not in lst:
             lst.append(int(e["init_state"]))
@@ -125,6 +126,7 @@ def check_held_out(run_dir: str | Path, plan: list[dict[str, Any]], allow: bool 
     """Refuse (HeldOutError) a plan that starts where a training demo started; returns the check's record.
 
     With ``allow`` the overlaps are counted and returned instead (a deliberate fitting check)."""
+    from mindvla.evaluation.protocols import VALIDATION_STREAM
     from mindvla.sims import init_fingerprints
 
     files = demo_files(run_dir)
@@ -141,23 +143,26 @@ def check_held_out(run_dir: str | Path, plan: list[dict[str, Any]], allow: bool 
         raise HeldOutError(f"{f}: data/{n} records no first simulator state (init_fingerprint or states); "
                            f"cannot show the plan is held out (--allow-train-init-states skips this check)")
     first_overlap = None
-    for (suite, task), indices in _plan_starts(plan).items():
+    for (suite, task, stream), indices in _plan_starts(plan).items():
         record["plan_starts"] += len(indices)
-        legacy_hits = [(f, n, i) for f, n, fp, i in demos if i is not None and f.stem == task and i in indices]
+        legacy = stream == "benchmark"  # legacy demos started on benchmark init states
+        legacy_hits = [(f, n, i) for f, n, fp, i in demos
+                       if legacy and i is not None and f.stem == task and i in indices]
         for f, n, i in legacy_hits:
             record["overlaps"] += 1
             first_overlap = first_overlap or f"{f}: data/{n} was recorded on {suite}/{task} init state {i}"
         with_fp = [(f, n, fp) for f, n, fp, _ in demos if fp is not None]
         if not with_fp:
             continue
-        plan_fp = init_fingerprints(suite, task, indices)
+        plan_fp = init_fingerprints(suite, task, indices, VALIDATION_STREAM if stream == "validation" else None)
         for f, n, fp in with_fp:
             if fp.shape[0] != plan_fp.shape[1]:
                 continue
             close = np.flatnonzero(np.abs(plan_fp - fp[None]).max(1) <= TOLERANCE)
             record["overlaps"] += len(close)
             if len(close) and first_overlap is None:
-                first_overlap = f"{f}: data/{n} starts on {suite}/{task} init state {indices[close[0]]}"
+                what = "validation placement" if stream == "validation" else "init state"
+                first_overlap = f"{f}: data/{n} starts on {suite}/{task} {what} {indices[close[0]]}"
     if first_overlap and not allow:
         raise HeldOutError(f"{first_overlap}, which the plan evaluates ({record['overlaps']} overlaps): "
                            f"the policy trained on it; record demos with `mindvla demos` (fresh placements) or "

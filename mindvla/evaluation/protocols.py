@@ -77,6 +77,8 @@ CHAIN_LENGTH = 5  # subtasks per chain
 CHAIN_STEPS = 360  # step budget per subtask (CALVIN's EP_LEN)
 CHAIN_SEED = 0  # the fixed seed the 1000 chains are drawn with (independent of --seed)
 N_INIT_STATES = 50  # LIBERO ships 50 init states per task; metaworld MT1 has 50 train tasks
+INIT_STREAMS = ("benchmark", "validation")  # where episodes start: the benchmark's init states, or fresh placements
+VALIDATION_STREAM = -1  # the reset_fresh stream of validation placements (demo streams are --seed >= 0)
 
 
 class PlanError(UsageError):
@@ -140,7 +142,7 @@ def entry_key(entry: dict[str, Any]) -> str:
 
 
 # Fields whose values decide an episode; a finished line is reused only when all of them match.
-ENTRY_FIELDS = ("suite", "task", "episode", "chain", "init_state", "seed", "subtasks", "max_steps",
+ENTRY_FIELDS = ("suite", "task", "episode", "chain", "init_state", "init_stream", "seed", "subtasks", "max_steps",
                 "wait_steps", "occlusion")
 
 
@@ -202,19 +204,33 @@ def _select_tasks(suite: str, tasks: list[str] | None) -> list[str]:
 
 def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "dreamvla",
                rollouts_per_task: int | None = None, chains: int | None = None,
-               occlusion: float | None = None, seed: int = 0, max_steps: int | None = None) -> list[dict[str, Any]]:
-    """The full plan for ``suite`` (before sharding), as a list of entry dicts in fixed order."""
+               occlusion: float | None = None, seed: int = 0, max_steps: int | None = None,
+               init_stream: str = "benchmark") -> list[dict[str, Any]]:
+    """The full plan for ``suite`` (before sharding), as a list of entry dicts in fixed order.
+
+    ``init_stream="validation"``: episodes start from fresh placements of the validation stream
+    (``SimEnv.reset_fresh(k, VALIDATION_STREAM)``), disjoint from the benchmark's init states and from every
+    demo stream, for choosing a scale or setting without looking at the evaluation plan; entries carry
+    ``"init_stream": "validation"`` and ``init_state`` = the placement index."""
+    if init_stream not in INIT_STREAMS:
+        raise PlanError(f"unknown init stream {init_stream!r}; valid: {', '.join(INIT_STREAMS)}")
     p = protocol_for(suite, protocol, rollouts_per_task, max_steps)
     if suite == "chains":
+        if init_stream != "benchmark":
+            raise PlanError("chains start from the benchmark's init states only")
         return chain_plan(chains, occlusion=occlusion, seed=seed, tasks=tasks, max_steps=max_steps)
     if chains is not None:
         raise PlanError("--chains applies to --suite chains only")
     entries = []
+    validation = init_stream == "validation"
     for task in _select_tasks(suite, tasks):
         for ep in range(p.rollouts_per_task):
-            entries.append({"suite": suite, "task": task, "episode": ep, "init_state": ep % N_INIT_STATES,
-                            "seed": stable_seed(suite, task, ep, seed), "max_steps": p.max_steps,
-                            "wait_steps": p.wait_steps, "occlusion": occlusion})
+            e = {"suite": suite, "task": task, "episode": ep, "init_state": ep if validation else ep % N_INIT_STATES,
+                 "seed": stable_seed(suite, task, ep, seed, *(["validation"] if validation else [])),
+                 "max_steps": p.max_steps, "wait_steps": p.wait_steps, "occlusion": occlusion}
+            if validation:
+                e["init_stream"] = "validation"
+            entries.append(e)
     return entries
 
 

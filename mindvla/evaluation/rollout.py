@@ -342,7 +342,12 @@ class EpisodeRunner:
         self.env = self._env_for(entry)
         if hasattr(self.env, "set_language") and self.suite == "chains":
             self.env.set_language(self._language())
-        obs = self.env.reset(int(entry["init_state"]), int(entry["seed"]))
+        if entry.get("init_stream") == "validation":
+            from mindvla.evaluation.protocols import VALIDATION_STREAM
+
+            obs = self.env.reset_fresh(int(entry["init_state"]), VALIDATION_STREAM, int(entry["seed"]))
+        else:
+            obs = self.env.reset(int(entry["init_state"]), int(entry["seed"]))
         noop = _noop(self.env.action_dim)
         for _ in range(int(entry.get("wait_steps", 0))):
             obs, _, _, info = self.env.step(noop)

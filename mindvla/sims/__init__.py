@@ -167,9 +167,21 @@ def make_expert(env: SimEnv, noise: float | None = None, seed: int = 0) -> Exper
     return LiberoExpert(env, seed=seed, config=config)
 
 
-def init_fingerprints(suite: str, task: int | str, init_states: list[int]) -> np.ndarray:
-    """[N, D] fingerprints (``SimEnv.fingerprint``) of the evaluation init states ``init_states``."""
+def init_fingerprints(suite: str, task: int | str, init_states: list[int],
+                      stream: int | None = None) -> np.ndarray:
+    """[N, D] fingerprints (``SimEnv.fingerprint``) of the evaluation init states ``init_states``, or with
+    ``stream`` of those fresh placements of that ``reset_fresh`` stream."""
     name = resolve_task(suite, task)
+    if stream is not None:
+        env = make_env(suite, name, cameras=False)
+        try:
+            out = []
+            for i in init_states:
+                env.reset_fresh(int(i), stream, 0)
+                out.append(env.fingerprint())
+            return np.stack(out)
+        finally:
+            env.close()
     if suite in LIBERO_SUITES:
         from mindvla.sims.libero import init_fingerprints as libero_fingerprints
 

@@ -5,7 +5,8 @@ Suites: ``metaworld_mt10`` (the ten MT10 tasks) and ``metaworld`` (all 50 v3 tas
 - Init states: ``reset(init_state=i)`` uses ``metaworld.MT1(task, seed=0).train_tasks[i % 50]`` (object and
   goal positions fixed per i, like LIBERO's 50 init states); ``seed`` seeds the env's RNG. MT1 and the
   env are built once per task and reused across episodes. ``reset_fresh(k, s)`` (demos) uses
-  ``MT1(task, seed=DEMO_MT1_SEED + 1000 * s + k // 50).train_tasks[k % 50]``, never the evaluation seed.
+  ``MT1(task, seed=DEMO_MT1_SEED + 1000 * s + k // 50).train_tasks[k % 50]``, never the evaluation seed
+  (demo streams s >= 0 use MT1 seeds from 10000 up; the validation stream s = -1 uses 9000 + k // 50).
   ``fingerprint()`` = metaworld's 39-D observation at the start (hand, object poses, goal).
 - Cameras: agentview = ``corner2`` narrowed to a 30° field of view (``AGENTVIEW_FOVY``; metaworld's 45°
   spends most pixels on the floor and leaves reach/pick-place goals at ~1 px in a 64² image; at 30° the
