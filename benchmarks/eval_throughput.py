@@ -118,7 +118,8 @@ def harness(policy: Any, suite: str, entries: list[dict[str, Any]], workers: int
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="metaworld_mt10")
-    ap.add_argument("--tasks", nargs="+", default=["drawer-close-v3", "button-press-topdown-v3"])
+    ap.add_argument("--tasks", nargs="+", help="default: drawer-close and button-press-topdown on metaworld "
+                    "(short expert episodes), else the suite's first two tasks")
     ap.add_argument("--episodes", type=int, default=3, help="episodes per task")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--image-size", type=int, default=128)
@@ -129,9 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from mindvla.evaluation.protocols import build_plan
+    from mindvla.evaluation.protocols import build_plan, task_names
     from mindvla.evaluation.rollout import make_policy
 
+    if not args.tasks:
+        args.tasks = (["drawer-close-v3", "button-press-topdown-v3"] if args.suite.startswith("metaworld")
+                      else task_names(args.suite)[:2])
     entries = build_plan(args.suite, tasks=args.tasks, rollouts_per_task=args.episodes)
     policy = make_policy(run=args.run, policy=None if args.run else "expert")
     serial_policy = Timed(policy)
