@@ -106,8 +106,8 @@ class Policy:
             self._text_cache[language] = (ids[0], mask[0])
         return self._text_cache[language]
 
-    def observe(self, slot: Slot, obs: dict[str, Any], who: str = "env 0") -> None:
-        """Append one observation to ``slot``'s history (a new instruction drops its planned actions)."""
+    def _images(self, obs: dict[str, Any], who: str) -> torch.Tensor:
+        """The observation's cameras as ``[n_cams, 3, s, s]`` in [0, 1], resized as the demos were."""
         m = self.config.model
         cams = []
         for cam in m.cameras:
@@ -118,6 +118,16 @@ class Policy:
                 raise PolicyError(f"observation of {who}: {cam} must be [H, W, 3] uint8, got "
                                   f"{list(img.shape)} {img.dtype}")
             cams.append(resize_images(img[None], m.image_size)[0])
+        return torch.from_numpy(np.stack(cams)).permute(0, 3, 1, 2).float().div_(255.0)
+
+    def observe(self, slot: Slot, obs: dict[str, Any], who: str = "env 0") -> None:
+        """Append one observation to ``slot``'s history (a new instruction drops its planned actions). An
+        observation without camera images (a frame ``needs_frame`` said is not read) keeps the last images."""
+        unrendered = not any(cam in obs for cam in self.config.model.cameras)
+        if unrendered and slot.hist and not self._reads_every_frame():
+            imgs = slot.hist[-1][0]
+        else:
+            imgs = self._images(obs, who)
         if "state" not in obs:
             raise PolicyError(f"observation of {who} has no 'state'")
         state = np.asarray(obs["state"], np.float32).reshape(-1)
@@ -130,8 +140,15 @@ class Policy:
         if slot.lang is not None and lang != slot.lang:
             slot.queue, slot.chunks = [], []  # a new instruction (CALVIN-style chain): re-plan now
         slot.lang = lang
-        imgs = torch.from_numpy(np.stack(cams)).permute(0, 3, 1, 2).float().div_(255.0)  # [n_cams, 3, s, s]
         slot.hist.append((imgs, torch.from_numpy(self.stats.state.normalize(state))))
+
+    def _reads_every_frame(self) -> bool:
+        return self.config.model.history > 1 or self.config.model.temporal_ensemble
+
+    def needs_frame(self, i: int) -> bool:
+        """Whether environment ``i``'s next observation is read: with a one-step history and a chunk still
+        executing it is not (the next plan reads a later frame), so the harness may skip rendering it."""
+        return self._reads_every_frame() or not self.slots[i].queue
 
     def _window(self, slots: list[Slot]) -> dict[str, torch.Tensor]:
         T = self.config.model.history

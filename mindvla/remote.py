@@ -353,6 +353,10 @@ class RemotePolicy:
         self._queue = [[] for _ in range(batch_size)]
         self._reset = [0] * batch_size
 
+    def needs_frame(self, i: int) -> bool:
+        """Only a slot that will ask for a new chunk sends its next observation."""
+        return not self._queue[i]
+
     def reset_env(self, i: int, seed: int | None = None) -> None:
         self._queue[i] = []
         self._reset[i] = 0 if seed is None else int(seed)

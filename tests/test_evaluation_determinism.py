@@ -151,3 +151,47 @@ def test_validation_stream_is_neither_benchmark_nor_demo(trained: Path, tmp_path
     recs = run_plan(ExpertPolicy(), SUITE, plan, tmp_path / "v", plan_hash=P.plan_hash(plan), workers=0,
                     progress=False)
     assert all(r["success"] for r in recs) and {r["init_stream"] for r in recs} == {"validation"}
+
+
+def test_skipping_unread_frames_changes_no_episode(tmp_path: Path) -> None:
+    """With a one-step history the policy reads one frame per action chunk; the harness renders only those,
+    and every episode (outcome, steps, executed actions) is the one it is with every frame rendered."""
+    from mindvla.sims import make_env
+
+    demos = tmp_path / "demos"
+    record_demos(SUITE, TASKS, per_task=1, out_dir=demos, image_size=SIZE, progress=False)
+    run = tmp_path / "run"
+    train(make_config("tiny", "A0", TEST_OVERRIDES + ["model.history=1", "train.steps=2"]), demos, run)
+    rendered: list[bool] = []
+
+    class Counting:
+        def __init__(self, env):
+            self.env = env
+
+        def __getattr__(self, name):
+            return getattr(self.env, name)
+
+        def __setattr__(self, name, value):
+            if name == "env":
+                object.__setattr__(self, name, value)
+            else:
+                setattr(self.env, name, value)
+
+        def step(self, action):
+            rendered.append(bool(self.env.cameras))
+            return self.env.step(action)
+
+    def factory(suite, task, **kw):
+        return Counting(make_env(suite, task, **kw))
+
+    plan = _plan()
+    lines = {}
+    for skip in (False, True):
+        rendered.clear()
+        run_plan(load_policy(run), SUITE, plan, tmp_path / f"skip{skip}", plan_hash=P.plan_hash(plan),
+                 workers=0, progress=False, env_factory=factory, skip_unread_frames=skip)
+        lines[skip] = (_lines(tmp_path / f"skip{skip}"), sum(rendered), len(rendered))
+    (full, n_full, steps_full), (skipped, n_skip, steps_skip) = lines[False], lines[True]
+    assert skipped == full and steps_skip == steps_full and n_full == steps_full
+    chunk = load_policy(run).model.action_head.chunk
+    assert n_skip <= steps_skip // chunk + 2 * len(plan)  # about one render per chunk

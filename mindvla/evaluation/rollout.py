@@ -358,11 +358,20 @@ class EpisodeRunner:
             self._new_expert(obs)
         return self._observe(obs)
 
-    def step(self, action: np.ndarray) -> tuple[str, Any]:
-        """Apply one policy action. Returns ("obs", obs), ("subtask", obs) or ("done", record)."""
+    def step(self, action: np.ndarray, render: bool = True) -> tuple[str, Any]:
+        """Apply one policy action. Returns ("obs", obs), ("subtask", obs) or ("done", record).
+
+        ``render=False``: the policy will not read the next observation, so its camera images are not rendered
+        (unless this episode records a video); a new chain subtask renders them anyway (the policy re-plans)."""
         action = np.asarray(action, np.float32)
         self.action_hash.update(action.tobytes())
-        obs, _, success, info = self.env.step(action)
+        skip = self.cameras and not render and self.frames is None and self.rec is None
+        if skip:
+            self.env.cameras = False
+        try:
+            obs, _, success, info = self.env.step(action)
+        finally:
+            self.env.cameras = self.cameras
         self.t += 1
         self.steps += 1
         self._record(obs, action)
@@ -380,6 +389,8 @@ class EpisodeRunner:
                 self.t = 0
                 if self.sub == len(self.entry["subtasks"]):
                     return "done", self._finish(True)
+                if skip:
+                    obs = {**obs, **self.env.observe()}
                 if self.needs_expert:
                     self._new_expert(obs)
                 return "subtask", self._observe(obs)
@@ -462,7 +473,7 @@ class EpisodeRunner:
 
 
 def _worker_main(conn: Any, kwargs: dict[str, Any]) -> None:
-    """Worker process loop: ("start", entry, video, rrd) / ("step", action) / ("close",)."""
+    """Worker process loop: ("start", entry, video, rrd) / ("step", action, render) / ("close",)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import torch
@@ -479,7 +490,7 @@ def _worker_main(conn: Any, kwargs: dict[str, Any]) -> None:
                     obs = runner.start(msg[1], msg[2], msg[3])
                     conn.send(("obs", obs, runner.dims()))
                 elif msg[0] == "step":
-                    kind, payload = runner.step(msg[1])
+                    kind, payload = runner.step(msg[1], msg[2])
                     conn.send((kind, payload, None))
                 else:
                     break
@@ -505,7 +516,7 @@ class _InlineWorker:
             obs = self.runner.start(msg[1], msg[2], msg[3])
             self._reply = ("obs", obs, self.runner.dims())
         elif msg[0] == "step":
-            kind, payload = self.runner.step(msg[1])
+            kind, payload = self.runner.step(msg[1], msg[2])
             self._reply = (kind, payload, None)
         else:
             self.runner.close()
@@ -586,7 +597,8 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
              plan_hash: str, full_plan: list[dict[str, Any]] | None = None, shard: tuple[int, int] = (0, 1),
              workers: int = 1, videos: int = 0, rrd: bool = False, image_size: int | None = None,
              progress: bool | None = None, env_factory: Callable[..., Any] | None = None,
-             extra: dict[str, Any] | None = None, allow_train_init_states: bool = False) -> list[dict[str, Any]]:
+             extra: dict[str, Any] | None = None, allow_train_init_states: bool = False,
+             skip_unread_frames: bool = True) -> list[dict[str, Any]]:
     """Evaluate ``entries`` (this shard of ``full_plan``) with ``policy``; returns the finished records.
 
     ``videos`` = MP4s of the first k entries of the full plan; ``workers`` = simulator processes
@@ -594,7 +606,10 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
     A trained policy (one with a ``run_dir``) is rendered as its training demos were (``image_size``
     None = their size; another size is refused) and is refused a plan that starts where one of its
     training demos started (``heldout.py``), unless ``allow_train_init_states``; the check's record goes to
-    ``heldout.json``. Under torchrun (WORLD_SIZE > 1) each rank runs its part and rank 0 merges.
+    ``heldout.json``. With ``skip_unread_frames`` a step whose observation the policy will not read (it says
+    so through ``needs_frame(i)``: an action chunk still executing with a one-step history) renders no
+    camera images; the episodes are the same either way. Under torchrun (WORLD_SIZE > 1) each rank runs its
+    part and rank 0 merges.
     """
     from mindvla.evaluation.heldout import check_held_out, resolve_image_size, training_render
     from mindvla.runs import atomic_write_json
@@ -641,6 +656,7 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
         _run_entries(policy, suite, todo, part, finished, ckpt=ckpt, plan_hash=plan_hash, workers=workers,
                      video_keys=video_keys, rrd=rrd, image_size=image_size, out_dir=out_dir,
                      progress=progress, env_factory=env_factory, extra=extra or {}, render=render,
+                     skip_unread_frames=skip_unread_frames,
                      desc=f"eval {suite}" + (f" rank {rank}/{world}" if world > 1 else ""))
         if rank == 0:  # wall seconds of every invocation that ran episodes (lerobot's eval_s)
             timing = out_dir / "eval_time.json"
@@ -663,7 +679,7 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                  finished: list[dict[str, Any]], *, ckpt: str, plan_hash: str, workers: int,
                  video_keys: set[str], rrd: bool, image_size: int, out_dir: Path, progress: bool | None,
                  env_factory: Callable[..., Any] | None, extra: dict[str, Any], desc: str,
-                 render: dict[str, Any] | None = None) -> None:
+                 render: dict[str, Any] | None = None, skip_unread_frames: bool = True) -> None:
     n_slots = max(1, min(workers, len(todo)))
     needs_images = getattr(policy, "needs_images", True) or bool(video_keys) or rrd
     kwargs = {"suite": suite, "image_size": image_size, "cameras": needs_images,
@@ -675,6 +691,9 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
         ctx = mp.get_context("spawn")
         pool = [_ProcessWorker(ctx, kwargs) for _ in range(n_slots)]
     per_slot = hasattr(policy, "reset_env")  # start a new episode in one slot only
+    # a policy that says which slots will read their next observation lets the others skip rendering
+    needs_frame = getattr(policy, "needs_frame", None) if skip_unread_frames else None
+    needs_frame = needs_frame or (lambda i: True)
     queue = list(reversed(todo))
     obs: list[dict[str, Any] | None] = [None] * len(pool)
     checked = False
@@ -719,7 +738,7 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                 reset = []
                 for i in range(len(pool)):
                     if active[i]:
-                        pool[i].send(("step", actions[i]))
+                        pool[i].send(("step", actions[i], needs_frame(i)))
                 for i in range(len(pool)):
                     if not active[i]:
                         continue

@@ -67,6 +67,10 @@ class SimEnv(ABC):
         """Apply one action; returns (obs, reward, success, info)."""
 
     @abstractmethod
+    def observe(self) -> dict[str, Any]:
+        """The observation of the current state (rendered when ``self.cameras``)."""
+
+    @abstractmethod
     def success(self) -> bool:
         """The suite's own success check in the current state (LIBERO: BDDL goal predicates)."""
 

@@ -299,6 +299,10 @@ class MetaworldEnv(SimEnv):
         return {AGENTVIEW_CAMERA: {"K": r.K(AGENTVIEW_CAMERA).tolist(),
                                    "T_world": r.T_world(self.data, AGENTVIEW_CAMERA).tolist()}}
 
+    def observe(self) -> dict[str, Any]:
+        """The observation of the current state (``reset`` and ``step`` return it too)."""
+        return self._observe()
+
     def _observe(self) -> dict[str, Any]:
         s = self.sim_state
         ee = s[:3].astype(np.float32)
