@@ -8,6 +8,8 @@ The serial loop is how the public LIBERO evaluation scripts do it: one env, rebu
 one policy call per step with batch 1, rendering every step. Both run the same plan entries (same init
 states and seeds) in one invocation, so the ratio is measured on the same machine at the same time.
 Cameras are rendered in both even for the expert (``needs_images``), so the simulator work is the same.
+With ``--run`` a third leg runs the harness rendering every frame (``skip_unread_frames=False``): the
+ratio to the default harness is what skipping the frames a one-step-history policy never reads buys.
 The speed-up is per simulated step (a stochastic policy samples differently in batch 1 and batched,
 so episodes may end at other steps); the wall-time ratio is reported too. "Policy share" is the
 fraction of wall time spent inside ``policy.act`` (for the expert: the expert's
@@ -37,8 +39,9 @@ class Timed:
         for k in ("action_dim", "state_dim", "checkpoint_hash", "config", "needs_expert"):
             if hasattr(policy, k):
                 setattr(self, k, getattr(policy, k))
-        if hasattr(policy, "reset_env"):
-            self.reset_env = policy.reset_env
+        for k in ("reset_env", "needs_frame"):
+            if hasattr(policy, k):
+                setattr(self, k, getattr(policy, k))
 
     def reset(self, batch_size: int) -> None:
         self.policy.reset(batch_size)
@@ -99,7 +102,8 @@ def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_si
     return {"wall_s": wall, "policy_s": policy_s, "steps": steps, "results": results}
 
 
-def harness(policy: Any, suite: str, entries: list[dict[str, Any]], workers: int, image_size: int) -> dict[str, Any]:
+def harness(policy: Any, suite: str, entries: list[dict[str, Any]], workers: int, image_size: int,
+            skip_unread_frames: bool = True) -> dict[str, Any]:
     from mindvla.evaluation.protocols import plan_hash
     from mindvla.evaluation.rollout import run_plan
 
@@ -107,7 +111,7 @@ def harness(policy: Any, suite: str, entries: list[dict[str, Any]], workers: int
     with tempfile.TemporaryDirectory(prefix="mindvla-bench-") as d:
         t0 = time.perf_counter()
         recs = run_plan(timed, suite, entries, d, plan_hash=plan_hash(entries), workers=workers,
-                        image_size=image_size, progress=False)
+                        image_size=image_size, progress=False, skip_unread_frames=skip_unread_frames)
         wall = time.perf_counter() - t0
     order = {(e.get("task"), e.get("episode")): i for i, e in enumerate(entries)}
     results = sorted(((r.get("task"), r.get("episode"), bool(r["success"]), int(r["steps"])) for r in recs),
@@ -121,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", nargs="+", help="default: drawer-close and button-press-topdown on metaworld "
                     "(short expert episodes), else the suite's first two tasks")
     ap.add_argument("--episodes", type=int, default=3, help="episodes per task")
+    ap.add_argument("--max-steps", type=int, help="step cap per episode (default: the protocol's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--run", help="run directory (default: the suite's scripted expert)")
@@ -136,11 +141,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.tasks:
         args.tasks = (["drawer-close-v3", "button-press-topdown-v3"] if args.suite.startswith("metaworld")
                       else task_names(args.suite)[:2])
-    entries = build_plan(args.suite, tasks=args.tasks, rollouts_per_task=args.episodes)
+    entries = build_plan(args.suite, tasks=args.tasks, rollouts_per_task=args.episodes, max_steps=args.max_steps)
     policy = make_policy(run=args.run, policy=None if args.run else "expert")
     serial_policy = Timed(policy)
     s = serial_loop(serial_policy, args.suite, entries, args.image_size)
     h = harness(policy, args.suite, entries, args.workers, args.image_size)
+    # a learned policy reads one frame per chunk (one-step history): the same harness rendering every frame
+    h_all = harness(policy, args.suite, entries, args.workers, args.image_size, skip_unread_frames=False) \
+        if args.run else None
     def figures(r: dict[str, Any]) -> dict[str, Any]:
         return {"wall_s": round(r["wall_s"], 2), "steps": r["steps"],
                 "steps_per_s": round(r["steps"] / r["wall_s"], 1),
@@ -155,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         "wall_ratio": round(s["wall_s"] / h["wall_s"], 2),
         "same_outcomes": s["results"] == h["results"],
     }
+    if h_all is not None:
+        out["harness_every_frame"] = figures(h_all)
+        out["frame_skip_speedup"] = round((h["steps"] / h["wall_s"]) / (h_all["steps"] / h_all["wall_s"]), 2)
+        out["frame_skip_same_outcomes"] = h["results"] == h_all["results"]
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -165,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"policy {100 * r['policy_share']:.1f}%")
         print(f"  speed-up {out['speedup']:.2f}x per step ({out['wall_ratio']:.2f}x wall); "
               f"same outcomes: {out['same_outcomes']}")
+        if h_all is not None:
+            r = out["harness_every_frame"]
+            print(f"  harness rendering every frame {r['wall_s']:.2f} s, {r['steps_per_s']:.1f} steps/s: skipping "
+                  f"unread frames {out['frame_skip_speedup']:.2f}x; same outcomes: {out['frame_skip_same_outcomes']}")
     return 0
 
 
