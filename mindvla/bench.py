@@ -273,8 +273,9 @@ def _command(scale: Scale, out: Path, work: Path, seed: int) -> str:
 
 def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sha: str,
                   labels: dict[str, str]) -> Path:
-    """Copy each policy's ``episodes.jsonl`` to ``out/episodes/<key>.jsonl.gz`` (reproducible gzip) and write
-    ``out/manifest.json``: the command, git SHAs, each policy's label, checkpoint hash and training SHA."""
+    """Copy each policy's ``episodes.jsonl`` to ``out/episodes/<key>.jsonl.gz`` (reproducible gzip) and its
+    ``heldout.json`` to ``out/heldout/<key>.json``, and write ``out/manifest.json``: the command, git SHAs,
+    each policy's label, checkpoint hash and training SHA."""
     import gzip
 
     from mindvla.runs import atomic_write_bytes
@@ -287,7 +288,12 @@ def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sh
         atomic_write_bytes(out / rel, gzip.compress(raw, mtime=0))
         run_meta = eval_dir.parent.parent / "meta.json"
         recs = [json.loads(line) for line in raw.decode().splitlines() if line.strip()]
-        policies[key] = {"label": labels.get(key, key), "episodes": rel, "n_episodes": len(recs),
+        held = None
+        if (eval_dir / "heldout.json").exists():  # the evidence that no planned start was a training start
+            held = f"heldout/{key}.json"
+            (out / "heldout").mkdir(exist_ok=True)
+            atomic_write_bytes(out / held, (eval_dir / "heldout.json").read_bytes())
+        policies[key] = {"label": labels.get(key, key), "episodes": rel, "n_episodes": len(recs), "heldout": held,
                          "checkpoint_hashes": sorted({str(r.get("checkpoint_hash")) for r in recs}),
                          "plan_hashes": sorted({str(r.get("plan_hash")) for r in recs}),
                          "trained_at_git_sha": json.loads(run_meta.read_text()).get("git_sha")

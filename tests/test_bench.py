@@ -81,6 +81,7 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tm
     assert set(manifest["policies"]) == {"replay", "A0", "A6"} and manifest["command"].startswith("mindvla bench")
     trained = [p for k, p in manifest["policies"].items() if k != "replay"]
     assert all(p["n_episodes"] == 1 and p["trained_at_git_sha"] for p in trained)
+    assert all(json.loads((out / p["heldout"]).read_text())["overlaps"] == 0 for p in trained)
     for name, text in bench.quick_tables(out).items():
         assert (out / name).read_text() == text
     assert "A6 (tiny, 2 steps) vs A0 (tiny, 2 steps)" in (out / "paired.md").read_text()
