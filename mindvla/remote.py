@@ -166,12 +166,16 @@ class PolicyServer:
         self._stop: asyncio.Event | None = None
         self._wake: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        from mindvla.evaluation.heldout import training_render
+
         m = policy.config.model
+        trained = training_render(policy.run_dir) or {}
         self.metadata = {
             "server": "mindvla", "protocol": "openpi-websocket", "checkpoint_hash": policy.checkpoint_hash,
             "run": Path(policy.run_dir).name, "action_dim": int(policy.action_dim),
             "state_dim": int(policy.state_dim), "action_horizon": int(policy.model.action_head.chunk),
             "image_orientation": images, "model_image_size": int(m.image_size), "history": int(m.history),
+            "image_size": trained.get("image_size"),  # the training demos' render size: render at it
             "row_invariant": bool(policy.row_invariant), "keys": [*IMAGE_KEYS, STATE_KEY, PROMPT_KEY],
         }
 
@@ -320,6 +324,7 @@ class RemotePolicy:
         meta = self.metadata
         self.action_dim = meta.get("action_dim")
         self.state_dim = meta.get("state_dim")
+        self.image_size = meta.get("image_size")  # evaluation renders at it unless --image-size says otherwise
         self.images = meta.get("image_orientation", "libero")  # openpi's LIBERO servers expect that
         digest = hashlib.sha256(json.dumps(meta, sort_keys=True, default=str).encode()).hexdigest()[:12]
         self.checkpoint_hash = f"remote-{meta.get('checkpoint_hash', digest)}"

@@ -51,7 +51,7 @@ def test_metadata_health_and_one_request(server: PolicyServer) -> None:
     with connect(_url(server)) as ws:
         meta = unpackb(ws.recv(timeout=30))
         assert meta["server"] == "mindvla" and meta["action_dim"] == 7 and meta["state_dim"] == 8
-        assert meta["image_orientation"] == "upright"
+        assert meta["image_orientation"] == "upright" and "image_size" in meta  # (these demos record none)
         ws.send(packb(_request(size=64)))  # any image size: the policy resizes
         reply = unpackb(ws.recv(timeout=60))
     actions = reply["actions"]
@@ -138,8 +138,8 @@ def test_remote_evaluation_matches_in_process(tmp_path: Path) -> None:
         local = run_plan(load_policy(run), "metaworld_mt10", plan, tmp_path / "local", plan_hash=P.plan_hash(plan),
                          workers=0, progress=False)
         cmd = [sys.executable, "-m", "mindvla_cli", "eval", "--policy", f"ws://127.0.0.1:{srv.port}", "--suite",
-               "metaworld_mt10", "--tasks", *tasks, "--rollouts-per-task", "2", "--max-steps", "9", "--image-size",
-               "32", "--workers", "2", "--no-progress", "--out", str(tmp_path / "remote")]
+               "metaworld_mt10", "--tasks", *tasks, "--rollouts-per-task", "2", "--max-steps", "9",
+               "--workers", "2", "--no-progress", "--out", str(tmp_path / "remote")]  # renders at the server's 32
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-2000:]
     finally:

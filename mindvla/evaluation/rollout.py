@@ -617,7 +617,7 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
     out_dir = Path(out_dir)
     full_plan = full_plan if full_plan is not None else entries
     run_dir = getattr(policy, "run_dir", None)
-    image_size = resolve_image_size(run_dir, image_size)
+    image_size = resolve_image_size(run_dir, image_size, default=getattr(policy, "image_size", None) or 128)
     render = training_render(run_dir) if run_dir is not None else None
     held = check_held_out(run_dir, full_plan, allow_train_init_states) if run_dir is not None else None
     out_dir.mkdir(parents=True, exist_ok=True)
