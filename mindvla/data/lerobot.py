@@ -76,23 +76,53 @@ def _check_orientation(images: str) -> None:
 # ---------------------------------------------------------------- video (PyAV)
 
 
-def write_video(path: Path, frames: np.ndarray, fps: int, codec: str = "libx264", crf: int = 10) -> None:
-    """[N, H, W, 3] uint8 frames -> one MP4 (yuv444p keeps colour edges of small images; temporary name first)."""
-    import av
+class VideoWriter:
+    """Frames appended episode by episode to one MP4 (temporary name until ``close``); keeps per-channel
+    statistics in lerobot's form. yuv444p (libx264) keeps the colour edges of small images."""
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.mp4")
-    with av.open(str(tmp), "w") as out:
-        stream = out.add_stream(codec, rate=fps)
-        stream.width, stream.height = int(frames.shape[2]), int(frames.shape[1])
-        stream.pix_fmt = "yuv444p" if codec == "libx264" else "yuv420p"
-        stream.options = {"crf": str(crf), "g": "2"} if codec == "libx264" else {"g": "2"}
+    def __init__(self, path: Path, fps: int, codec: str = "libx264", crf: int = 10):
+        import av
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path, self.tmp = path, path.with_name(f".{path.name}.tmp.mp4")
+        self._out = av.open(str(self.tmp), "w")
+        self._stream = self._out.add_stream(codec, rate=fps)
+        self._stream.pix_fmt = "yuv444p" if codec == "libx264" else "yuv420p"
+        self._stream.options = {"crf": str(crf), "g": "2"} if codec == "libx264" else {"g": "2"}
+        self.n, self._sum, self._sq = 0, np.zeros(3), np.zeros(3)
+        self._min, self._max = np.full(3, np.inf), np.full(3, -np.inf)
+
+    def add(self, frames: np.ndarray) -> None:
+        import av
+
+        if self.n == 0:
+            self._stream.height, self._stream.width = int(frames.shape[1]), int(frames.shape[2])
         for f in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
-    tmp.replace(path)
+            for packet in self._stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+                self._out.mux(packet)
+        x = frames.reshape(-1, 3).astype(np.float64) / 255.0
+        self._sum += x.sum(0)
+        self._sq += (x * x).sum(0)
+        self._min, self._max = np.minimum(self._min, x.min(0)), np.maximum(self._max, x.max(0))
+        self.n += len(frames)
+
+    def stats(self) -> dict[str, Any]:
+        """lerobot's image statistics: per channel, shaped [3, 1, 1], in [0, 1]."""
+        px = self.n * self._stream.height * self._stream.width
+        mean = self._sum / px
+        std = np.sqrt(np.maximum(self._sq / px - mean ** 2, 0.0))
+        return {k: [[[float(v)]] for v in vals] for k, vals in (("mean", mean), ("std", std), ("min", self._min),
+                                                                ("max", self._max))} | {"count": [self.n]}
+
+    def close(self) -> None:
+        for packet in self._stream.encode():
+            self._out.mux(packet)
+        self._out.close()
+        self.tmp.replace(self.path)
+
+    def abort(self) -> None:
+        self._out.close()
+        self.tmp.unlink(missing_ok=True)
 
 
 def read_video(path: Path) -> np.ndarray:
@@ -141,12 +171,6 @@ def _stats(x: np.ndarray) -> dict[str, Any]:
             "max": x.max(0).tolist(), "count": [int(x.shape[0])]}
 
 
-def _image_stats(frames: np.ndarray) -> dict[str, Any]:
-    x = frames.reshape(-1, 3).astype(np.float64) / 255.0  # lerobot: per channel, [3, 1, 1], in [0, 1]
-    return {k: [[[v]] for v in vals] for k, vals in (("mean", x.mean(0)), ("std", x.std(0)), ("min", x.min(0)),
-                                                       ("max", x.max(0)))} | {"count": [int(frames.shape[0])]}
-
-
 # ---------------------------------------------------------------- export
 
 
@@ -167,7 +191,44 @@ def export_lerobot(demo_dir: str | Path, out: str | Path, images: str | None = N
     images = images or ("libero" if suite.startswith("libero") else "upright")
     _check_orientation(images)
     fps = fps or next((v for k, v in FPS.items() if suite.startswith(k)), 20)
-    frames: dict[str, list[np.ndarray]] = defaultdict(list)
+    videos = {lkey: VideoWriter(out / VIDEO_PATH.format(video_key=lkey, chunk_index=0, file_index=0), fps, codec)
+              for lkey in KEYS.values()}
+    try:
+        state_all, action_all, shape, n_eps, n_tasks = _export_episodes(files, images, fps, videos, out)
+    except BaseException:
+        for v in videos.values():
+            v.abort()
+        raise
+    stats = {STATE_KEY: _stats(state_all), ACTION_KEY: _stats(action_all)}
+    for lkey, v in videos.items():
+        v.close()
+        stats[lkey] = v.stats()
+    (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
+    video_info = {"video.codec": "h264" if codec == "libx264" else codec, "video.fps": fps,
+                  "video.pix_fmt": "yuv444p" if codec == "libx264" else "yuv420p", "video.is_depth_map": False,
+                  "video.channels": 3, "has_audio": False}
+    features: dict[str, Any] = {
+        lkey: {"dtype": "video", "shape": list(shape[lkey]), "names": ["height", "width", "channels"],
+               "info": {**video_info, "video.height": shape[lkey][0], "video.width": shape[lkey][1]}}
+        for lkey in KEYS.values()}
+    features |= {STATE_KEY: {"dtype": "float32", "shape": [state_all.shape[1]], "names": None},
+                 ACTION_KEY: {"dtype": "float32", "shape": [action_all.shape[1]], "names": None},
+                 "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+                 **{k: {"dtype": "int64", "shape": [1], "names": None}
+                    for k in ("frame_index", "episode_index", "index", "task_index")}}
+    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type or suite or "unknown",
+            "total_episodes": n_eps, "total_frames": int(state_all.shape[0]), "total_tasks": n_tasks,
+            "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": 100, "video_files_size_in_mb": 500,
+            "fps": fps, "splits": {"train": f"0:{n_eps}"}, "data_path": DATA_PATH, "video_path": VIDEO_PATH,
+            "features": features, "mindvla": {"images": images, "source": str(demo_dir), "suite": suite}}
+    (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))  # last: its presence marks a whole dataset
+    return out
+
+
+def _export_episodes(files: list[Path], images: str, fps: int, videos: dict[str, VideoWriter],
+                     out: Path) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[int, ...]], int, int]:
+    """Write every demo's frames to ``videos`` and the data, episodes and tasks parquet files; returns
+    (all states, all actions, image shape per camera key, episodes, tasks)."""
     states, actions, ep_rows, tasks = [], [], [], {}
     cols: dict[str, list[Any]] = defaultdict(list)
     cursor = 0
@@ -180,13 +241,19 @@ def export_lerobot(demo_dir: str | Path, out: str | Path, images: str | None = N
                 d = f.read(name, obs_keys=(*KEYS, "ee_states", "gripper_states"), extras=False)
                 T = len(d)
                 ep = len(ep_rows)
+                if ep == CHUNKS_SIZE:
+                    raise LeRobotError(f"{path}: more than {CHUNKS_SIZE} episodes; this writer puts them in one chunk")
                 for key, lkey in KEYS.items():
                     imgs = _to_store(d.obs[key], images)
                     if shape.setdefault(lkey, imgs.shape[1:]) != imgs.shape[1:]:
                         raise LeRobotError(f"{path}: data/{name}/obs/{key} is {list(imgs.shape[1:])}, earlier demos "
                                            f"{list(shape[lkey])}; a LeRobot video has one size")
-                    frames[lkey].append(imgs)
+                    videos[lkey].add(imgs)
                 state = d.state_vector()
+                if states and (state.shape[1], d.actions.shape[1]) != (states[0].shape[1], actions[0].shape[1]):
+                    raise LeRobotError(f"{path}: data/{name} has state / action dims {state.shape[1]} / "
+                                       f"{d.actions.shape[1]}, earlier demos {states[0].shape[1]} / "
+                                       f"{actions[0].shape[1]}")
                 states.append(state)
                 actions.append(np.asarray(d.actions, np.float32))
                 cols["timestamp"] += (np.arange(T) / fps).astype(np.float32).tolist()
@@ -204,43 +271,16 @@ def export_lerobot(demo_dir: str | Path, out: str | Path, images: str | None = N
                             f"videos/{lkey}/to_timestamp": (cursor + T) / fps}
                 ep_rows.append(row)
                 cursor += T
-    if len(ep_rows) > CHUNKS_SIZE:
-        raise LeRobotError(f"{demo_dir}: {len(ep_rows)} episodes; this writer puts at most {CHUNKS_SIZE} in one chunk")
     state_all, action_all = np.concatenate(states), np.concatenate(actions)
     data = {STATE_KEY: _vectors(state_all), ACTION_KEY: _vectors(action_all),
             "timestamp": np.asarray(cols["timestamp"], np.float32), **{k: np.asarray(cols[k], np.int64)
                                                                        for k in ("frame_index", "episode_index",
                                                                                  "index", "task_index")}}
     _write_parquet(out / DATA_PATH.format(chunk_index=0, file_index=0), data)
-    stats = {STATE_KEY: _stats(state_all), ACTION_KEY: _stats(action_all)}
-    for lkey, chunks in frames.items():
-        video = np.concatenate(chunks)
-        write_video(out / VIDEO_PATH.format(video_key=lkey, chunk_index=0, file_index=0), video, fps, codec)
-        stats[lkey] = _image_stats(video)
-    ep_cols = {k: [r[k] for r in ep_rows] for k in ep_rows[0]}
-    _write_parquet(out / EPISODES_PATH, ep_cols)
+    _write_parquet(out / EPISODES_PATH, {k: [r[k] for r in ep_rows] for k in ep_rows[0]})
     _write_parquet(out / "meta" / "tasks.parquet", {"task_index": np.arange(len(tasks), dtype=np.int64),
                                                     "task": list(tasks)}, pandas_index="task")
-    (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
-    video_info = {"video.codec": "h264" if codec == "libx264" else codec, "video.fps": fps,
-                  "video.pix_fmt": "yuv444p" if codec == "libx264" else "yuv420p", "video.is_depth_map": False,
-                  "video.channels": 3, "has_audio": False}
-    features: dict[str, Any] = {
-        lkey: {"dtype": "video", "shape": list(shape[lkey]), "names": ["height", "width", "channels"],
-               "info": {**video_info, "video.height": shape[lkey][0], "video.width": shape[lkey][1]}}
-        for lkey in KEYS.values()}
-    features |= {STATE_KEY: {"dtype": "float32", "shape": [state_all.shape[1]], "names": None},
-                 ACTION_KEY: {"dtype": "float32", "shape": [action_all.shape[1]], "names": None},
-                 "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-                 **{k: {"dtype": "int64", "shape": [1], "names": None}
-                    for k in ("frame_index", "episode_index", "index", "task_index")}}
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type or suite or "unknown",
-            "total_episodes": len(ep_rows), "total_frames": cursor, "total_tasks": len(tasks),
-            "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": 100, "video_files_size_in_mb": 500,
-            "fps": fps, "splits": {"train": f"0:{len(ep_rows)}"}, "data_path": DATA_PATH, "video_path": VIDEO_PATH,
-            "features": features, "mindvla": {"images": images, "source": str(demo_dir), "suite": suite}}
-    (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))
-    return out
+    return state_all, action_all, shape, len(ep_rows), len(tasks)
 
 
 # ---------------------------------------------------------------- import
@@ -274,12 +314,51 @@ def read_info(root: Path) -> dict[str, Any]:
     return info
 
 
+class _VideoCursor:
+    """Sequential frames of one MP4 (a whole dataset's video does not fit in memory): ``read(first, n)``."""
+
+    def __init__(self, path: Path):
+        if not path.exists():
+            raise LeRobotError(f"{path}: video file missing")
+        self.path, self.pos, self._open = path, 0, None
+
+    def _restart(self) -> None:
+        import av
+
+        self.close()
+        try:
+            self._open = av.open(str(self.path))
+        except (av.error.FFmpegError, ValueError) as e:
+            raise LeRobotError(f"{self.path}: not a readable video ({e})") from None
+        self._frames, self.pos = self._open.decode(video=0), 0
+
+    def read(self, first: int, n: int) -> np.ndarray:
+        if self._open is None or first < self.pos:
+            self._restart()
+        out = []
+        for frame in self._frames:
+            self.pos += 1
+            if self.pos - 1 >= first:
+                out.append(frame.to_ndarray(format="rgb24"))
+                if len(out) == n:
+                    break
+        if len(out) != n:
+            raise LeRobotError(f"{self.path}: {n} frames wanted from frame {first}, the video has {self.pos}")
+        return np.stack(out)
+
+    def close(self) -> None:
+        if self._open is not None:
+            self._open.close()
+            self._open = None
+
+
 def import_lerobot(root: str | Path, out: str | Path, images: str | None = None, gripper_dims: int | None = None,
                    suite: str = "") -> list[Path]:
     """A LeRobot v3 dataset as one mindvla HDF5 per task string in ``out`` (``<slug>.hdf5``); returns them.
 
-    ``observation.state`` is split into ``ee_states`` and its last ``gripper_dims`` columns as
-    ``gripper_states`` (default 2 for an 8-D state, LIBERO's layout, else 1)."""
+    Streams episode by episode (one data file and one decoder per camera open at a time), so a dataset of
+    any size imports in bounded memory. ``observation.state`` is split into ``ee_states`` and its last
+    ``gripper_dims`` columns as ``gripper_states`` (default 2 for an 8-D state, LIBERO's layout, else 1)."""
     root, out = Path(root), Path(out)
     info = read_info(root)
     images = images or info.get("mindvla", {}).get("images", "libero")
@@ -292,51 +371,58 @@ def import_lerobot(root: str | Path, out: str | Path, images: str | None = None,
     for p in ep_files:
         for k, v in _read_table(p).items():
             episodes[k] += v
-    data: dict[tuple[int, int], dict[str, list[Any]]] = {}
-    videos: dict[tuple[str, int, int], np.ndarray] = {}
-    by_task: dict[str, list[Demo]] = defaultdict(list)
-    for i, ep in enumerate(episodes["episode_index"]):
-        dkey = (int(episodes["data/chunk_index"][i]), int(episodes["data/file_index"][i]))
-        if dkey not in data:
-            data[dkey] = _read_table(root / info["data_path"].format(chunk_index=dkey[0], file_index=dkey[1]))
-        table = data[dkey]
-        rows = [j for j, e in enumerate(table["episode_index"]) if e == ep]
-        rows.sort(key=lambda j: table["frame_index"][j])
-        T = len(rows)
-        if T != int(episodes["length"][i]):
-            raise LeRobotError(f"{root}: episode {ep} has {T} data rows, meta/episodes says {episodes['length'][i]}")
-        state = np.asarray([table[STATE_KEY][j] for j in rows], np.float32)
-        action = np.asarray([table[ACTION_KEY][j] for j in rows], np.float32)
-        g = gripper_dims if gripper_dims is not None else (2 if state.shape[1] == 8 else 1)
-        split = state.shape[1] - g
-        obs: dict[str, np.ndarray] = {"ee_states": state[:, :split], "gripper_states": state[:, split:]}
-        for key, lkey in KEYS.items():
-            vkey = (lkey, int(episodes[f"videos/{lkey}/chunk_index"][i]), int(episodes[f"videos/{lkey}/file_index"][i]))
-            if vkey not in videos:
-                videos[vkey] = read_video(root / info["video_path"].format(video_key=lkey, chunk_index=vkey[1],
-                                                                           file_index=vkey[2]))
-            first = int(round(float(episodes[f"videos/{lkey}/from_timestamp"][i]) * fps))
-            clip = videos[vkey][first:first + T]
-            if len(clip) != T:
-                raise LeRobotError(f"{root}: episode {ep}: {lkey} video has {len(clip)} frames from frame {first}, "
-                                   f"its data {T}")
-            obs[key] = _from_store(clip, images)
-        tasks = episodes["tasks"][i]
-        task = tasks[0] if isinstance(tasks, list) else str(tasks)
-        by_task[task].append(Demo(name="", actions=action, obs=obs, states=np.zeros((T, 0)),
-                                  attrs={"init_stream": "lerobot", "lerobot_episode_index": int(ep)}))
-    written = []
-    slugs: dict[str, str] = {}
-    for task, demos in by_task.items():
-        slug = _slug(task)
-        if slug in slugs.values():
-            slug = f"{slug}_{len(slugs)}"
-        slugs[task] = slug
-        size = int(demos[0].obs["agentview_rgb"].shape[1])
-        env_args = {"suite": suite or "lerobot", "task": slug, "image_size": size, "source": "lerobot",
-                    "lerobot_dataset": str(root), "fps": fps}
-        with DemoWriter(out / f"{slug}.hdf5", language=task, env_args=env_args, problem_name=slug) as w:
-            for d in demos:
-                w.add(d)
-        written.append(out / f"{slug}.hdf5")
-    return written
+    size = int(info["features"][KEYS["agentview_rgb"]]["shape"][0])
+    order = sorted(range(len(episodes["episode_index"])),
+                   key=lambda i: (episodes["data/chunk_index"][i], episodes["data/file_index"][i],
+                                  episodes["dataset_from_index"][i]))
+    writers: dict[str, DemoWriter] = {}
+    cursors: dict[str, tuple[tuple[int, int], _VideoCursor]] = {}
+    data_key, table, rows_of = None, {}, {}
+    try:
+        for i in order:
+            ep = int(episodes["episode_index"][i])
+            dkey = (int(episodes["data/chunk_index"][i]), int(episodes["data/file_index"][i]))
+            if dkey != data_key:
+                data_key = dkey
+                table = _read_table(root / info["data_path"].format(chunk_index=dkey[0], file_index=dkey[1]))
+                rows_of = defaultdict(list)
+                for j, e in enumerate(table["episode_index"]):
+                    rows_of[int(e)].append(j)
+            rows = sorted(rows_of.get(ep, []), key=lambda j: table["frame_index"][j])
+            T = len(rows)
+            if T != int(episodes["length"][i]):
+                raise LeRobotError(f"{root}: episode {ep} has {T} data rows, meta/episodes says "
+                                   f"{episodes['length'][i]}")
+            state = np.asarray([table[STATE_KEY][j] for j in rows], np.float32)
+            action = np.asarray([table[ACTION_KEY][j] for j in rows], np.float32)
+            g = gripper_dims if gripper_dims is not None else (2 if state.shape[1] == 8 else 1)
+            split = state.shape[1] - g
+            obs: dict[str, np.ndarray] = {"ee_states": state[:, :split], "gripper_states": state[:, split:]}
+            for key, lkey in KEYS.items():
+                vkey = (int(episodes[f"videos/{lkey}/chunk_index"][i]), int(episodes[f"videos/{lkey}/file_index"][i]))
+                if lkey not in cursors or cursors[lkey][0] != vkey:
+                    if lkey in cursors:
+                        cursors[lkey][1].close()
+                    cursors[lkey] = (vkey, _VideoCursor(root / info["video_path"].format(
+                        video_key=lkey, chunk_index=vkey[0], file_index=vkey[1])))
+                first = int(round(float(episodes[f"videos/{lkey}/from_timestamp"][i]) * fps))
+                obs[key] = _from_store(cursors[lkey][1].read(first, T), images)
+            tasks = episodes["tasks"][i]
+            task = tasks[0] if isinstance(tasks, list) else str(tasks)
+            if task not in writers:
+                slug = _slug(task)
+                if any(w.path.stem == slug for w in writers.values()):
+                    slug = f"{slug}_{len(writers)}"
+                env_args = {"suite": suite or "lerobot", "task": slug, "image_size": size, "source": "lerobot",
+                            "lerobot_dataset": str(root), "fps": fps}
+                writers[task] = DemoWriter(out / f"{slug}.hdf5", language=task, env_args=env_args, problem_name=slug)
+            writers[task].add(Demo(name="", actions=action, obs=obs, states=np.zeros((T, 0)),
+                                   attrs={"init_stream": "lerobot", "lerobot_episode_index": ep}))
+    except BaseException:
+        for w in writers.values():
+            w.abort()
+        raise
+    finally:
+        for _, c in cursors.values():
+            c.close()
+    return [w.close() for w in writers.values()]
