@@ -80,6 +80,7 @@ class GridSpec:
     max_steps: int | None = None  # step cap of every episode (None: the protocol's)
     seed: int = 0  # evaluation plan seed
     image_size: int | None = None  # rendered camera size in evaluation (None: the training demos' size)
+    init_stream: str = "benchmark"  # where episodes start: the benchmark's init states, or "validation" placements
 
     def same_grid(self) -> dict[str, Any]:
         """The fields a resumed grid must share (everything but the variant list)."""
@@ -126,8 +127,8 @@ def run_dir_for(out: str | Path, suite: str, variant: str, n_suites: int) -> Pat
     return base / variant if n_suites == 1 else base / suite / variant
 
 
-def eval_dir_for(run_dir: Path, suite: str) -> Path:
-    return run_dir / "eval" / suite
+def eval_dir_for(run_dir: Path, suite: str, init_stream: str = "benchmark") -> Path:
+    return run_dir / "eval" / (suite + ("-validation" if init_stream == "validation" else ""))
 
 
 def _suite_dir(root: str | Path, suite: str, n_suites: int, what: str) -> Path:
@@ -195,7 +196,8 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
     from mindvla.evaluation.protocols import build_plan
 
     return build_plan(suite, tasks=spec.tasks, protocol=spec.protocol, rollouts_per_task=spec.rollouts_per_task,
-                      chains=spec.chains if suite == "chains" else None, seed=spec.seed, max_steps=spec.max_steps)
+                      chains=spec.chains if suite == "chains" else None, seed=spec.seed, max_steps=spec.max_steps,
+                      init_stream=spec.init_stream)
 
 
 def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
@@ -204,7 +206,7 @@ def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers
     from mindvla.evaluation import protocols
     from mindvla.evaluation.rollout import make_policy, run_plan
 
-    out_dir = eval_dir_for(run_dir, suite)
+    out_dir = eval_dir_for(run_dir, suite, plan[0].get("init_stream", "benchmark") if plan else "benchmark")
     policy = make_policy(run=str(run_dir), device=device or ("cuda" if _cuda() else "cpu"))
     run_plan(policy, suite, plan, out_dir, plan_hash=protocols.plan_hash(plan), full_plan=plan, workers=workers,
              image_size=image_size,
@@ -304,7 +306,7 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
                  init: str | Path | None = None, tasks: Sequence[str] | None = None, protocol: str = "dreamvla",
                  rollouts_per_task: int | None = None, chains: int | None = None, seed: int = 0,
                  jobs: int = 1, workers: int = 1, image_size: int | None = None,
-                 max_steps: int | None = None) -> dict[str, Path]:
+                 max_steps: int | None = None, init_stream: str = "benchmark") -> dict[str, Path]:
     """Train and evaluate every (suite, variant) not yet done, then write the ablation tables.
 
     Returns ``{"csv": ..., "md": ..., "paired": ...}``.
@@ -323,7 +325,7 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
                     init=None if init is None else str(Path(init).resolve()),
                     tasks=list(tasks) if tasks else None, protocol=protocol,
                     rollouts_per_task=rollouts_per_task, chains=chains, max_steps=max_steps, seed=seed,
-                    image_size=image_size)
+                    image_size=image_size, init_stream=init_stream)
     for v in spec.variants:  # every config must build before anything runs
         variant_config(v, spec.preset, spec.overrides)
     spec = _load_or_write_grid(out, spec)
@@ -426,7 +428,7 @@ def load_cell_episodes(out: Path, spec: GridSpec, suite: str, variant: str) -> d
     from mindvla.evaluation.protocols import entry_key, entry_signature
     from mindvla.evaluation.rollout import read_episodes
 
-    d = eval_dir_for(run_dir_for(out, suite, variant, len(spec.suites)), suite)
+    d = eval_dir_for(run_dir_for(out, suite, variant, len(spec.suites)), suite, spec.init_stream)
     if not d.exists():
         return {}
     plan_path = out / f"plan_{suite}.jsonl"

@@ -46,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ev.add_argument("--workers", type=int, default=1, help="simulator worker processes per evaluation")
     ev.add_argument("--image-size", type=int, help="rendered image size (square; default: the training demos')")
     ev.add_argument("--seed", type=int, default=0, help="evaluation plan seed")
+    ev.add_argument("--init-stream", choices=["benchmark", "validation"], default="benchmark",
+                    help="evaluate on the benchmark's init states (default) or on validation placements")
     p.add_argument("--table-only", action="store_true", help="only rebuild the tables from finished episodes")
 
 
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         suites, parse_variants(args.variants), args.demos, args.out, supervision=args.supervision,
         preset=args.preset, overrides=args.overrides, init=args.init, tasks=args.tasks, protocol=args.protocol,
         rollouts_per_task=args.rollouts_per_task, chains=args.chains, max_steps=args.max_steps, seed=args.seed,
-        jobs=args.jobs, workers=args.workers, image_size=args.image_size)
+        jobs=args.jobs, workers=args.workers, image_size=args.image_size, init_stream=args.init_stream)
     sys.stdout.write(paths["md"].read_text())
     print(f"tables: {paths['csv']}, {paths['md']}, {paths['paired']}", file=sys.stderr)
     return 0

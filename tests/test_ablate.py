@@ -276,3 +276,13 @@ def test_init_checkpoint_is_where_every_variant_starts(demo_dir, sup_dir, test_o
     a, _, _ = load_checkpoint(latest_checkpoint(tmp_path / "init_run"))
     b, _, _ = load_checkpoint(latest_checkpoint(tmp_path / "A6"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_validation_grid_plans_and_files_apart_from_the_benchmark(tmp_path):
+    spec = ablate.GridSpec(suites=["metaworld_mt10"], variants=["A0"], tasks=["reach-v3"], rollouts_per_task=3,
+                           init_stream="validation")
+    plan = ablate.plan_for(spec, "metaworld_mt10")
+    assert [e["init_stream"] for e in plan] == ["validation"] * 3
+    run = tmp_path / "runs" / "A0"
+    assert ablate.eval_dir_for(run, "metaworld_mt10", "validation") == run / "eval" / "metaworld_mt10-validation"
+    assert ablate.eval_dir_for(run, "metaworld_mt10") == run / "eval" / "metaworld_mt10"
