@@ -232,6 +232,14 @@ def _teachers(sup: Path) -> dict[str, str]:
         return {}
 
 
+def _teacher_label(slot: str, name: str) -> str:
+    """``vggt = `default:...` (embedded stand-in, not VGGT weights)``: what produced the features, plainly."""
+    if name.startswith("default:"):
+        real = {"vggt": "VGGT", "vae": "SD-VAE"}.get(slot, slot)
+        return f"{slot} = `{name}` (embedded geometric stand-in, not {real} weights)"
+    return f"{slot} = `{name}`"
+
+
 def _trained_at(out: Path) -> list[str]:
     """The README line naming the git SHA each shipped policy was trained at (none without a manifest)."""
     if not (out / MANIFEST).exists():
@@ -252,7 +260,7 @@ def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[st
         *_trained_at(out),
         f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
         f"- versions: {', '.join(f'{k} {v}' for k, v in package_versions().items() if v)}",
-        f"- teachers: {', '.join(f'{k} = `{v}`' for k, v in teachers.items()) or 'unknown'}",
+        f"- teachers: {', '.join(_teacher_label(k, v) for k, v in teachers.items()) or 'unknown'}",
         f"- wall time: {wall / 60:.1f} min in all; per stage: "
         + ", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items()),
         f"- scale: {json.dumps(asdict(scale))}", "",
