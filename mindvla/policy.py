@@ -97,8 +97,10 @@ class Policy:
 
     def reset_env(self, i: int, seed: int | None = None) -> None:
         """Start a new episode in environment ``i`` only; ``seed`` reseeds its sampler."""
-        gen = self.slots[i].gen if seed is None else torch.Generator().manual_seed(int(seed))
-        self.slots[i] = Slot(hist=deque(maxlen=self.config.model.history), gen=gen)
+        if seed is not None:
+            self.slots[i] = self.new_slot(seed)
+        else:
+            self.slots[i] = Slot(hist=deque(maxlen=self.config.model.history), gen=self.slots[i].gen)
 
     def _text(self, language: str) -> tuple[torch.Tensor, torch.Tensor]:
         if language not in self._text_cache:

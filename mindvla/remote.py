@@ -41,11 +41,11 @@ from urllib.parse import parse_qs, urlparse
 import msgpack
 import numpy as np
 
+from mindvla.data.lerobot import ORIENTATIONS, mirror  # the LIBERO ports' image orientation, one definition
 from mindvla.errors import UsageError, UserError
 
 IMAGE_KEYS = {"observation/image": "agentview_rgb", "observation/wrist_image": "eye_in_hand_rgb"}
 STATE_KEY, PROMPT_KEY = "observation/state", "prompt"
-ORIENTATIONS = ("libero", "upright")
 
 
 class RequestError(UserError):
@@ -94,11 +94,6 @@ def packb(obj: Any) -> bytes:
 
 def unpackb(data: bytes) -> Any:
     return msgpack.unpackb(data, object_hook=_unpack_hook, raw=False, strict_map_key=False)
-
-
-def mirror(image: np.ndarray) -> np.ndarray:
-    """upright <-> "libero" orientation (a left-right mirror; its own inverse)."""
-    return np.ascontiguousarray(image[:, ::-1])
 
 
 # ---------------------------------------------------------------- server

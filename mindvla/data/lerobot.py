@@ -60,9 +60,14 @@ class LeRobotError(UserError):
     """A dataset folder that is not a readable LeRobot v3 dataset; one line naming the file."""
 
 
+def mirror(images: np.ndarray) -> np.ndarray:
+    """upright <-> "libero" orientation: a left-right mirror (its own inverse) of [..., H, W, 3] images."""
+    return np.ascontiguousarray(images[..., ::-1, :])
+
+
 def _to_store(images: np.ndarray, orientation: str) -> np.ndarray:
     """Upright [T, H, W, 3] -> the stored orientation (a left-right mirror for "libero")."""
-    return np.ascontiguousarray(images[:, :, ::-1]) if orientation == "libero" else images
+    return mirror(images) if orientation == "libero" else images
 
 
 _from_store = _to_store  # the mirror is its own inverse

@@ -143,6 +143,7 @@ def check_held_out(run_dir: str | Path, plan: list[dict[str, Any]], allow: bool 
         raise HeldOutError(f"{f}: data/{n} records no first simulator state (init_fingerprint or states); "
                            f"cannot show the plan is held out (--allow-train-init-states skips this check)")
     first_overlap = None
+    with_fp = [(f, n, fp) for f, n, fp, _ in demos if fp is not None]
     for (suite, task, stream), indices in _plan_starts(plan).items():
         record["plan_starts"] += len(indices)
         legacy = stream == "benchmark"  # legacy demos started on benchmark init states
@@ -151,7 +152,6 @@ def check_held_out(run_dir: str | Path, plan: list[dict[str, Any]], allow: bool 
         for f, n, i in legacy_hits:
             record["overlaps"] += 1
             first_overlap = first_overlap or f"{f}: data/{n} was recorded on {suite}/{task} init state {i}"
-        with_fp = [(f, n, fp) for f, n, fp, _ in demos if fp is not None]
         if not with_fp:
             continue
         plan_fp = init_fingerprints(suite, task, indices, VALIDATION_STREAM if stream == "validation" else None)
