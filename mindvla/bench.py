@@ -2,7 +2,7 @@
 
     mindvla bench --scale quick --out results/quick               # CPU, embedded teachers: results/quick/seed0
     mindvla bench --scale quick --seeds 0,1,2 --out results/quick # three seeds (seed 0 resumed) + seeds.md
-    mindvla bench --scale paper --out results/paper --demos-root /data/libero   # many GPUs (see README)
+    mindvla bench --scale paper --out results/paper --demos-root /data/libero   # many GPUs (docs/paper_scale.md)
 
 ``quick`` records scripted metaworld demos from the demo stream of fresh placements (never an evaluation
 init state), builds their supervision with the embedded teacher defaults, trains the tiny Mind-VLA (A6)

@@ -63,6 +63,7 @@ def test_format_prints_one_line_per_check_and_fixes_only_for_failures():
     assert text[2].strip() == "fix: do this"
 
 
+@pytest.mark.slow
 def test_cli_without_gl_prints_the_screen_and_exits_by_the_checks():
     env = {**os.environ}
     for var in doctor.TEACHER_ENV.values():

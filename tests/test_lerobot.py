@@ -76,6 +76,7 @@ def test_round_trip_is_exact_up_to_the_codec(exported: tuple[Path, Path], tmp_pa
     assert np.abs(stored[:, :, ::-1] - first).mean() < 0.5 * np.abs(stored - first).mean()
 
 
+@pytest.mark.slow
 def test_cli_round_trip_train_and_errors(exported: tuple[Path, Path], tmp_path: Path) -> None:
     _, ds = exported
     cli = [sys.executable, "-m", "mindvla_cli"]

@@ -87,6 +87,7 @@ def test_resume_equals_uninterrupted_bitwise(tmp_path, demo_dir, sup_dir):
     assert state["data"]["samples_seen"] == 20 * 8 and len(state["rng"]["numpy"][1]) == 624
 
 
+@pytest.mark.slow
 def test_weight_average_is_what_checkpoints_hold_and_resumes_bitwise(tmp_path, demo_dir, sup_dir):
     from safetensors.torch import load_file
 
@@ -134,6 +135,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_gloo_ddp(tmp_path, demo_dir):
     run = tmp_path / "ddp"
     sets = [a for o in TEST_OVERRIDES + ["train.steps=3", "train.batch_size=4"] for a in ("--set", o)]
