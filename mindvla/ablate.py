@@ -45,6 +45,7 @@ from typing import Any
 
 from mindvla import config as C
 from mindvla.errors import UsageError, UserError
+from mindvla.evaluation.tables import mcnemar_exact, wilson
 from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint, read_json, spawn_pool
 
 # The paired comparisons of the seed's §IV-C: (variant, reference).
@@ -394,22 +395,6 @@ def _write_plan(path: Path, plan: list[dict[str, Any]]) -> None:
     atomic_write_text(path, text)
 
 
-# ---------------------------------------------------------------- statistics (reused from the eval tables)
-
-
-def _wilson(k: int, n: int) -> tuple[float, float]:
-    from mindvla.evaluation import tables
-
-    lo, hi = tables.wilson(k, n)
-    return float(lo), float(hi)
-
-
-def _mcnemar(b: int, c: int) -> float:
-    from mindvla.evaluation import tables
-
-    return float(tables.mcnemar_exact(b, c))
-
-
 def _episode_success(rec: dict[str, Any]) -> bool:
     if rec.get("suite") == "chains":
         n = len(rec.get("subtasks") or []) or 5
@@ -468,7 +453,7 @@ def cell_stats(recs: Sequence[dict[str, Any]], suite: str) -> Cell | None:
         sd = math.sqrt(sum((c - mean) ** 2 for c in comp) / (n - 1)) if n > 1 else 0.0
         h = 1.96 * sd / math.sqrt(n)
         return Cell(n, k, mean, mean - h, mean + h)
-    lo, hi = _wilson(k, n)
+    lo, hi = wilson(k, n)
     return Cell(n, k, k / n, lo, hi)
 
 
@@ -521,7 +506,7 @@ def paired_tests(out: Path, spec: GridSpec, pairs: Sequence[tuple[str, str]] | N
                 "only_b": only_b, "neither": neither,
                 "rate_a": (both + only_a) / n if n else float("nan"),
                 "rate_b": (both + only_b) / n if n else float("nan"),
-                "p_mcnemar": _mcnemar(only_a, only_b) if n else float("nan"),
+                "p_mcnemar": mcnemar_exact(only_a, only_b) if n else float("nan"),
             })
     return results
 

@@ -17,10 +17,11 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
+
+from scipy import stats
 
 from mindvla.errors import UsageError, UserError
 from mindvla.evaluation.protocols import SUITE_LABELS, entry_key, entry_signature
@@ -38,23 +39,19 @@ class TableError(UserError):
 
 
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval for k successes in n trials; (0, 1) when n = 0."""
+    """Wilson score interval for k successes in n trials (``scipy.stats``); (0, 1) when n = 0."""
     if n == 0:
         return 0.0, 1.0
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    conf = 2 * stats.norm.cdf(z) - 1
+    ci = stats.binomtest(k, n).proportion_ci(confidence_level=conf, method="wilson")
+    return max(0.0, float(ci.low)), min(1.0, float(ci.high))
 
 
 def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value for b and c discordant pairs (binomial test at 1/2)."""
-    n = b + c
-    if n == 0:
+    """Two-sided exact McNemar p-value for b and c discordant pairs: a binomial test at 1/2 (``scipy.stats``)."""
+    if b + c == 0:
         return 1.0
-    tail = sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2**n
-    return min(1.0, 2 * tail)
+    return float(stats.binomtest(b, b + c, 0.5).pvalue)
 
 
 def rate(k: int, n: int) -> dict[str, Any]:
