@@ -43,6 +43,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import psutil
+
 from mindvla import config as C
 from mindvla.errors import UsageError, UserError
 from mindvla.evaluation.tables import mcnemar_exact, wilson
@@ -259,13 +261,7 @@ def _available_memory() -> int | None:
             return int(torch.cuda.mem_get_info()[0])
     except Exception:  # noqa: BLE001 - no usable GPU: fall back to host memory
         pass
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        return None
-    return None
+    return int(psutil.virtual_memory().available)
 
 
 def job_memory(cfg: C.Config, demos: Path) -> int:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 POS_SCALE = 0.05  # metres per unit OSC position action (controller output_max)
 ROT_SCALE = 0.5  # radians per unit OSC rotation action
@@ -45,16 +46,7 @@ def _rz(theta: float) -> np.ndarray:
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
     """Axis-angle vector of rotation matrix R."""
-    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    ang = np.arccos(cos)
-    if ang < 1e-6:
-        return np.zeros(3)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    n = np.linalg.norm(v)
-    if n < 1e-9:  # angle ~ pi
-        w, V = np.linalg.eigh((R + np.eye(3)) / 2)
-        return V[:, -1] * ang
-    return v / n * ang
+    return Rotation.from_matrix(R).as_rotvec()
 
 
 def _proj_max(lo: np.ndarray, hi: np.ndarray, u: np.ndarray) -> float:
