@@ -56,28 +56,22 @@ class Timed:
 
 def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_size: int) -> dict[str, Any]:
     """One env rebuilt per episode, one policy call per step (batch 1)."""
-    from mindvla.evaluation.protocols import goal_of
-    from mindvla.evaluation.rollout import _noop
-    from mindvla.sims import make_env, make_expert
+    from mindvla.sims.chains import GoalView, goal_of
+    from mindvla.sims.suites import get_suite
+
+    spec = get_suite(suite)
 
     needs_expert = getattr(policy, "needs_expert", False)
     policy_s, steps, results = 0.0, 0, []
     t0 = time.perf_counter()
     for e in entries:
-        if suite == "chains":
-            from mindvla.sims.libero import CHAIN_SCENE_TASK
-
-            env = make_env("libero_goal", CHAIN_SCENE_TASK, image_size=image_size)
-        else:
-            env = make_env(suite, e["task"], image_size=image_size, occlusion=e.get("occlusion"))
+        env = spec.make_env(e.get("task"), image_size=image_size, occlusion=e.get("occlusion"))
         obs = env.reset(e["init_state"], e["seed"])
         for _ in range(e["wait_steps"]):
-            obs, *_ = env.step(_noop(env.action_dim))
+            obs, *_ = env.step(spec.noop_action())
         expert = None
         if needs_expert:  # seeded from the plan entry, as in the harness
-            from mindvla.evaluation.rollout import _GoalView
-
-            expert = make_expert(_GoalView(env, goal_of(e["subtasks"][0])) if suite == "chains" else env)
+            expert = spec.make_expert(GoalView(env, goal_of(e["subtasks"][0])) if spec.chained else env)
             expert.reset(obs, seed=int(e["seed"]))
         policy.reset(1)
         ok, t = False, 0
@@ -92,7 +86,7 @@ def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_si
             obs, _, ok, info = env.step(a)
             t += 1
             steps += 1
-            if suite == "chains":  # serial chains: first subtask only is enough for a throughput figure
+            if spec.chained:  # serial chains: first subtask only is enough for a throughput figure
                 ok = env.check_predicates(goal_of(e["subtasks"][sub]))
             if ok:
                 break
@@ -137,9 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from mindvla.evaluation.protocols import build_plan, task_names
     from mindvla.evaluation.rollout import make_policy
+    from mindvla.sims.suites import get_suite
 
     if not args.tasks:
-        args.tasks = (["drawer-close-v3", "button-press-topdown-v3"] if args.suite.startswith("metaworld")
+        args.tasks = (["drawer-close-v3", "button-press-topdown-v3"] if get_suite(args.suite).simulator == "metaworld"
                       else task_names(args.suite)[:2])
     entries = build_plan(args.suite, tasks=args.tasks, rollouts_per_task=args.episodes, max_steps=args.max_steps)
     policy = make_policy(run=args.run, policy=None if args.run else "expert")

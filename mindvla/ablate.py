@@ -49,6 +49,7 @@ from mindvla import config as C
 from mindvla.errors import UsageError, UserError
 from mindvla.evaluation.tables import mcnemar_exact, wilson
 from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint, read_json, spawn_pool
+from mindvla.sims.suites import SUITES
 
 # The paired comparisons of the seed's §IV-C: (variant, reference).
 PAIRS: tuple[tuple[str, str], ...] = (("A3", "A2"), ("A5", "A4"), ("A6", "A5"))
@@ -199,7 +200,7 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
     from mindvla.evaluation.protocols import build_plan
 
     return build_plan(suite, tasks=spec.tasks, protocol=spec.protocol, rollouts_per_task=spec.rollouts_per_task,
-                      chains=spec.chains if suite == "chains" else None, seed=spec.seed, max_steps=spec.max_steps,
+                      chains=spec.chains if _chained(suite) else None, seed=spec.seed, max_steps=spec.max_steps,
                       init_stream=spec.init_stream)
 
 
@@ -391,8 +392,13 @@ def _write_plan(path: Path, plan: list[dict[str, Any]]) -> None:
     atomic_write_text(path, text)
 
 
+def _chained(suite: str) -> bool:
+    """Whether ``suite`` is a registered chained suite (cells may also be "pooled" / "avg")."""
+    return suite in SUITES and SUITES[suite].chained
+
+
 def _episode_success(rec: dict[str, Any]) -> bool:
-    if rec.get("suite") == "chains":
+    if _chained(rec.get("suite", "")):
         n = len(rec.get("subtasks") or []) or 5
         return int(rec.get("completed", 0)) >= n
     return bool(rec["success"])
@@ -443,7 +449,7 @@ def cell_stats(recs: Sequence[dict[str, Any]], suite: str) -> Cell | None:
     if not n:
         return None
     k = sum(_episode_success(r) for r in recs)
-    if suite == "chains":
+    if _chained(suite):
         comp = [int(r.get("completed", 0)) for r in recs]
         mean = sum(comp) / n
         sd = math.sqrt(sum((c - mean) ** 2 for c in comp) / (n - 1)) if n > 1 else 0.0
@@ -465,7 +471,7 @@ def ablation_rows(out: Path, spec: GridSpec) -> list[dict[str, Any]]:
         for s in spec.suites:
             recs = list(load_cell_episodes(out, spec, s, v).values())
             row["suites"][s] = cell_stats(recs, s)
-            if s != "chains":
+            if not _chained(s):
                 pooled.extend(recs)
         row["avg"] = cell_stats(pooled, "pooled")
         rows.append(row)
@@ -510,7 +516,7 @@ def paired_tests(out: Path, spec: GridSpec, pairs: Sequence[tuple[str, str]] | N
 def _fmt_cell(c: Cell | None, suite: str, show_n: bool) -> str:
     if c is None:
         return "—"
-    if suite == "chains":
+    if _chained(suite):
         text = f"{c.rate:.2f} [{c.lo:.2f}, {c.hi:.2f}]"
     else:
         text = f"{100 * c.rate:.1f} [{100 * c.lo:.1f}, {100 * c.hi:.1f}]"
@@ -518,9 +524,7 @@ def _fmt_cell(c: Cell | None, suite: str, show_n: bool) -> str:
 
 
 def _label(suite: str) -> str:
-    from mindvla.evaluation.protocols import SUITE_LABELS
-
-    return SUITE_LABELS.get(suite, suite)
+    return SUITES[suite].label if suite in SUITES else suite
 
 
 def write_tables(out: Path, spec: GridSpec) -> dict[str, Path]:
@@ -570,11 +574,11 @@ def _markdown(rows: list[dict[str, Any]], tests: list[dict[str, Any]], spec: Gri
     lines = ["# Ablation grid", "", f"Preset `{spec.preset}`" + (f", overrides `{' '.join(spec.overrides)}`"
                                                                 if spec.overrides else "") + ".",
              "", "Success rate % [95% Wilson interval]" + (" (chains: mean completed subtasks [95% CI])"
-                                                       if "chains" in spec.suites else "") + ".", "",
+                                                       if any(map(_chained, spec.suites)) else "") + ".", "",
              "| ID | Configuration | L_tri | VGGT target | " + " | ".join(heads) + " |",
              "|" + "---|" * (4 + len(cols))]
     for r in rows:
-        cells = [_fmt_cell(r["avg"] if s == "avg" else r["suites"][s], "chains" if s == "chains" else s,
+        cells = [_fmt_cell(r["avg"] if s == "avg" else r["suites"][s], s,
                            len(ns[s]) > 1) for s in cols]
         lines.append(f"| {r['id']} | {r['configuration']} | {'✓' if r['l_tri'] else '✗'} | {r['vggt_target']} | "
                      + " | ".join(cells) + " |")

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from mindvla.data.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
 from mindvla.errors import UsageError
 from mindvla.runs import atomic_write_text, spawn_pool
+from mindvla.sims.suites import get_suite
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
 DEPTH_SEG_KEYS = ("agentview_depth", "agentview_seg")
@@ -136,7 +137,7 @@ def _env_args(env: Any, suite: str, task: str, obs: dict[str, Any], settings: di
     image_size = settings["image_size"]
     # env_name / type / env_kwargs: the keys robomimic-style readers expect (type 1 = robosuite, 2 = gym)
     args: dict[str, Any] = {
-        "env_name": task, "type": 2 if suite.startswith("metaworld") else 1,
+        "env_name": task, "type": get_suite(suite).hdf5_env_type,
         "env_kwargs": {"suite": suite, "task": task, "camera_heights": image_size, "camera_widths": image_size},
         "suite": suite, "task": task, **settings,
         "camera_names": getattr(env, "camera_names", {}), "action_dim": int(env.action_dim),

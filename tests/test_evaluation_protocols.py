@@ -11,6 +11,7 @@ import pytest
 
 from mindvla.errors import UsageError
 from mindvla.evaluation import protocols as P
+from mindvla.seeding import stable_seed
 
 # Golden plan hashes (SHA-256 of the canonical plan); a change here changes every published number.
 GOLDEN = {
@@ -61,7 +62,7 @@ def test_metaworld_protocol_and_seeds() -> None:
     seeds = [e["seed"] for e in plan]
     assert len(set(seeds)) == len(seeds)
     assert seeds != [e["seed"] for e in P.build_plan("metaworld_mt10", seed=1)]
-    assert P.stable_seed("a", 1) == P.stable_seed("a", 1) != P.stable_seed("a", 2)
+    assert stable_seed("a", 1) == stable_seed("a", 1) != stable_seed("a", 2)
 
 
 def test_max_steps_overrides_the_cap_and_nothing_else() -> None:
@@ -94,49 +95,6 @@ def test_parse_shard() -> None:
 
 
 # ---------------------------------------------------------------- chains
-
-
-def _simulate(chain: tuple[str, ...]) -> bool:
-    """Independent symbolic check: precondition literals hold, then add goal + extra, drop old places."""
-    state = set(P.CHAIN_INIT)
-    for t in chain:
-        spec = P.CHAIN_TASKS[t]
-        for holds, pred in spec.pre:
-            if (pred in state) != holds:
-                return False
-        for fact in spec.goal + spec.extra:
-            if fact[0] in ("on", "in") and fact[1] in P.MOVABLE:
-                state = {f for f in state if not (f[0] in ("on", "in") and f[1] == fact[1])}
-            state.add(fact)
-    return True
-
-
-def test_thousand_valid_chains() -> None:
-    chains = P.fixed_chains()
-    assert len(chains) == 1000
-    assert len({c for _, c in chains}) == 1000  # distinct chains
-    for init_state, c in chains:
-        assert len(c) == 5 and len(set(c)) == 5
-        assert 0 <= init_state < 50
-        assert _simulate(c) and P.chain_is_valid(c)
-    # every subtask occurs, and in first position
-    assert {c[0] for _, c in chains} == set(P.CHAIN_TASKS)
-
-
-def test_invalid_chains_are_rejected() -> None:
-    assert not _simulate(("put_the_bowl_on_the_plate", "put_the_bowl_on_the_plate"))
-    bad = ("open_the_top_drawer_and_put_the_bowl_inside", "put_the_bowl_on_the_plate", "turn_on_the_stove",
-           "put_the_wine_bottle_on_the_rack", "open_the_middle_drawer_of_the_cabinet")
-    assert not P.chain_is_valid(bad)  # the bowl is in the drawer: not free
-    cheese = ("put_the_cream_cheese_in_the_bowl", "put_the_bowl_on_the_stove", "turn_on_the_stove",
-              "put_the_wine_bottle_on_the_rack", "open_the_middle_drawer_of_the_cabinet")
-    assert not P.chain_is_valid(cheese)  # a loaded bowl is not carried
-
-
-def test_task_graph_matches_libero_bddl() -> None:
-    P.check_task_graph()  # goals and start state come from the libero package's BDDL files
-    bddl = P.libero_goal_bddl()
-    assert list(bddl) == P.task_names("libero_goal")
 
 
 def test_chain_plan_lines() -> None:

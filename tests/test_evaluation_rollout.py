@@ -19,6 +19,7 @@ import pytest
 from mindvla.evaluation import protocols as P
 from mindvla.evaluation.rollout import EvalError, ExpertPolicy, ReplayPolicy, read_episodes, run_plan
 from mindvla.evaluation.tables import summarize
+from mindvla.sims import chains as G
 
 pytestmark = pytest.mark.sim
 
@@ -239,11 +240,11 @@ def test_chain_progress_in_the_libero_goal_scene(tmp_path: Path) -> None:
     # in every LIBERO-Goal init state each predicate the task graph tests has its symbolic start value,
     # and no subtask's goal holds yet
     env = made[0].env
-    preds = {pred for t in P.CHAIN_TASKS.values() for _, pred in t.pre}
+    preds = {pred for t in G.CHAIN_TASKS.values() for _, pred in t.pre}
     for s in range(P.N_INIT_STATES):
         env.reset(s, 0)
-        assert {p: env.eval_predicate(list(p)) for p in preds} == {p: p in P.CHAIN_INIT for p in preds}
-        assert not any(env.check_predicates(P.goal_of(t)) for t in P.CHAIN_TASKS)
+        assert {p: env.eval_predicate(list(p)) for p in preds} == {p: p in G.CHAIN_INIT for p in preds}
+        assert not any(env.check_predicates(G.goal_of(t)) for t in G.CHAIN_TASKS)
     env.close()
 
 

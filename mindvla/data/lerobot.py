@@ -44,6 +44,7 @@ import numpy as np
 
 from mindvla.data.hdf5 import Demo, DemoFile, DemoWriter, list_demo_files
 from mindvla.errors import UserError
+from mindvla.sims.suites import SUITES
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -53,9 +54,6 @@ EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 KEYS = {"agentview_rgb": "observation.images.image", "eye_in_hand_rgb": "observation.images.wrist_image"}
 STATE_KEY, ACTION_KEY = "observation.state", "action"
 ORIENTATIONS = ("libero", "upright")
-FPS = {"libero": 20, "metaworld": 80}  # control rates: LIBERO 20 Hz; metaworld frame_skip 5 x 2.5 ms
-
-
 class LeRobotError(UserError):
     """A dataset folder that is not a readable LeRobot v3 dataset; one line naming the file."""
 
@@ -193,9 +191,10 @@ def export_lerobot(demo_dir: str | Path, out: str | Path, images: str | None = N
     files = list_demo_files(demo_dir)
     with DemoFile(files[0]) as f:
         suite = _suite_of(f.env_args)
-    images = images or ("libero" if suite.startswith("libero") else "upright")
+    spec = SUITES.get(suite)  # None: demos of a suite this tool does not simulate (an imported dataset)
+    images = images or (spec.lerobot_images if spec else "upright")
     _check_orientation(images)
-    fps = fps or next((v for k, v in FPS.items() if suite.startswith(k)), 20)
+    fps = fps or (spec.control_hz if spec else 20)
     videos = {lkey: VideoWriter(out / VIDEO_PATH.format(video_key=lkey, chunk_index=0, file_index=0), fps, codec)
               for lkey in KEYS.values()}
     try:

@@ -110,12 +110,12 @@ def _demo_fingerprints(path: Path) -> list[tuple[str, np.ndarray | None, int | N
 
 def _plan_starts(plan: list[dict[str, Any]]) -> dict[tuple[str, str, str], list[int]]:
     """(suite, task, init stream) -> the init-state indices the plan starts from (chains: the LIBERO-Goal scene)."""
-    from mindvla.sims.libero import CHAIN_SCENE_TASK
+    from mindvla.sims.suites import get_suite
 
     starts: dict[tuple[str, str, str], list[int]] = {}
     for e in plan:
         stream = e.get("init_stream", "benchmark")
-        key = ("libero_goal", CHAIN_SCENE_TASK, stream) if e["suite"] == "chains" else (e["suite"], e["task"], stream)
+        key = (*get_suite(e["suite"]).scene_task(e.get("task")), stream)
         lst = starts.setdefault(key, [])
         if int(e["init_state"]) not in lst:
             lst.append(int(e["init_state"]))

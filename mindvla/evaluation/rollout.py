@@ -42,7 +42,10 @@ import numpy as np
 from tqdm import tqdm
 
 from mindvla.errors import UsageError, UserError
-from mindvla.evaluation.protocols import entry_key, entry_signature, goal_of, stable_seed
+from mindvla.evaluation.protocols import entry_key, entry_signature
+from mindvla.seeding import stable_seed
+from mindvla.sims.chains import GoalView, goal_of
+from mindvla.sims.suites import get_suite
 
 EPISODES = "episodes.jsonl"
 
@@ -234,13 +237,6 @@ def _merge_in_plan_order(out_dir: Path, entries: list[dict[str, Any]]) -> list[d
 # ---------------------------------------------------------------- worker side
 
 
-def _noop(action_dim: int) -> np.ndarray:
-    a = np.zeros(action_dim, np.float32)
-    if action_dim == 7:
-        a[-1] = -1.0  # LIBERO: gripper open
-    return a
-
-
 def _contact(info: dict[str, Any]) -> bool:
     for k in ("occluder_contact", "contact"):
         if k in info:
@@ -255,16 +251,6 @@ def _occluded(info: dict[str, Any]) -> float | None:
     return None
 
 
-class _GoalView:
-    """An env seen with another BDDL goal: the LIBERO expert plans from ``env.goal`` (chain subtasks)."""
-
-    def __init__(self, env: Any, goal: list[list[str]]):
-        self._env, self.goal = env, goal
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._env, name)
-
-
 class EpisodeRunner:
     """Simulator side of the harness: runs episodes step by step for one slot (in a worker or inline)."""
 
@@ -272,6 +258,8 @@ class EpisodeRunner:
                  out_dir: str | Path | None = None, keep_envs: bool = True,
                  env_factory: Callable[..., Any] | None = None, render: dict[str, Any] | None = None):
         self.suite, self.image_size, self.cameras, self.render = suite, image_size, cameras, render
+        self.spec = get_suite(suite)
+        self.chained = self.spec.chained  # episodes are chains of subtasks in one scene
         self.needs_expert, self.keep_envs = needs_expert, keep_envs
         self.out_dir = Path(out_dir) if out_dir else None
         self.env_factory = env_factory
@@ -280,12 +268,7 @@ class EpisodeRunner:
 
     # -- envs
     def _env_for(self, entry: dict[str, Any]) -> Any:
-        if self.suite == "chains":
-            from mindvla.sims.libero import CHAIN_SCENE_TASK
-
-            suite, task = "libero_goal", CHAIN_SCENE_TASK
-        else:
-            suite, task = entry["suite"], entry["task"]
+        suite, task = self.spec.scene_task(entry.get("task"))
         key = (task, entry.get("occlusion"))
         if key not in self.envs:
             if not self.keep_envs:
@@ -305,16 +288,16 @@ class EpisodeRunner:
         return self.envs[key]
 
     def _language(self) -> str:
-        if self.suite == "chains":
+        if self.chained:
             from mindvla.sims.libero import task_language
 
-            return task_language("libero_goal", self.entry["subtasks"][self.sub])
+            return task_language(str(self.spec.scene_suite), self.entry["subtasks"][self.sub])
         return self.env.language
 
     def _observe(self, obs: dict[str, Any]) -> dict[str, Any]:
         obs = dict(obs)
         obs["language"] = self._language()
-        obs["eval_task"] = self.entry["subtasks"][self.sub] if self.suite == "chains" else self.entry["task"]
+        obs["eval_task"] = self.entry["subtasks"][self.sub] if self.chained else self.entry["task"]
         obs["eval_episode"] = self.entry.get("episode", self.entry.get("chain"))
         obs["eval_init_state"] = self.entry.get("init_state")
         obs["eval_seed"] = stable_seed("policy", self.entry["seed"], self.sub)  # the policy's seed for this (sub)task
@@ -328,7 +311,7 @@ class EpisodeRunner:
         from the plan entry so that resumed and sharded runs act the same."""
         from mindvla.sims import make_expert
 
-        env = _GoalView(self.env, goal_of(self.entry["subtasks"][self.sub])) if self.suite == "chains" else self.env
+        env = GoalView(self.env, goal_of(self.entry["subtasks"][self.sub])) if self.chained else self.env
         self.expert = make_expert(env)
         self.expert.reset(obs, seed=int(self.entry["seed"]) + self.sub)
 
@@ -340,7 +323,7 @@ class EpisodeRunner:
         self.contact, self.occ = False, []
         self.action_hash = hashlib.sha256()
         self.env = self._env_for(entry)
-        if hasattr(self.env, "set_language") and self.suite == "chains":
+        if hasattr(self.env, "set_language") and self.chained:
             self.env.set_language(self._language())
         if entry.get("init_stream") == "validation":
             from mindvla.evaluation.protocols import VALIDATION_STREAM
@@ -348,7 +331,7 @@ class EpisodeRunner:
             obs = self.env.reset_fresh(int(entry["init_state"]), VALIDATION_STREAM, int(entry["seed"]))
         else:
             obs = self.env.reset(int(entry["init_state"]), int(entry["seed"]))
-        noop = _noop(self.env.action_dim)
+        noop = self.spec.noop_action()
         for _ in range(int(entry.get("wait_steps", 0))):
             obs, _, _, info = self.env.step(noop)
         self.frames: list[np.ndarray] | None = [] if video else None
@@ -382,7 +365,7 @@ class EpisodeRunner:
         if _contact(info):
             self.contact = True
             return "done", self._finish(False)
-        if self.suite == "chains":
+        if self.chained:
             if self.env.check_predicates(goal_of(self.entry["subtasks"][self.sub])):
                 self.sub_steps.append(self.t)
                 self.sub += 1
@@ -408,7 +391,7 @@ class EpisodeRunner:
                                "steps": self.steps, "contact": self.contact,
                                "actions_sha256": self.action_hash.hexdigest()[:16],
                                "occluded_fraction": float(np.mean(self.occ)) if self.occ else None}
-        if self.suite == "chains":
+        if self.chained:
             rec["completed"] = self.sub
             rec["subtask_steps"] = self.sub_steps
         self._write_media()
@@ -579,7 +562,7 @@ def _rates_text(records: list[dict[str, Any]], suite: str) -> str:
     n = len(records)
     if not n:
         return ""
-    if suite == "chains":
+    if get_suite(suite).chained:
         comp = [int(r.get("completed", 0)) for r in records]
         rates = " ".join(f"{k}/5 {sum(c >= k for c in comp) / n:.0%}" for k in range(1, 6))
         return f"{rates} len {sum(comp) / n:.2f}"

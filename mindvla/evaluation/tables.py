@@ -24,7 +24,8 @@ from typing import Any
 from scipy import stats
 
 from mindvla.errors import UsageError, UserError
-from mindvla.evaluation.protocols import SUITE_LABELS, entry_key, entry_signature
+from mindvla.evaluation.protocols import entry_key, entry_signature
+from mindvla.sims.suites import get_suite
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 LAYOUTS = ("libero", "chains", "occlusion", "tasks")
@@ -115,7 +116,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     for name, rs in sorted(groups.items()):
         s: dict[str, Any] = {"suite": rs[0]["suite"], "occlusion": rs[0].get("occlusion"),
                              **rate(sum(bool(r["success"]) for r in rs), len(rs))}
-        if rs[0]["suite"] == "chains":
+        if get_suite(rs[0]["suite"]).chained:
             comp = [int(r.get("completed", 0)) for r in rs]
             s["consecutive"] = {str(k): rate(sum(c >= k for c in comp), len(rs)) for k in range(1, 6)}
             s["avg_len"] = sum(comp) / len(rs)
@@ -162,7 +163,7 @@ Table = tuple[list[dict[str, Any]], list[list[str]], list[str]]  # (csv rows, ma
 
 
 def layout_libero(runs: list[tuple[str, dict[str, Any]]]) -> Table:
-    header = ["Run", *(SUITE_LABELS[s] for s in TABLE_I_SUITES), "Avg"]
+    header = ["Run", *(get_suite(s).label for s in TABLE_I_SUITES), "Avg"]
     csv_rows, md = [], []
     for label, summ in runs:
         suites = {s["suite"]: s for s in summ["suites"].values() if s["occlusion"] is None}
@@ -170,7 +171,7 @@ def layout_libero(runs: list[tuple[str, dict[str, Any]]]) -> Table:
         present = [suites[s] for s in TABLE_I_SUITES if s in suites]
         for s in TABLE_I_SUITES:
             cells.append(_pct(suites.get(s)))
-            row.update(_csv_cells(SUITE_LABELS[s].lower(), suites.get(s)))
+            row.update(_csv_cells(get_suite(s).label.lower(), suites.get(s)))
         # Avg = mean of the suite rates (as in Table I); its interval pools the episodes.
         avg = None
         if present:
@@ -189,7 +190,7 @@ def layout_chains(runs: list[tuple[str, dict[str, Any]]]) -> Table:
     csv_rows, md = [], []
     for label, summ in runs:
         for s in summ["suites"].values():
-            if s["suite"] != "chains":
+            if not get_suite(s["suite"]).chained:
                 continue
             name = label + (f" (occlusion {s['occlusion']})" if s["occlusion"] is not None else "")
             cons = s["consecutive"]
@@ -253,7 +254,7 @@ LAYOUT_FUNCS = {"libero": layout_libero, "chains": layout_chains, "occlusion": l
 def default_layout(summaries: list[dict[str, Any]]) -> str:
     suites = {s["suite"] for summ in summaries for s in summ["suites"].values()}
     occluded = any(s["occlusion"] is not None for summ in summaries for s in summ["suites"].values())
-    if suites == {"chains"}:
+    if suites and all(get_suite(x).chained for x in suites):
         return "chains"
     if occluded:
         return "occlusion"
@@ -342,7 +343,7 @@ def eval_info(records: list[dict[str, Any]], eval_s: float | None = None) -> dic
     per_task = []
     for (suite, task), rs in tasks.items():
         try:
-            task_id = task_names(suite).index(task) if suite != "chains" else 0
+            task_id = task_names(suite).index(task) if not get_suite(suite).chained else 0
         except (ValueError, UserError):
             task_id = None
         per_task.append({"task_group": suite, "task_id": task_id, "task": task,

@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from mindvla.seeding import stable_seed
 from mindvla.sims.base import SimEnv, SimError
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
@@ -54,7 +55,7 @@ CAMERAS = ("agentview", "robot0_eye_in_hand")
 CHAIN_SCENE_TASK = "put_the_bowl_on_the_plate"  # libero_goal task whose BDDL builds the chain scene
 
 
-def _libero_config_dir() -> Path:
+def libero_config_dir() -> Path:
     """Writable LIBERO config folder (libero must never prompt); set before libero is imported."""
     d = Path(os.environ.get("LIBERO_CONFIG_PATH", Path.home() / ".cache" / "mindvla" / "libero"))
     d.mkdir(parents=True, exist_ok=True)
@@ -65,7 +66,7 @@ def _libero_config_dir() -> Path:
 @lru_cache(maxsize=1)
 def _libero() -> Any:
     """Import libero lazily (slow: pulls robosuite) after the config path is set."""
-    _libero_config_dir()
+    libero_config_dir()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import logging
 
@@ -279,8 +280,6 @@ class LiberoEnv(SimEnv):
 
     def reset_fresh(self, index: int, stream_seed: int = 0, seed: int = 0) -> dict[str, Any]:
         """Soft reset onto a fresh placement from the BDDL placement sampler (demo stream)."""
-        from mindvla.evaluation.protocols import stable_seed
-
         self.env.seed(stable_seed("libero-demo", self.suite, self.task, int(stream_seed), int(index)))
         self._wrapper.reset()  # samples object placements from the BDDL regions (numpy's global RNG)
         self.env.seed(seed)

@@ -187,19 +187,12 @@ class SceneModels:
             suite, task = _official_libero_task(path, env_args, bddl)
         key = (suite, task)
         if key not in self._envs:
-            if suite.startswith("libero"):
-                os.environ.setdefault("LIBERO_CONFIG_PATH", os.path.join(os.path.expanduser("~"), ".mindvla",
-                                                                         "libero"))
-                from mindvla.sims.libero import LiberoEnv
+            from mindvla.sims.suites import SUITES
 
-                self._envs[key] = LiberoEnv(suite, task, cameras=False)
-            elif suite.startswith("metaworld"):
-                from mindvla.sims.metaworld import MetaworldEnv
-
-                self._envs[key] = MetaworldEnv(task, suite=suite, cameras=False)
-            else:
+            if suite not in SUITES:
                 raise ReconstructError(f"{path}: sim-mesh cannot rebuild suite {suite!r} (use --reconstruct "
                                        "rgbd-fusion)")
+            self._envs[key] = SUITES[suite].make_env(task, cameras=False)
         return self._envs[key]
 
     def close(self) -> None:

@@ -1,0 +1,49 @@
+"""The chains' task graph (LIBERO-Goal scene): 1000 valid distinct chains, bad ones rejected, BDDL agreement."""
+
+from __future__ import annotations
+
+from mindvla.sims import chains as G
+from mindvla.sims.suites import get_suite
+
+
+def _simulate(chain: tuple[str, ...]) -> bool:
+    """Independent symbolic check: precondition literals hold, then add goal + extra, drop old places."""
+    state = set(G.CHAIN_INIT)
+    for t in chain:
+        spec = G.CHAIN_TASKS[t]
+        for holds, pred in spec.pre:
+            if (pred in state) != holds:
+                return False
+        for fact in spec.goal + spec.extra:
+            if fact[0] in ("on", "in") and fact[1] in G.MOVABLE:
+                state = {f for f in state if not (f[0] in ("on", "in") and f[1] == fact[1])}
+            state.add(fact)
+    return True
+
+
+def test_thousand_valid_chains() -> None:
+    chains = G.fixed_chains()
+    assert len(chains) == 1000
+    assert len({c for _, c in chains}) == 1000  # distinct chains
+    for init_state, c in chains:
+        assert len(c) == 5 and len(set(c)) == 5
+        assert 0 <= init_state < 50
+        assert _simulate(c) and G.chain_is_valid(c)
+    # every subtask occurs, and in first position
+    assert {c[0] for _, c in chains} == set(G.CHAIN_TASKS)
+
+
+def test_invalid_chains_are_rejected() -> None:
+    assert not _simulate(("put_the_bowl_on_the_plate", "put_the_bowl_on_the_plate"))
+    bad = ("open_the_top_drawer_and_put_the_bowl_inside", "put_the_bowl_on_the_plate", "turn_on_the_stove",
+           "put_the_wine_bottle_on_the_rack", "open_the_middle_drawer_of_the_cabinet")
+    assert not G.chain_is_valid(bad)  # the bowl is in the drawer: not free
+    cheese = ("put_the_cream_cheese_in_the_bowl", "put_the_bowl_on_the_stove", "turn_on_the_stove",
+              "put_the_wine_bottle_on_the_rack", "open_the_middle_drawer_of_the_cabinet")
+    assert not G.chain_is_valid(cheese)  # a loaded bowl is not carried
+
+
+def test_task_graph_matches_libero_bddl() -> None:
+    G.check_task_graph()  # goals and start state come from the libero package's BDDL files
+    bddl = G.libero_goal_bddl()
+    assert list(bddl) == get_suite("libero_goal").tasks()
