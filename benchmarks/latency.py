@@ -72,7 +72,8 @@ def build_models(preset: str, device: str, encoders: Path) -> tuple[MindVLA, Min
         cfg = make_config(preset, None, overrides + [f"model.object_queries={queries}", f"objective.use_tri={queries}"])
         torch.manual_seed(0)
         vocab = None if cfg.model.text == "clip" else 64
-        models.append(MindVLA(cfg.model, action_dim=7, state_dim=8, vocab_size=vocab).to(device).eval())
+        model = MindVLA(cfg.model, action_dim=7, state_dim=8, vocab_size=vocab, infer=cfg.infer)
+        models.append(model.to(device).eval())
     return models[0], models[1], models[1].cfg
 
 

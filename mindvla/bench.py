@@ -57,7 +57,7 @@ class Scale:
 
 SCALES: dict[str, Scale] = {
     "quick": Scale(
-        name="quick", preset="tiny",
+        name="quick", preset="quick",
         metaworld_tasks=["drawer-close-v3", "button-press-topdown-v3", "window-close-v3", "reach-v3",
                          "pick-place-v3"],
         # 100 demos per task: chosen on validation placements, never on the benchmark plan (results/validation_probe):
@@ -71,39 +71,7 @@ SCALES: dict[str, Scale] = {
         libero_suite=None, libero_tasks=[], libero_demos=0, libero_train_steps=0,
         libero_rollouts=0, libero_max_steps=None, chains=0, chain_max_steps=None, workers=4,
         record_workers=5,  # one process per task (measured: demos 245 s vs 247 s with 4, supervision 65 vs 75 s)
-        # Chosen from measurements (results/NOTES.md) to train both variants side by side in ~15 min: a
-        # narrow 4-layer backbone (its four layers are the aligned ones) with one observation step (~0.16 s per
-        # step instead of 1.6 s), x0 prediction in the DiT (the epsilon head, all else equal, fit the demos less
-        # after 1800 steps than this one after 600), no shift (it moves a 2-4 px goal by as much as the goal
-        # itself moves), spatial-softmax keypoints as each camera's summary token, and lr 3e-4 (lr 1e-3 with a
-        # 300-step warm-up fitted the demos a little better after 3000 steps, 0.023 vs 0.026 action loss, but
-        # solved no more reach episodes: 7/20 and 4/20 for A0 / A6 against 8/20 and 6/20, both task-balanced).
-        overrides=["model.image_size=64", "model.history=1", "model.n_embd=64", "model.dit_width=64",
-                   "model.n_layer=4", "model.align_layers=0,1,2,3",
-                   "model.diffusion_prediction=sample", "model.vision_readout=keypoints",
-                   # BatchNorm where per-token norms kept a 2-px goal a 0.2% ripple on every token (vision.py,
-                   # dit.py): in reach-v3 probes the action then read the goal; before, it ignored it
-                   "model.vision_norm=batch", "model.dit_cond_norm=batch",
-                   # 5 DDIM steps at inference: on A6's 80 easy + reach episodes of the 2c709f6 run, the same
-                   # successes as 10 (window-close one more), at ~2/3 of the policy's cost per chunk
-                   "model.diffusion_infer_steps=5",
-                   # DiT training timesteps t/T ~ Beta(3, 1) (dit.py): A0 on the five tasks, reach-v3 13/20 vs
-                   # 6/20 with uniform ones (Beta(1.5, 1): 6/20); pick-place 3/20 vs 2/20
-                   "model.diffusion_t_bias=3",
-                   # clean chunk = DiT + a linear map of the condition (dit.py): A0 on the five tasks, reach-v3 /
-                   # pick-place-v3 16/20 and 7/20 at guidance 1.0, which the skip's calibrated chunk no longer needs
-                   # (1.5: 16/20 and 3/20); without the skip, at 1.5, 13/20 and 3/20
-                   "model.dit_cond_skip=true", "model.cfg_scale=1.0",
-                   # each instruction's actions span [-1, 1] (normalize.py): reach-v3 alone, 1500 steps, 13/20
-                   # (seed 1: 9/20) with its own range, 6/20 (4/20) with the five tasks' range
-                   "train.action_norm=instruction",
-                   # an EMA of the weights (train.py), with 6500 steps: reach-v3 / pick-place-v3 17/20 and 13/20
-                   # for A0, 17/20 and 14/20 for A6 (seed 1); the raw weights of A0 at 6500 steps 17/20 and 10/20.
-                   # At 4500 steps, seed 0, EMA against raw: A0 11/20 and 10/20 vs 12/20 and 9/20, A6 16/20 and
-                   # 11/20 vs 13/20 and 8/20
-                   "train.ema_decay=0.999",
-                   "train.augment=false", "train.lr=3e-4", "train.warmup_steps=100", "train.checkpoint_every=900",
-                   "train.log_every=50"],
+        overrides=[],  # the quick preset (config.py) holds the model and training settings and why
     ),
     "paper": Scale(
         name="paper", preset="paper", metaworld_tasks=[], demos_per_task=50, image_size=128,

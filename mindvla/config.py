@@ -13,7 +13,7 @@ import types
 import typing
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from mindvla.errors import UserError
 
@@ -33,18 +33,20 @@ class ModelConfig:
     # --- observation encoders ---
     image_size: int = 64  # side of the square camera images fed to the vision encoder
     cameras: tuple[str, ...] = ("agentview_rgb", "eye_in_hand_rgb")  # demo obs keys, in token order
-    vision: str = "cnn"  # "cnn": small trainable conv encoder; "mae": frozen ViTMAEModel from vision_path
+    vision: Literal["cnn", "mae"] = "cnn"  # small trainable conv encoder | frozen ViTMAEModel from vision_path
     vision_path: str | None = None  # local dir with a transformers ViTMAEModel (paper preset)
     vision_width: int = 64  # channels of the small conv encoder (vision="cnn")
-    vision_readout: str = "mean"  # CLS of the conv encoder: "mean" of its cells | "keypoints" (spatial softmax)
-    vision_norm: str = "layer"  # encoder features -> tokens: "layer" (per token) | "batch" (BatchNorm, see vision.py)
+    # CLS of the conv encoder: "mean" of its cells | "keypoints" (spatial softmax)
+    vision_readout: Literal["mean", "keypoints"] = "mean"
+    # encoder features -> tokens: "layer" (per token) | "batch" (BatchNorm, see vision.py)
+    vision_norm: Literal["layer", "batch"] = "layer"
     n_resampler_latents: int = 4  # perceiver-resampler tokens per camera (paper: 16)
     resampler_depth: int = 1  # perceiver-resampler layers (paper: 3)
-    text: str = "small"  # "small": trainable text encoder over a vocabulary built from the data; "clip"
+    # "small": trainable text encoder over a vocabulary built from the data; "clip"
+    text: Literal["small", "clip"] = "small"
     text_path: str | None = None  # local dir with a transformers CLIPTextModel (text="clip")
     max_text_tokens: int = 24  # instruction length after tokenisation
     history: int = 2  # observation steps in the window (paper: 7 LIBERO, 10 CALVIN)
-    use_state: bool = True  # False: the state token gets zeros, not the proprio (a copycat shortcut on few demos)
     # --- query groups (appended per timestep) ---
     n_dream_queries: int = 4  # dream queries (future frame + dynamic regions)
     object_queries: bool = True  # False = the DreamVLA base model (no object-level queries)
@@ -66,14 +68,13 @@ class ModelConfig:
     dit_width: int = 128  # DiT width
     dit_heads: int = 4  # DiT attention heads
     diffusion_train_steps: int = 100  # DDPM steps (squaredcos_cap_v2, epsilon prediction)
-    diffusion_infer_steps: int = 10  # DDIM steps at inference
-    diffusion_prediction: str = "epsilon"  # what the DiT predicts: "epsilon" (DreamVLA) or "sample" (the clean chunk)
+    # what the DiT predicts: "epsilon" (DreamVLA) or "sample" (the clean chunk)
+    diffusion_prediction: Literal["epsilon", "sample"] = "epsilon"
     diffusion_t_bias: float = 1.0  # training timesteps t/T ~ Beta(a, 1): 1 = uniform (DDPM); > 1 favours noisy ones
-    dit_cond_norm: str = "none"  # "batch": BatchNorm the action-query outputs before the DiT reads them (dit.py)
+    # "batch": BatchNorm the action-query outputs before the DiT reads them (dit.py)
+    dit_cond_norm: Literal["none", "batch"] = "none"
     dit_cond_skip: bool = False  # "sample" prediction: add a linear map of the condition to the clean chunk (dit.py)
     cond_dropout: float = 0.1  # classifier-free guidance: condition dropout while training
-    cfg_scale: float = 1.5  # classifier-free guidance scale at inference
-    temporal_ensemble: bool = False  # average overlapping chunks at inference
 
 
 @dataclass
@@ -88,7 +89,8 @@ class ObjectiveConfig:
     lambda_tri: float = 0.01  # weight of L_tri (the seed's value)
     lambda_geo: float = 0.1  # weight of L_geo (the seed's value)
     dyn_threshold: float = 0.05  # L_dyn without a dyn_mask: pixels whose colour changes by more are dynamic
-    geo_target: str = "canonical"  # "canonical" target views | "scene" frame | "crop" of the target
+    # "canonical" target views | "scene" frame | "crop" of the target
+    geo_target: Literal["canonical", "scene", "crop"] = "canonical"
     temporal_assignment: bool = True  # False: every step supervised by the first target (A5)
 
 
@@ -108,10 +110,19 @@ class TrainConfig:
     seed: int = 0  # seeds torch, numpy and the data order
     num_workers: int = 0  # threads that build the next batches while a step trains (at least 1)
     augment: bool = True  # random-shift augmentation of the images
-    balance_tasks: bool = False  # draw every task's windows equally often (tasks with shorter demos oversampled)
-    action_norm: str = "global"  # action min/max over all demos, or per "instruction" (data/normalize.py)
+    # action min/max over all demos, or per "instruction" (data/normalize.py)
+    action_norm: Literal["global", "instruction"] = "global"
     bf16: bool = True  # bf16 autocast on GPU (ignored on CPU)
     threads: int = 0  # torch CPU threads (0 = torch default)
+
+
+@dataclass
+class InferConfig:
+    """How a trained model is sampled; not part of what was trained (resume ignores it, eval may change it)."""
+
+    ddim_steps: int = 10  # DDIM steps per action chunk
+    cfg_scale: float = 1.5  # classifier-free guidance scale (1.0: no guidance, one forward pass per step)
+    temporal_ensemble: bool = False  # average overlapping chunks (predicts every step instead of every chunk)
 
 
 @dataclass
@@ -121,6 +132,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    infer: InferConfig = field(default_factory=InferConfig)
 
 
 # ---------------------------------------------------------------- presets
@@ -147,7 +159,67 @@ def _tiny() -> Config:
     return Config(preset="tiny")
 
 
-PRESETS = {"paper": _paper, "tiny": _tiny}
+def _quick() -> Config:
+    """The quick scale's model (``mindvla bench --scale quick``): tiny narrowed to train two variants side by
+    side in ~15 min on two cores. Each setting was chosen from the measurement beside it (results/NOTES.md),
+    made before evaluation was held out (on the demos' own init states); none was tuned on the held-out plan."""
+    return Config(
+        preset="quick",
+        model=ModelConfig(
+            # a narrow 4-layer backbone whose four layers are the aligned ones, one observation step (~0.16 s
+            # per training step instead of 1.6 s)
+            n_layer=4, n_embd=64, dit_width=64, align_layers=(0, 1, 2, 3), image_size=64, history=1,
+            # x0 prediction: the epsilon head, all else equal, fit the demos less after 1800 steps than this
+            # one after 600
+            diffusion_prediction="sample",
+            # spatial-softmax keypoints as each camera's summary token
+            vision_readout="keypoints",
+            # BatchNorm where per-token norms kept a 2-px goal a 0.2% ripple on every token (vision.py, dit.py):
+            # in reach-v3 probes the action then read the goal; before, it ignored it
+            vision_norm="batch", dit_cond_norm="batch",
+            # DiT training timesteps t/T ~ Beta(3, 1): A0 on the five tasks, reach-v3 13/20 vs 6/20 with uniform
+            # ones (Beta(1.5, 1): 6/20); pick-place 3/20 vs 2/20
+            diffusion_t_bias=3.0,
+            # clean chunk = DiT + a linear map of the condition: reach-v3 / pick-place-v3 16/20 and 7/20 at
+            # guidance 1.0 (1.5: 16/20 and 3/20); without the skip, at 1.5, 13/20 and 3/20
+            dit_cond_skip=True,
+        ),
+        train=TrainConfig(
+            steps=6500, batch_size=16,
+            # each instruction's actions span [-1, 1]: reach-v3 alone, 1500 steps, 13/20 (seed 1: 9/20) with its
+            # own range, 6/20 (4/20) with the five tasks' range
+            action_norm="instruction",
+            # an EMA of the weights, 6500 steps: reach-v3 / pick-place-v3 17/20 and 13/20 for A0, 17/20 and
+            # 14/20 for A6 (seed 1); the raw weights of A0 17/20 and 10/20
+            ema_decay=0.999,
+            # no shift augmentation: it moves a 2-4 px goal by as much as the goal itself moves; lr 3e-4 (1e-3
+            # with a 300-step warm-up fit the demos a little better, 0.023 vs 0.026, and solved no more reach
+            # episodes: 7/20 and 4/20 for A0 / A6 against 8/20 and 6/20)
+            augment=False, lr=3e-4, warmup_steps=100, checkpoint_every=900, log_every=50,
+        ),
+        # 5 DDIM steps: on A6's 80 easy + reach episodes of the 2c709f6 run, the same successes as 10
+        # (window-close one more) at ~2/3 of the cost per chunk; guidance 1.0, which the skip's chunk no longer needs
+        infer=InferConfig(ddim_steps=5, cfg_scale=1.0),
+    )
+
+
+def _test() -> Config:
+    """The unit tests' model: every part present, seconds per run on one CPU thread."""
+    return Config(
+        preset="test",
+        model=ModelConfig(
+            n_layer=4, n_head=2, n_embd=32, image_size=32, vision_width=16, n_resampler_latents=2,
+            max_text_tokens=12, history=2, n_dream_queries=2, n_object_queries=3, align_layers=(1, 3),
+            teacher_layers=(4, 11), teacher_dim=16, latent_shape=(3, 2, 4, 4), dit_layers=1, dit_width=32,
+            dit_heads=2, dream_dec_width=32,
+        ),
+        train=TrainConfig(batch_size=8, warmup_steps=2, log_every=1, threads=1),
+        infer=InferConfig(ddim_steps=3),
+    )
+
+
+# name -> the function that builds it; a config.json names its preset, and keys it leaves out take the preset's values
+PRESETS = {"paper": _paper, "tiny": _tiny, "quick": _quick, "test": _test}
 
 # Ablation variants (the seed's Table III). Each is the full set of objective switches the seed varies
 # (L_tri on/off, L_geo on/off, L_geo's VGGT target, temporal target assignment); everything else --
@@ -230,6 +302,10 @@ def _coerce(value: Any, annotation: Any, key: str) -> Any:
     hints = annotation
     origin = typing.get_origin(hints)
     args = typing.get_args(hints)
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"config key {key!r} must be one of {', '.join(map(str, args))}, got {value!r}")
+        return value
     if origin in (typing.Union, types.UnionType):
         if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
             if type(None) in args:
@@ -271,7 +347,17 @@ def _coerce(value: Any, annotation: Any, key: str) -> Any:
     return value
 
 
+# keys of older config.json files: renamed ones are read under their new name, removed ones at their only value
+RENAMED = {"model.diffusion_infer_steps": "infer.ddim_steps", "model.cfg_scale": "infer.cfg_scale",
+           "model.temporal_ensemble": "infer.temporal_ensemble"}
+REMOVED = {"model.use_state": True, "train.balance_tasks": False}
+
+
 def set_value(cfg: Config, key: str, value: Any) -> None:
+    if key in RENAMED:
+        raise ConfigError(f"config key {key!r} is now {RENAMED[key]!r} (inference settings are their own section)")
+    if key in REMOVED:
+        raise ConfigError(f"config key {key!r} was removed (it is always {REMOVED[key]!r})")
     obj, f = _resolve(cfg, key)
     if dataclasses.is_dataclass(getattr(obj, f.name)):
         raise ConfigError(f"config key {key!r} is a section, set one of its fields")
@@ -299,12 +385,15 @@ def from_dict(data: dict[str, Any], source: str = "config") -> Config:
     preset = data.get("preset", "tiny")
     cfg = PRESETS[preset]() if isinstance(preset, str) and preset in PRESETS else Config()
     for key, value in data.items():
-        if key in ("model", "objective", "train"):
+        if key in ("model", "objective", "train", "infer"):
             if not isinstance(value, dict):
                 raise ConfigError(f"{source}: section {key!r} must be an object")
             for sub, v in value.items():
+                name = RENAMED.get(f"{key}.{sub}", f"{key}.{sub}")
+                if name in REMOVED and _coerce(v, type(REMOVED[name]), name) == REMOVED[name]:
+                    continue
                 try:
-                    set_value(cfg, f"{key}.{sub}", v)
+                    set_value(cfg, name, v)
                 except ConfigError as e:
                     raise ConfigError(f"{source}: {e}") from None
         else:
@@ -350,8 +439,20 @@ def diff(a: Config, b: Config) -> dict[str, tuple[Any, Any]]:
     return out
 
 
+def _check_choices(obj: Any, prefix: str) -> None:
+    """Every ``Literal`` field holds one of its values (fields set directly, not through ``set_value``)."""
+    hints = typing.get_type_hints(type(obj))
+    for f in fields(obj):
+        value, hint = getattr(obj, f.name), hints[f.name]
+        if dataclasses.is_dataclass(value):
+            _check_choices(value, f"{prefix}{f.name}.")
+        elif typing.get_origin(hint) is Literal and value not in typing.get_args(hint):
+            raise ConfigError(f"{prefix}{f.name} must be one of {', '.join(typing.get_args(hint))}, got {value!r}")
+
+
 def validate(cfg: Config) -> None:
     m, o = cfg.model, cfg.objective
+    _check_choices(cfg, "")
     if cfg.preset not in PRESETS:
         raise ConfigError(f"preset must be one of {', '.join(PRESETS)}, got {cfg.preset!r}")
     if m.n_embd % m.n_head:
@@ -363,24 +464,10 @@ def validate(cfg: Config) -> None:
     if m.vision == "cnn" and (m.vision_width < 16 or m.vision_width % 16):
         raise ConfigError(f"model.vision_width must be a positive multiple of 16 (GroupNorm of 8 groups on "
                           f"width/2), got {m.vision_width}")
-    if m.diffusion_prediction not in ("epsilon", "sample"):
-        raise ConfigError(f"model.diffusion_prediction must be 'epsilon' or 'sample', got {m.diffusion_prediction!r}")
-    if m.vision_readout not in ("mean", "keypoints"):
-        raise ConfigError(f"model.vision_readout must be 'mean' or 'keypoints', got {m.vision_readout!r}")
     if m.diffusion_t_bias < 1.0:
         raise ConfigError(f"model.diffusion_t_bias must be >= 1 (1 = uniform timesteps), got {m.diffusion_t_bias}")
-    if m.dit_cond_norm not in ("none", "batch"):
-        raise ConfigError(f"model.dit_cond_norm must be 'none' or 'batch', got {m.dit_cond_norm!r}")
     if m.dit_cond_skip and m.diffusion_prediction != "sample":
         raise ConfigError("model.dit_cond_skip needs model.diffusion_prediction=sample (it adds to the clean chunk)")
-    if m.vision_norm not in ("layer", "batch"):
-        raise ConfigError(f"model.vision_norm must be 'layer' or 'batch', got {m.vision_norm!r}")
-    if m.vision not in ("cnn", "mae"):
-        raise ConfigError(f"model.vision must be 'cnn' or 'mae', got {m.vision!r}")
-    if m.text not in ("small", "clip"):
-        raise ConfigError(f"model.text must be 'small' or 'clip', got {m.text!r}")
-    if o.geo_target not in ("canonical", "scene", "crop"):
-        raise ConfigError(f"objective.geo_target must be canonical, scene or crop, got {o.geo_target!r}")
     if o.use_tri and not m.object_queries:
         raise ConfigError("objective.use_tri needs model.object_queries=true (L_tri is read from the object queries)")
     for name in ("history", "chunk", "n_action_queries", "image_size", "n_resampler_latents"):
@@ -396,7 +483,7 @@ def validate(cfg: Config) -> None:
     t = cfg.train
     if t.steps < 1 or t.batch_size < 1:
         raise ConfigError("train.steps and train.batch_size must be >= 1")
-    if t.action_norm not in ("global", "instruction"):
-        raise ConfigError(f"train.action_norm must be 'global' or 'instruction', got {t.action_norm!r}")
     if not 0.0 <= m.cond_dropout < 1.0:
         raise ConfigError("model.cond_dropout must lie in [0, 1)")
+    if cfg.infer.ddim_steps < 1 or cfg.infer.cfg_scale < 0:
+        raise ConfigError("infer.ddim_steps must be >= 1 and infer.cfg_scale >= 0")

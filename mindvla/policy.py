@@ -9,7 +9,7 @@ Each observation dict is a simulator observation (``mindvla/sims/base.py``): ``a
 ``state`` float ``[S]`` raw (normalised here with the run's ``stats.json``) and ``language``. Every
 environment keeps its own history window (padded before its episode start, as in training). Without
 temporal ensembling the policy predicts a chunk and executes it, re-planning when it is used up (or when
-the instruction changes, as in a CALVIN-style chain); with ``model.temporal_ensemble`` it predicts a
+the instruction changes, as in a CALVIN-style chain); with ``infer.temporal_ensemble`` it predicts a
 chunk every step and executes the exponentially weighted mean of every chunk covering the step
 (ACT: weight exp(-ENSEMBLE_K * i), i = 0 for the oldest chunk). Normalised actions are clipped to
 [-1, 1] (the training range) before they are unnormalised.
@@ -145,7 +145,7 @@ class Policy:
         slot.hist.append((imgs, torch.from_numpy(self.stats.state.normalize(state))))
 
     def _reads_every_frame(self) -> bool:
-        return self.config.model.history > 1 or self.config.model.temporal_ensemble
+        return self.config.model.history > 1 or self.config.infer.temporal_ensemble
 
     def needs_frame(self, i: int) -> bool:
         """Whether environment ``i``'s next observation is read: with a one-step history and a chunk still
@@ -193,7 +193,7 @@ class Policy:
             raise PolicyError(f"act got {len(obs_batch)} observations, reset was for {self.batch_size}")
         for i, obs in enumerate(obs_batch):
             self.observe(self.slots[i], obs, f"env {i}")
-        ensemble = self.config.model.temporal_ensemble
+        ensemble = self.config.infer.temporal_ensemble
         todo = [s for s in self.slots if ensemble or not s.queue]
         if todo:
             for slot, chunk in zip(todo, self.plan(todo)):
@@ -239,7 +239,8 @@ def load_policy(run_dir: str | Path, device: str = "cpu", checkpoint: str | Path
     normalisation statistics are never skipped. ``seed`` seeds each slot's sampler at ``reset`` (the harness
 reseeds it per episode with ``reset_env``).
     """
-    from mindvla.train import _load_tokenizer, build_model
+    from mindvla.model.text import load_tokenizer
+    from mindvla.train import build_model
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -249,7 +250,7 @@ reseeds it per episode with ``reset_env``).
         raise RunError(f"{cfg_file}: missing (not a mindvla run directory)")
     cfg = C.load_config(cfg_file)
     stats = load_stats(run_dir / "stats.json")
-    tokenizer = _load_tokenizer(cfg, run_dir)
+    tokenizer = load_tokenizer(cfg.model, run_dir)
     ckpt = resolve_checkpoint(run_dir, checkpoint)
     tensors, _, _ = runs.load_checkpoint(ckpt)
     from mindvla.model.text import WordTokenizer

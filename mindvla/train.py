@@ -41,6 +41,7 @@ from mindvla import config as C
 from mindvla import runs
 from mindvla.data.dataset import WindowDataset, build_dataset, vocab_size
 from mindvla.data.normalize import load_stats, save_stats
+from mindvla.model.text import load_tokenizer
 from mindvla.runs import RunError
 
 # ---------------------------------------------------------------- optimiser and schedule
@@ -193,26 +194,16 @@ def _check_run_dir(run_dir: Path, resume: bool, cfg: C.Config) -> None:
     if not cfg_file.exists():
         raise RunError(f"{cfg_file}: missing, nothing to resume (train without --resume to start a run)")
     saved = C.load_config(cfg_file)
-    d = C.diff(saved, cfg)
+    d = {k: v for k, v in C.diff(saved, cfg).items() if not k.startswith("infer.")}  # sampling is not training
     if d:
         items = "; ".join(f"{k}: run has {a!r}, given {b!r}" for k, (a, b) in d.items())
         raise RunError(f"{cfg_file}: resume refused, the config differs in {len(d)} key(s): {items}")
 
 
-def _load_tokenizer(cfg: C.Config, run_dir: Path) -> Any:
-    if cfg.model.text == "clip":
-        from mindvla.model.text import make_tokenizer
-
-        return make_tokenizer("clip", cfg.model.text_path, [])
-    from mindvla.model.text import WordTokenizer
-
-    return WordTokenizer.load(run_dir / "tokenizer.json")
-
-
 def build_model(cfg: C.Config, action_dim: int, state_dim: int, vocab: int | None) -> nn.Module:
     from mindvla.model.vla import MindVLA
 
-    return MindVLA(cfg.model, action_dim, state_dim, vocab)
+    return MindVLA(cfg.model, action_dim, state_dim, vocab, infer=cfg.infer)
 
 
 def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
@@ -253,7 +244,7 @@ def train(cfg: C.Config, demos: str | Path, run_dir: str | Path, supervision: st
     # rank the same way with one line, and nothing is written
     _check_run_dir(run_dir, resume, cfg)
     stats = load_stats(run_dir / "stats.json") if resume else None
-    tokenizer = _load_tokenizer(cfg, run_dir) if resume else None
+    tokenizer = load_tokenizer(cfg.model, run_dir) if resume else None
     data = build_dataset(cfg, demos, supervision, stats=stats, tokenizer=tokenizer)
     ckpt = runs.latest_checkpoint(run_dir) if resume else None
     if ckpt is not None:  # read (and so validate) the checkpoint before building the model

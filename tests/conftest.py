@@ -14,17 +14,6 @@ from mindvla.data.hdf5 import Demo, DemoWriter
 
 LANGS = ["put the red bowl on the plate", "open the top drawer and put the bowl inside"]
 
-# The test model: the tiny preset's structure, shrunk further so a CPU step takes milliseconds.
-TEST_OVERRIDES = [
-    "model.n_layer=4", "model.n_head=2", "model.n_embd=32", "model.image_size=32", "model.vision_width=16",
-    "model.n_resampler_latents=2", "model.max_text_tokens=12", "model.history=2", "model.n_dream_queries=2",
-    "model.n_object_queries=3", "model.align_layers=1,3", "model.teacher_layers=4,11", "model.teacher_dim=16",
-    "model.latent_shape=3,2,4,4", "model.dit_layers=1", "model.dit_width=32", "model.dit_heads=2",
-    "model.dream_dec_width=32", "model.diffusion_infer_steps=3",
-    "train.batch_size=8", "train.warmup_steps=2", "train.log_every=1", "train.threads=1",
-]
-
-
 def make_demo(rng: np.random.Generator, T: int, size: int, action_dim: int = 7, nan: bool = False) -> Demo:
     """One synthetic demo: a square moving along a random smooth path in both cameras."""
     start, goal = rng.uniform(0.2, 0.8, 2), rng.uniform(0.2, 0.8, 2)
@@ -103,9 +92,6 @@ def sup_dir(tmp_path_factory: pytest.TempPathFactory, demo_dir: Path) -> Path:
     return write_supervision_dir(tmp_path_factory.mktemp("sup"), demo_dir)
 
 
-@pytest.fixture()
-def test_overrides() -> list[str]:
-    return list(TEST_OVERRIDES)
 
 
 @pytest.fixture(autouse=True, scope="session")

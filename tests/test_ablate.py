@@ -61,12 +61,12 @@ def test_overrides_apply_to_every_variant_alike():
     assert set(diff(a, b)) == {"variant", "objective.geo_target"}
 
 
-def test_every_variant_starts_from_identical_weights(test_overrides):
+def test_every_variant_starts_from_identical_weights():
     from mindvla.train import build_model
 
     states = {}
     for v in ("A0", "A2", "A6", "TC"):
-        cfg = make_config("tiny", v, test_overrides)
+        cfg = make_config("test", v)
         torch.manual_seed(cfg.train.seed)
         states[v] = build_model(cfg, 7, 8, 20).state_dict()
     ref = states["A6"]
@@ -239,11 +239,11 @@ def _fit_supervision(sup: Path, overrides: list[str]) -> list[str]:
 
 
 @pytest.mark.sim
-def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
+def test_tiny_grid_end_to_end_and_resume(mw_data, tmp_path):
     out = tmp_path / "grid"
-    overrides = _fit_supervision(mw_data / "sup", test_overrides + ["train.steps=2"])
-    kw = dict(supervision=mw_data / "sup", overrides=overrides, tasks=[TASK], rollouts_per_task=1, workers=0,
-              image_size=32, max_steps=20)
+    overrides = _fit_supervision(mw_data / "sup", ["train.steps=2"])
+    kw = dict(supervision=mw_data / "sup", preset="test", overrides=overrides, tasks=[TASK], rollouts_per_task=1,
+              workers=0, image_size=32, max_steps=20)
     paths = ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], mw_data / "demos", out, **kw)
     rows = {r["id"]: r for r in csv.DictReader(open(paths["csv"]))}
     assert set(rows) == {"A0", "A6"}
@@ -265,13 +265,13 @@ def test_tiny_grid_end_to_end_and_resume(mw_data, test_overrides, tmp_path):
     assert [json.loads(x) for x in open(a6 / "eval" / "metaworld_mt10" / "episodes.jsonl")] == ep["A6"]
 
 
-def test_init_checkpoint_is_where_every_variant_starts(demo_dir, sup_dir, test_overrides, tmp_path):
+def test_init_checkpoint_is_where_every_variant_starts(demo_dir, sup_dir, tmp_path):
     from mindvla.runs import latest_checkpoint, load_checkpoint
 
-    base = ablate.variant_config("A0", "tiny", test_overrides + ["train.steps=2"])
+    base = ablate.variant_config("A0", "test", ["train.steps=2"])
     ablate.train_cell(base, demo_dir, None, tmp_path / "init_run")
     # lr = 0: the run keeps the weights it started from, so they must be the init checkpoint's
-    cfg = ablate.variant_config("A6", "tiny", test_overrides + ["train.steps=1", "train.lr=0"])
+    cfg = ablate.variant_config("A6", "test", ["train.steps=1", "train.lr=0"])
     ablate.train_cell(cfg, demo_dir, sup_dir, tmp_path / "A6", init=str(tmp_path / "init_run"))
     a, _, _ = load_checkpoint(latest_checkpoint(tmp_path / "init_run"))
     b, _, _ = load_checkpoint(latest_checkpoint(tmp_path / "A6"))

@@ -48,19 +48,16 @@ def test_unknown_scale_and_paper_without_demos_are_usage_errors(tmp_path):
 
 
 @pytest.mark.sim
-def test_micro_scale_runs_the_chain_writes_readme_and_resumes(test_overrides, tmp_path):
+def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     """One metaworld task, 2 demos, 2 training steps, 1 rollout: every stage runs and the README states it."""
     from mindvla.supervision.store import SupervisionStore  # noqa: F401 - the chain imports it too
 
     scale = replace(bench.SCALES["quick"], name="micro", metaworld_tasks=[TASK], demos_per_task=2, image_size=32,
                     train_steps=2, batch_size=4, rollouts=1, max_steps=30, libero_suite=None, chains=0, jobs=1,
                     workers=1,
-                    overrides=[o for o in test_overrides if not o.startswith(("model.latent_shape",
-                                                                             "model.teacher_dim",
-                                                                             "model.align_layers",
-                                                                             "model.teacher_layers"))]
-                    + ["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3", "model.teacher_layers=4,11,17,23",
-                       "model.teacher_dim=2048", "model.n_layer=4"])
+                    preset="test", overrides=["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3",
+                                              "model.teacher_layers=4,11,17,23", "model.teacher_dim=2048",
+                                              "model.n_layer=4"])
     root, work_root = tmp_path / "out", tmp_path / "work"
     res = bench.run_seeds(scale, root, work_root, [0])
     out, work = root / "seed0", work_root / "seed0"

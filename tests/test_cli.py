@@ -8,14 +8,14 @@ import sys
 import h5py
 import numpy as np
 import pytest
-from conftest import TEST_OVERRIDES, make_demo
+from conftest import make_demo
 
 from mindvla.config import make_config
 from mindvla.data.hdf5 import DemoWriter
 from mindvla.train import train
 from mindvla_cli.__main__ import COMMANDS, build_parser, main
 
-SETS = [a for o in TEST_OVERRIDES + ["train.steps=2"] for a in ("--set", o)]
+SETS = ["--preset", "test", "--set", "train.steps=2"]
 
 
 def _cli(*args):
@@ -45,9 +45,9 @@ def bad_inputs(tmp_path_factory, demo_dir, sup_dir):
     _write(root / "img" / "t.hdf5", img)
     _write(root / "nan" / "t.hdf5", make_demo(rng, 6, 16, nan=True))
     run = root / "run"  # a finished run whose last checkpoint is then truncated
-    train(make_config("tiny", "A0", TEST_OVERRIDES + ["train.steps=2", "train.checkpoint_every=1"]), demo_dir, run)
+    train(make_config("test", "A0", ["train.steps=2", "train.checkpoint_every=1"]), demo_dir, run)
     done = root / "done"
-    train(make_config("tiny", "A0", TEST_OVERRIDES + ["train.steps=2"]), demo_dir, done)
+    train(make_config("test", "A0", ["train.steps=2"]), demo_dir, done)
     weights = run / "checkpoints" / "step_2" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:500])
     new = root / "new"

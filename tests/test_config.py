@@ -109,3 +109,39 @@ def test_norm_options_are_validated():
     for bad in ("model.vision_norm=group", "model.dit_cond_norm=layer"):
         with pytest.raises(ConfigError, match=bad.split("=")[0]):
             make_config("tiny", overrides=[bad])
+
+
+def test_choice_fields_name_their_values_and_are_checked_when_set_directly():
+    with pytest.raises(C.ConfigError, match=r"'model.vision_readout' must be one of mean, keypoints, got 'max'"):
+        C.make_config("tiny", overrides=["model.vision_readout=max"])
+    cfg = C.make_config("tiny")
+    cfg.train.action_norm = "task"  # type: ignore[assignment]
+    with pytest.raises(C.ConfigError, match="train.action_norm must be one of global, instruction"):
+        C.validate(cfg)
+
+
+def test_every_preset_is_one_form_and_quick_holds_the_quick_scale_settings():
+    assert set(C.PRESETS) == {"paper", "tiny", "quick", "test"}
+    for name in C.PRESETS:
+        cfg = C.make_config(name, "A6")
+        assert cfg.preset == name and C.from_dict(C.to_dict(cfg)) == cfg
+    quick, tiny = C.make_config("quick"), C.make_config("tiny")
+    assert quick.model.n_layer == 4 and quick.model.align_layers == (0, 1, 2, 3)
+    assert (quick.infer.ddim_steps, quick.infer.cfg_scale) == (5, 1.0) and tiny.infer.ddim_steps == 10
+    assert quick.train.ema_decay == 0.999 and quick.train.action_norm == "instruction"
+
+
+def test_old_config_json_reads_with_inference_keys_moved_and_removed_flags_at_their_value(tmp_path):
+    data = C.to_dict(C.make_config("tiny"))
+    del data["infer"]
+    data["model"].update(diffusion_infer_steps=5, cfg_scale=1.0, temporal_ensemble=False, use_state=True)
+    data["train"]["balance_tasks"] = False
+    (tmp_path / "old.json").write_text(json.dumps(data))
+    cfg = C.load_config(tmp_path / "old.json")
+    assert (cfg.infer.ddim_steps, cfg.infer.cfg_scale) == (5, 1.0)
+    data["model"]["use_state"] = False  # a setting that no longer exists cannot be honoured
+    (tmp_path / "gone.json").write_text(json.dumps(data))
+    with pytest.raises(C.ConfigError, match="model.use_state' was removed"):
+        C.load_config(tmp_path / "gone.json")
+    with pytest.raises(C.ConfigError, match="is now 'infer.cfg_scale'"):
+        C.make_config("tiny", overrides=["model.cfg_scale=2"])

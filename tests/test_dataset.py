@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 import torch
-from conftest import TEST_OVERRIDES, make_demo, write_demo_dir, write_supervision_dir
+from conftest import make_demo, write_demo_dir, write_supervision_dir
 
 from mindvla.config import make_config
-from mindvla.data.dataset import DatasetError, balanced_order, build_dataset, pool_latent
+from mindvla.data.dataset import DatasetError, build_dataset, pool_latent
 from mindvla.data.hdf5 import DemoFileError, DemoWriter
 from mindvla.data.normalize import Stats, compute_stats, load_stats, save_stats
 from mindvla.errors import UserError
@@ -14,7 +14,7 @@ from mindvla.supervision.store import SupervisionStore
 
 
 def cfg_for(variant="A0", *more):
-    return make_config("tiny", variant, TEST_OVERRIDES + ["train.augment=false", *more])
+    return make_config("test", variant, ["train.augment=false", *more])
 
 
 def at(ds, e, t):
@@ -107,20 +107,6 @@ def test_data_order_is_a_function_of_seed_and_step(demo_dir):
     assert len(set(seen.tolist())) == len(seen)  # an epoch visits each window once
     r0, r1 = ds.indices_for_step(2, 4, 0, rank=0, world=2), ds.indices_for_step(2, 4, 0, rank=1, world=2)
     assert not set(r0.tolist()) & set(r1.tolist())
-
-
-def test_balanced_order_draws_every_task_equally_often(demo_dir):
-    # episode 0 (task a) has 3 windows, episodes 1-2 (task b) 10 in all, episode 3 (task c) 4
-    index = np.array([(e, t) for e, L in enumerate((3, 6, 4, 4)) for t in range(L)])
-    order = balanced_order(index, ["a", "b", "b", "c"])
-    task = np.array(["a", "b", "b", "c"])[index[order, 0]]
-    assert [(task == t).sum() for t in "abc"] == [10, 10, 10]
-    assert set(order.tolist()) == set(range(len(index)))  # every window is drawn
-    counts = np.bincount(order[task == "a"])
-    assert counts.max() - counts[counts > 0].min() <= 1  # oversampled evenly, not one window many times
-    ds = build_dataset(cfg_for("A0", "train.balance_tasks=true"), demo_dir)
-    assert len(ds.order) >= len(ds) and set(ds.order.tolist()) == set(range(len(ds)))
-    assert set(ds.indices_for_step(0, 8, 0).tolist()) <= set(range(len(ds)))
 
 
 def test_random_shift_moves_images_consistently(demo_dir):

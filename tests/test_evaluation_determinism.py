@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import TEST_OVERRIDES
 
 from mindvla.config import make_config
 from mindvla.demos import record_demos
@@ -42,7 +41,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("determinism")
     demos = root / "demos"
     record_demos(SUITE, TASKS, per_task=2, out_dir=demos, image_size=SIZE, progress=False)
-    cfg = make_config("tiny", "A0", TEST_OVERRIDES + ["train.steps=6", "train.checkpoint_every=6"])
+    cfg = make_config("test", "A0", ["train.steps=6", "train.checkpoint_every=6"])
     run = root / "run"
     train(cfg, demos, run)
     return run
@@ -161,7 +160,7 @@ def test_skipping_unread_frames_changes_no_episode(tmp_path: Path) -> None:
     demos = tmp_path / "demos"
     record_demos(SUITE, TASKS, per_task=1, out_dir=demos, image_size=SIZE, progress=False)
     run = tmp_path / "run"
-    train(make_config("tiny", "A0", TEST_OVERRIDES + ["model.history=1", "train.steps=2"]), demos, run)
+    train(make_config("test", "A0", ["model.history=1", "train.steps=2"]), demos, run)
     rendered: list[bool] = []
 
     class Counting:

@@ -11,13 +11,12 @@ from mindvla.data.hdf5 import DemoFile
 from mindvla.evaluation.openloop import format_fit, main, open_loop_fit
 from mindvla.model.vla import MindVLA
 from mindvla.train import train
-from tests.conftest import TEST_OVERRIDES
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, demo_dir):
     run = tmp_path_factory.mktemp("openloop") / "run"
-    train(make_config("tiny", "A0", TEST_OVERRIDES + ["train.steps=2"]), demo_dir, run)
+    train(make_config("test", "A0", ["train.steps=2"]), demo_dir, run)
     return run
 
 

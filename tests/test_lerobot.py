@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import TEST_OVERRIDES, write_demo_dir
+from conftest import write_demo_dir
 
 from mindvla.data import lerobot
 from mindvla.data.hdf5 import DemoFile, list_demo_files
@@ -85,8 +85,8 @@ def test_cli_round_trip_train_and_errors(exported: tuple[Path, Path], tmp_path: 
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     run = tmp_path / "run"
-    done = subprocess.run([*cli, "train", "--preset", "tiny", "--variant", "A0", "--demos", str(back), "--run-dir",
-                           str(run), *sum((["--set", o] for o in TEST_OVERRIDES + ["train.steps=2"]), [])],
+    done = subprocess.run([*cli, "train", "--preset", "test", "--variant", "A0", "--demos", str(back), "--run-dir",
+                           str(run), "--set", "train.steps=2"],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert (run / "last").exists()

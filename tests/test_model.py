@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 import torch
 
-from mindvla.config import ModelConfig, ObjectiveConfig, make_config
+from mindvla.config import InferConfig, ModelConfig, ObjectiveConfig, make_config
 from mindvla.errors import UserError
 from mindvla.model.gpt import GPT2LoadError
 from mindvla.model.text import WordTokenizer
@@ -29,7 +29,7 @@ def tiny_cfg(**kw) -> ModelConfig:
     base = dict(n_layer=4, n_head=2, n_embd=32, image_size=32, vision_width=16, n_resampler_latents=2,
                 max_text_tokens=8, history=3, n_dream_queries=2, n_object_queries=3, align_layers=(1, 3),
                 teacher_layers=(4, 11), teacher_dim=16, latent_shape=(3, 2, 4, 4), dit_layers=1, dit_width=32,
-                dit_heads=2, dream_dec_width=32, diffusion_infer_steps=3, resampler_depth=1)
+                dit_heads=2, dream_dec_width=32, resampler_depth=1)
     base.update(kw)
     return ModelConfig(**base)
 
@@ -54,7 +54,7 @@ def make_batch(cfg: ModelConfig, B: int = 2, seed: int = 0, targets: bool = True
 
 def build(cfg: ModelConfig | None = None, seed: int = 0) -> MindVLA:
     torch.manual_seed(seed)
-    return MindVLA(cfg or tiny_cfg(), A, S_DIM, VOCAB).eval()
+    return MindVLA(cfg or tiny_cfg(), A, S_DIM, VOCAB, infer=InferConfig(ddim_steps=3)).eval()
 
 
 @pytest.fixture(scope="module")
@@ -358,17 +358,6 @@ def test_config_presets_build_the_documented_layout():
     groups, sl = step_layout(cfg)
     assert len(groups) == 2 + 2 * (4 + 1) + 4 + 9 + 3
     assert sl["visual"] == slice(2, 12)
-
-
-def test_without_state_the_proprio_changes_nothing_but_images_do():
-    m = build(tiny_cfg(use_state=False))
-    batch = make_batch(m.cfg)
-    other = dict(batch, state=batch["state"] + 5.0)
-    assert close(run(m, batch), run(m, other))
-    brighter = dict(batch, images=(batch["images"] + 0.3).clamp(0, 1))
-    assert not close(run(m, batch), run(m, brighter))
-    with_state = build()
-    assert not close(run(with_state, batch), run(with_state, other))
 
 
 def test_spatial_softmax_finds_a_peak_and_keypoint_readout_follows_it():

@@ -5,7 +5,6 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import TEST_OVERRIDES
 
 from mindvla import runs
 from mindvla.config import make_config
@@ -19,7 +18,7 @@ from mindvla.train import train
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, demo_dir, sup_dir):
     run = tmp_path_factory.mktemp("policy") / "run"
-    cfg = make_config("tiny", "A6", TEST_OVERRIDES + ["train.steps=4", "train.checkpoint_every=2"])
+    cfg = make_config("test", "A6", ["train.steps=4", "train.checkpoint_every=2"])
     train(cfg, demo_dir, run, sup_dir)
     return run
 
@@ -71,7 +70,7 @@ def test_policy_window_matches_training_window(run_dir, demo_dir):
     p = load_policy(run_dir)
     p.reset(1)
     cfg = p.config
-    cfg_noaug = make_config("tiny", "A0", TEST_OVERRIDES + ["train.augment=false"])
+    cfg_noaug = make_config("test", "A0", ["train.augment=false"])
     ds = build_dataset(cfg_noaug, demo_dir, stats=p.stats, tokenizer=p.tokenizer)
     e = [i for i, ep in enumerate(ds.episodes) if ep.task == "task_0" and ep.demo == "demo_0"][0]
     for t in range(3):
@@ -100,7 +99,7 @@ def test_chunks_are_executed_then_replanned(run_dir, demo_dir):
     obs = demo_obs(demo_dir, 7)
     p.act([{**obs, "language": "another instruction"}])  # a new instruction re-plans at once
     assert len(calls) == 4
-    p.config.model.temporal_ensemble = True
+    p.config.infer.temporal_ensemble = True
     p.reset(2)
     acts = [p.act([demo_obs(demo_dir, t)] * 2) for t in range(4)]
     assert calls[4:] == [1] * 8 and all(np.isfinite(a).all() for a in acts)  # every step, one row at a time (CPU)

@@ -148,7 +148,7 @@ OBJECTS = ["alphabet soup", "cream cheese", "ketchup", "milk"]
 @pytest.fixture(scope="module")
 def probe_data(tmp_path_factory):
     """Four pick-and-place tasks (one target object each), supervision, and a 2-step A6 run."""
-    from conftest import TEST_OVERRIDES, make_demo
+    from conftest import make_demo
 
     from mindvla.config import make_config
     from mindvla.data.hdf5 import DemoFile, DemoWriter, list_demo_files
@@ -180,7 +180,7 @@ def probe_data(tmp_path_factory):
                 demos[name] = {"phase_ok": name != "demo_1" or k != 0, "length": T}
             w.add_task(path.stem, {"language": f.language, "targets": [tid], "phrases": [OBJECTS[k]],
                                    "demos": demos}, per_demo)
-    cfg = make_config("tiny", "A6", TEST_OVERRIDES + ["train.steps=2"])
+    cfg = make_config("test", "A6", ["train.steps=2"])
     train(cfg, root / "demos", root / "runs" / "A6", supervision=root / "sup")
     return root
 

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TEST_OVERRIDES
 
 from mindvla.config import make_config
 from mindvla.policy import load_policy
@@ -27,7 +26,7 @@ from websockets.sync.client import connect  # noqa: E402
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory, demo_dir: Path):
     run = tmp_path_factory.mktemp("serve") / "run"
-    train(make_config("tiny", "A0", TEST_OVERRIDES + ["train.steps=2"]), demo_dir, run)
+    train(make_config("test", "A0", ["train.steps=2"]), demo_dir, run)
     srv = PolicyServer(load_policy(run), "127.0.0.1", 0, images="upright", wait_ms=20)
     srv.start_in_thread()
     yield srv
@@ -128,7 +127,7 @@ def test_remote_evaluation_matches_in_process(tmp_path: Path) -> None:
     tasks = ["drawer-close-v3", "button-press-topdown-v3"]
     record_demos("metaworld_mt10", tasks, per_task=1, out_dir=tmp_path / "demos", image_size=32, progress=False)
     run = tmp_path / "run"
-    train(make_config("tiny", "A0", TEST_OVERRIDES + ["model.history=1", "train.steps=2"]), tmp_path / "demos", run)
+    train(make_config("test", "A0", ["model.history=1", "train.steps=2"]), tmp_path / "demos", run)
     policy = load_policy(run)
     policy.row_invariant = True
     srv = PolicyServer(policy, "127.0.0.1", 0, images="libero")

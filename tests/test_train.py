@@ -9,7 +9,6 @@ import sys
 
 import pytest
 import torch
-from conftest import TEST_OVERRIDES
 
 from mindvla import runs
 from mindvla.config import make_config
@@ -20,7 +19,7 @@ from mindvla.train import build_model, lr_factor, param_groups, train
 
 def test_tiny_model_overfits_a_small_batch(demo_dir):
     torch.manual_seed(0)
-    cfg = make_config("tiny", "A0", TEST_OVERRIDES + ["train.augment=false", "model.cond_dropout=0"])
+    cfg = make_config("test", "A0", ["train.augment=false", "model.cond_dropout=0"])
     ds = build_dataset(cfg, demo_dir)
     batch = ds.sample(list(range(0, len(ds), len(ds) // 8))[:8])
     model = build_model(cfg, ds.action_dim, ds.state_dim, vocab_size(ds.tokenizer))
@@ -55,7 +54,7 @@ def test_lr_schedule_and_no_decay_groups():
 
 
 def _cfg(*more):
-    return make_config("tiny", "A6", TEST_OVERRIDES + ["train.steps=20", "train.checkpoint_every=10", *more])
+    return make_config("test", "A6", ["train.steps=20", "train.checkpoint_every=10", *more])
 
 
 def _rows(run_dir):
@@ -126,6 +125,8 @@ def test_resume_refuses_a_different_config_and_existing_dirs(tmp_path, demo_dir,
         train(_cfg("train.steps=2"), demo_dir, run, sup_dir)
     with pytest.raises(runs.RunError, match="already trained 2"):
         train(_cfg("train.steps=2"), demo_dir, run, sup_dir, resume=True)
+    with pytest.raises(runs.RunError, match="already trained 2"):  # sampling settings are not a different run
+        train(_cfg("train.steps=2", "infer.ddim_steps=7", "infer.cfg_scale=1.0"), demo_dir, run, sup_dir, resume=True)
     assert before == {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
 
 
@@ -138,7 +139,7 @@ def _free_port():
 @pytest.mark.slow
 def test_two_process_gloo_ddp(tmp_path, demo_dir):
     run = tmp_path / "ddp"
-    sets = [a for o in TEST_OVERRIDES + ["train.steps=3", "train.batch_size=4"] for a in ("--set", o)]
+    sets = ["--preset", "test", "--set", "train.steps=3", "--set", "train.batch_size=4"]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
            "--master-port", str(_free_port()), "-m", "mindvla_cli", "train", "--variant", "A0",
            "--demos", str(demo_dir), "--run-dir", str(run), *sets]

@@ -344,8 +344,7 @@ class WindowDataset:
             if ep.dyn is None:
                 ep.dyn = _frame_masks(ep, m.future_offset)
         self.index = np.array([(e, t) for e, ep in enumerate(episodes) for t in range(len(ep))], np.int64)
-        self.order = balanced_order(self.index, [ep.task for ep in episodes]) if cfg.train.balance_tasks else \
-            np.arange(len(self.index))
+        self.order = np.arange(len(self.index))
 
     @property
     def action_dim(self) -> int:
@@ -505,16 +504,3 @@ def build_dataset(cfg: Config, demo_dir: str | Path, supervision: str | Path | N
     if tokenizer is None:
         tokenizer = make_tokenizer(cfg, [ep.language for ep in episodes])
     return WindowDataset(cfg, episodes, stats, tokenizer, store)
-
-
-def balanced_order(index: np.ndarray, tasks: list[str]) -> np.ndarray:
-    """One epoch's window ids with every task equally often: each task's windows repeated (whole copies, then
-    an evenly spaced part) up to the count of the task with the most windows. ``index`` rows: (episode, t)."""
-    of_task = np.array([tasks[e] for e in index[:, 0]])
-    groups = [np.flatnonzero(of_task == t) for t in dict.fromkeys(tasks)]
-    n = max(len(g) for g in groups)
-    out = []
-    for g in groups:
-        extra = np.linspace(0, len(g), n % len(g), endpoint=False).astype(int)  # evenly spaced, no repeats
-        out += [np.tile(g, n // len(g)), g[extra]]
-    return np.concatenate(out)

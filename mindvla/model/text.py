@@ -14,6 +14,7 @@ import json
 import re
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -110,6 +111,14 @@ def make_tokenizer(text: str, text_path: str | None, instructions: Iterable[str]
             raise TextModelError("model.text='clip' needs model.text_path (a local CLIPTextModel dir)")
         return ClipTokenizer(text_path)
     return WordTokenizer.build(instructions)
+
+
+def load_tokenizer(cfg: Any, run_dir: str | Path) -> WordTokenizer | ClipTokenizer:
+    """The tokenizer a run trained with: CLIP's from ``cfg.text_path``, else the run's ``tokenizer.json``
+    (``cfg``: the run's ModelConfig)."""
+    if cfg.text == "clip":
+        return make_tokenizer("clip", cfg.text_path, [])
+    return WordTokenizer.load(Path(run_dir) / "tokenizer.json")
 
 
 class SmallTextEncoder(nn.Module):

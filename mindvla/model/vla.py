@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from mindvla.config import ModelConfig
+from mindvla.config import InferConfig, ModelConfig
 from mindvla.errors import UserError
 from mindvla.model.dit import DiTActionHead
 from mindvla.model.gpt import GPTBackbone, load_hf_gpt2
@@ -99,8 +99,10 @@ class MindVLA(nn.Module):
     """The VLA over a window of observations; see the module docstring for tokens and mask."""
 
     def __init__(self, cfg: ModelConfig, action_dim: int, state_dim: int, vocab_size: int | None, *,
-                 pretrained: bool = True):
-        """``pretrained=False`` skips the GPT-2 init from ``model.gpt2_path`` (weights come from a checkpoint)."""
+                 pretrained: bool = True, infer: InferConfig | None = None):
+        """``pretrained=False`` skips the GPT-2 init from ``model.gpt2_path`` (weights come from a checkpoint);
+        ``infer``: how actions are sampled (DDIM steps, guidance), default ``InferConfig()``."""
+        infer = infer or InferConfig()
         super().__init__()
         self.cfg, self.action_dim, self.state_dim = cfg, action_dim, state_dim
         E = cfg.n_embd
@@ -138,8 +140,8 @@ class MindVLA(nn.Module):
                                           cfg.dream_dec_depth, n_head=max(1, cfg.dream_dec_width // 32))
         self.action_head = DiTActionHead(
             action_dim, cfg.chunk, E, cfg.n_action_queries, cfg.dit_width, cfg.dit_layers, n_head=cfg.dit_heads,
-            train_steps=cfg.diffusion_train_steps, infer_steps=cfg.diffusion_infer_steps,
-            cond_dropout=cfg.cond_dropout, cfg_scale=cfg.cfg_scale, prediction=cfg.diffusion_prediction,
+            train_steps=cfg.diffusion_train_steps, infer_steps=infer.ddim_steps,
+            cond_dropout=cfg.cond_dropout, cfg_scale=infer.cfg_scale, prediction=cfg.diffusion_prediction,
             cond_norm=cfg.dit_cond_norm, t_bias=cfg.diffusion_t_bias, cond_skip=cfg.dit_cond_skip,
         )
 
@@ -171,7 +173,7 @@ class MindVLA(nn.Module):
         lat = lat.view(B, T, C * lat.shape[1], E)
         cls = cls.view(B, T, C, E)
         st = batch["state"].to(lat.dtype)
-        state = self.state_proj(st if self.cfg.use_state else torch.zeros_like(st))  # [B, T, E]
+        state = self.state_proj(st)  # [B, T, E]
         obs = torch.cat([text[:, None, None].expand(B, T, 1, E), state[:, :, None], lat, cls], dim=2)
         obs = obs + self.slot_emb
         groups = [self.dream_queries] + ([self.object_queries] if self.object_queries is not None else [])
