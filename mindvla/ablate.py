@@ -207,24 +207,13 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
 def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
                   device: str | None = None, image_size: int | None = None, protocol: str = "dreamvla") -> Path:
     """Run ``plan`` for the run's last checkpoint into ``run_dir/eval/<suite>`` (finished episodes kept)."""
-    from mindvla.evaluation import protocols
-    from mindvla.evaluation.rollout import make_policy, run_plan
+    from mindvla.evaluation.rollout import make_policy
+    from mindvla.evaluation.runner import evaluate
 
     out_dir = eval_dir_for(run_dir, suite, plan[0].get("init_stream", "benchmark") if plan else "benchmark")
     policy = make_policy(run=str(run_dir), device=device or ("cuda" if _cuda() else "cpu"))
-    run_plan(policy, suite, plan, out_dir, plan_hash=protocols.plan_hash(plan), full_plan=plan, workers=workers,
-             image_size=image_size,
-             extra={"policy": "run", "protocol": protocols.protocol_for(suite, protocol).name})
-    _write_eval_tables(out_dir, suite)
+    evaluate(policy, suite, plan, out_dir, protocol=protocol, workers=workers, image_size=image_size)
     return out_dir
-
-
-def _write_eval_tables(out_dir: Path, suite: str) -> None:
-    """The evaluation folder's own ``summary.json`` / ``table.csv`` / ``table.md`` (eval's writer)."""
-    from mindvla.evaluation.rollout import read_episodes
-    from mindvla.evaluation.tables import write_tables as write_eval_tables
-
-    write_eval_tables(out_dir, read_episodes(out_dir))
 
 
 def _cuda() -> bool:

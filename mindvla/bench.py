@@ -141,13 +141,10 @@ def _supervise(demos: Path, out: Path, workers: int) -> dict[str, Any]:
 
 
 def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, workers: int, image_size: int) -> Path:
-    from mindvla.evaluation import protocols
-    from mindvla.evaluation.rollout import ReplayPolicy, read_episodes, run_plan
-    from mindvla.evaluation.tables import write_tables
+    from mindvla.evaluation.rollout import ReplayPolicy
+    from mindvla.evaluation.runner import evaluate
 
-    run_plan(ReplayPolicy(demos), suite, plan, out, plan_hash=protocols.plan_hash(plan), full_plan=plan,
-             workers=workers, image_size=image_size, extra={"policy": "replay"})
-    write_tables(out, read_episodes(out))
+    evaluate(ReplayPolicy(demos), suite, plan, out, label="replay", workers=workers, image_size=image_size)
     return out
 
 

@@ -17,6 +17,7 @@ videos/, rrd/. Re-running the same command resumes: finished episodes are skippe
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -136,26 +137,19 @@ def _evaluate(args: argparse.Namespace) -> int:
         print(f"# plan {phash}: {len(plan)} entries, shard {i}/{n} has {len(part)}", file=sys.stderr)
         return 0
 
-    from mindvla.evaluation.rollout import make_policy, run_plan
-    from mindvla.evaluation.tables import write_tables
+    from mindvla.evaluation.rollout import make_policy
+    from mindvla.evaluation.runner import evaluate
 
     if args.checkpoint and not args.run:
         raise UsageError("--checkpoint needs --run")
     policy = make_policy(args.run, args.policy, device=args.device, checkpoint=args.checkpoint, seed=args.seed)
     out = Path(args.out) if args.out else _default_out(args)
-    run_plan(policy, args.suite, part, out, plan_hash=phash, full_plan=plan, shard=(i, n),
-             workers=args.workers, videos=args.videos, rrd=args.rrd, image_size=args.image_size,
-             progress=False if args.no_progress else None, allow_train_init_states=args.allow_train_init_states,
-             extra={"policy": args.policy or "run", "protocol": P.protocol_for(args.suite, args.protocol).name,
-                    **({"server_metadata": policy.metadata} if hasattr(policy, "metadata") else {})})
-    import os
-
+    records = evaluate(policy, args.suite, plan, out, part=(i, n), protocol=args.protocol,
+                       label=args.policy or "run", workers=args.workers, videos=args.videos, rrd=args.rrd,
+                       image_size=args.image_size, progress=False if args.no_progress else None,
+                       allow_train_init_states=args.allow_train_init_states)
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
-    from mindvla.evaluation.rollout import read_episodes
-
-    records = read_episodes(out)
-    write_tables(out, records)
     sys.stdout.write((out / "table.md").read_text())
     print(f"{len(records)} episodes in {out / 'episodes.jsonl'}", file=sys.stderr)
     return 0

@@ -1,4 +1,5 @@
-"""Seeded evaluation: plans (protocols.py), the parallel resumable harness (rollout.py), tables (tables.py)."""
+"""Seeded evaluation: plans (protocols.py), the one entry point (runner.py: ``evaluate``), the parallel resumable
+harness (rollout.py), tables (tables.py)."""
 
 from mindvla.evaluation.protocols import (
     PROTOCOLS,
@@ -11,11 +12,12 @@ from mindvla.evaluation.protocols import (
     shard,
 )
 from mindvla.evaluation.rollout import ExpertPolicy, ReplayPolicy, make_policy, read_episodes, run_plan
+from mindvla.evaluation.runner import evaluate
 from mindvla.evaluation.tables import build_tables, compare, mcnemar_exact, summarize, wilson, write_tables
 
 __all__ = [
     "PROTOCOLS", "SUITES", "build_plan", "entry_key", "parse_shard",
     "plan_hash", "protocol_for", "shard", "ExpertPolicy", "ReplayPolicy", "make_policy",
-    "read_episodes", "run_plan", "build_tables", "compare", "mcnemar_exact", "summarize", "wilson",
+    "read_episodes", "run_plan", "evaluate", "build_tables", "compare", "mcnemar_exact", "summarize", "wilson",
     "write_tables",
 ]
