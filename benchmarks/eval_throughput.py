@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from mindvla.evaluation.protocols import build_plan, task_names
-    from mindvla.evaluation.rollout import make_policy
+    from mindvla.policies import make_policy
     from mindvla.sims.suites import get_suite
 
     if not args.tasks:

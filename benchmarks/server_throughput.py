@@ -56,7 +56,7 @@ def _shard(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     from mindvla.evaluation.protocols import build_plan, plan_hash, shard
     from mindvla.evaluation.rollout import run_plan
-    from mindvla.policy import load_policy
+    from mindvla.policies.learned import load_policy
 
     i, n = (int(x) for x in args.shard_of.split("/"))
     plan = build_plan(args.suite, tasks=args.tasks, rollouts_per_task=args.episodes, max_steps=args.max_steps)
@@ -92,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     from mindvla.evaluation.heldout import training_render
     from mindvla.evaluation.protocols import build_plan, plan_hash
     from mindvla.evaluation.rollout import run_plan
-    from mindvla.policy import load_policy
-    from mindvla.remote import PolicyServer, RemotePolicy
+    from mindvla.policies.learned import load_policy
+    from mindvla.policies.remote import PolicyServer, RemotePolicy
 
     with tempfile.TemporaryDirectory(prefix="mindvla-bench-") as tmp:
         label = args.run or "tiny random-weight run (1 training step; shapes only, not a trained policy)"

@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mindvla.data.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
 from mindvla.errors import UsageError
+from mindvla.formats.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
 from mindvla.runs import atomic_write_text, spawn_pool
 from mindvla.sims.suites import get_suite
 

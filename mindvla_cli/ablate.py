@@ -52,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mindvla.ablate import parse_variants, run_ablation, tables_only
+    from mindvla.experiments.ablate import parse_variants, run_ablation, tables_only
 
     if args.table_only:
         paths = tables_only(args.out)

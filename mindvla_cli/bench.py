@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         return int(mod.main(args.args) or 0)
     if not args.scale:
         raise UsageError("give --scale quick|paper or a benchmark name (" + ", ".join(sorted(BENCHMARKS)) + ")")
-    from mindvla.bench import run_bench
+    from mindvla.experiments.bench import run_bench
 
     out = args.out or f"results/{args.scale}"
     seeds = None

@@ -71,7 +71,7 @@ def _convert(args: argparse.Namespace) -> int:
     if args.action[0] not in ACTIONS or len(args.action) != 2:
         raise UsageError(f"unknown demos action {' '.join(args.action)!r}; valid: import-lerobot DATASET, "
                          f"export-lerobot DEMO_DIR")
-    from mindvla.data import lerobot
+    from mindvla.formats import lerobot
 
     what, src = args.action
     if what == "export-lerobot":

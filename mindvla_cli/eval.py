@@ -137,8 +137,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         print(f"# plan {phash}: {len(plan)} entries, shard {i}/{n} has {len(part)}", file=sys.stderr)
         return 0
 
-    from mindvla.evaluation.rollout import make_policy
     from mindvla.evaluation.runner import evaluate
+    from mindvla.policies import make_policy
 
     if args.checkpoint and not args.run:
         raise UsageError("--checkpoint needs --run")

@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mindvla.probe import probe_layerwise
+    from mindvla.experiments.probe import probe_layerwise
 
     if args.stride < 1 or args.batch_size < 1 or args.demos_per_task < 0 or args.max_frames_per_object < 0:
         raise UsageError("--stride and --batch-size must be >= 1, --demos-per-task and "

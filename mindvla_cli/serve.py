@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mindvla.remote import serve
+    from mindvla.policies.remote import serve
 
     try:
         serve(args.run, host=args.host, port=args.port, device=args.device, images=args.images,

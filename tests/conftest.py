@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mindvla.data.hdf5 import Demo, DemoWriter
+from mindvla.formats.hdf5 import Demo, DemoWriter
 
 LANGS = ["put the red bowl on the plate", "open the top drawer and put the bowl inside"]
 
@@ -57,7 +57,7 @@ def write_supervision_dir(root: str | Path, demo_dir: str | Path, latent_shape=(
                           teacher_layers: tuple[int, ...] = (4, 11)) -> Path:
     """A supervision dir for every task of ``demo_dir``: two targets per task, m_t = 0 for the first
     half of each demo and 1 for the second, -1 on the first step; ``phase_fail`` = (task, demo) that fails."""
-    from mindvla.data.hdf5 import DemoFile, list_demo_files
+    from mindvla.formats.hdf5 import DemoFile, list_demo_files
     from mindvla.supervision.store import SupervisionWriter
 
     rng = np.random.default_rng(seed)

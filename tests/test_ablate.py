@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from mindvla import ablate
 from mindvla.config import VARIANTS, diff, make_config
 from mindvla.evaluation.tables import mcnemar_exact, wilson
+from mindvla.experiments import ablate
 
 SWITCHES = ("objective.use_tri", "objective.use_geo", "objective.geo_target", "objective.temporal_assignment")
 

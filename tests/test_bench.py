@@ -9,8 +9,8 @@ from dataclasses import replace
 
 import pytest
 
-from mindvla import bench
 from mindvla.errors import UsageError
+from mindvla.experiments import bench
 
 TASK = "drawer-close-v3"
 

@@ -11,7 +11,7 @@ import pytest
 from conftest import make_demo
 
 from mindvla.config import make_config
-from mindvla.data.hdf5 import DemoWriter
+from mindvla.formats.hdf5 import DemoWriter
 from mindvla.train import train
 from mindvla_cli.__main__ import COMMANDS, build_parser, main
 

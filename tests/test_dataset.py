@@ -7,9 +7,9 @@ from conftest import make_demo, write_demo_dir, write_supervision_dir
 
 from mindvla.config import make_config
 from mindvla.data.dataset import DatasetError, build_dataset, pool_latent
-from mindvla.data.hdf5 import DemoFileError, DemoWriter
 from mindvla.data.normalize import Stats, compute_stats, load_stats, save_stats
 from mindvla.errors import UserError
+from mindvla.formats.hdf5 import DemoFileError, DemoWriter
 from mindvla.supervision.store import SupervisionStore
 
 

@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from mindvla.data.hdf5 import DemoFile
 from mindvla.demos import record_demos, task_path
 from mindvla.errors import UsageError
+from mindvla.formats.hdf5 import DemoFile
 
 pytestmark = pytest.mark.sim
 TASK = "drawer-close-v3"

@@ -20,7 +20,7 @@ from mindvla.errors import UsageError
 from mindvla.evaluation import protocols as P
 from mindvla.evaluation.heldout import HeldOutError, check_held_out
 from mindvla.evaluation.rollout import read_episodes, run_plan
-from mindvla.policy import load_policy
+from mindvla.policies.learned import load_policy
 from mindvla.train import train
 
 pytestmark = pytest.mark.sim
@@ -134,7 +134,7 @@ def test_validation_stream_is_neither_benchmark_nor_demo(trained: Path, tmp_path
     import numpy as np
 
     from mindvla.evaluation.heldout import _demo_fingerprints, demo_files
-    from mindvla.evaluation.rollout import ExpertPolicy
+    from mindvla.policies import ExpertPolicy
     from mindvla.sims import init_fingerprints
 
     plan = P.build_plan(SUITE, tasks=TASKS[:1], rollouts_per_task=3, init_stream="validation")

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from mindvla.config import make_config
-from mindvla.data.hdf5 import DemoFile
 from mindvla.evaluation.openloop import format_fit, main, open_loop_fit
+from mindvla.formats.hdf5 import DemoFile
 from mindvla.model.vla import MindVLA
 from mindvla.train import train
 

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from mindvla.evaluation import protocols as P
-from mindvla.evaluation.rollout import EvalError, ExpertPolicy, ReplayPolicy, read_episodes, run_plan
+from mindvla.evaluation.rollout import EvalError, read_episodes, run_plan
 from mindvla.evaluation.tables import summarize
+from mindvla.policies import ExpertPolicy, ReplayPolicy
 from mindvla.sims import chains as G
 
 pytestmark = pytest.mark.sim
@@ -127,7 +128,7 @@ def test_torchrun_two_ranks_merge_equals_one_process(reference: Path, tmp_path: 
 
 
 def test_replay_of_a_recorded_demo_succeeds(tmp_path: Path) -> None:
-    from mindvla.data.hdf5 import Demo, DemoWriter
+    from mindvla.formats.hdf5 import Demo, DemoWriter
     from mindvla.sims import make_env, make_expert
 
     entry = _plan(1)[0]
@@ -249,7 +250,7 @@ def test_chain_progress_in_the_libero_goal_scene(tmp_path: Path) -> None:
 
 
 def test_replay_never_replays_the_demo_of_the_episodes_own_init_state(tmp_path: Path) -> None:
-    from mindvla.data.hdf5 import Demo, DemoWriter
+    from mindvla.formats.hdf5 import Demo, DemoWriter
 
     with DemoWriter(tmp_path / "t.hdf5", language="x") as w:
         for i, s in enumerate((0, 1, 2)):

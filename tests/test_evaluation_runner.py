@@ -7,8 +7,8 @@ import json
 import pytest
 
 from mindvla.evaluation.protocols import build_plan
-from mindvla.evaluation.rollout import ExpertPolicy
 from mindvla.evaluation.runner import evaluate
+from mindvla.policies import ExpertPolicy
 
 pytestmark = pytest.mark.sim
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import make_demo
 
-from mindvla.data.hdf5 import DemoFile, DemoFileError, DemoWriter, list_demo_files
+from mindvla.formats.hdf5 import DemoFile, DemoFileError, DemoWriter, list_demo_files
 
 
 def test_round_trip(tmp_path):

@@ -12,8 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import write_demo_dir
 
-from mindvla.data import lerobot
-from mindvla.data.hdf5 import DemoFile, list_demo_files
+from mindvla.formats import lerobot
+from mindvla.formats.hdf5 import DemoFile, list_demo_files
 
 
 @pytest.fixture(scope="module")

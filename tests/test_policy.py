@@ -9,9 +9,9 @@ import torch
 from mindvla import runs
 from mindvla.config import make_config
 from mindvla.data.dataset import build_dataset
-from mindvla.data.hdf5 import DemoFile
 from mindvla.errors import UserError
-from mindvla.policy import PolicyError, load_policy
+from mindvla.formats.hdf5 import DemoFile
+from mindvla.policies.learned import PolicyError, load_policy
 from mindvla.train import train
 
 

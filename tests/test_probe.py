@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mindvla.probe import (
+from mindvla.experiments.probe import (
     ProbeError,
     descriptor,
     inner_groups,
@@ -151,7 +151,7 @@ def probe_data(tmp_path_factory):
     from conftest import make_demo
 
     from mindvla.config import make_config
-    from mindvla.data.hdf5 import DemoFile, DemoWriter, list_demo_files
+    from mindvla.formats.hdf5 import DemoFile, DemoWriter, list_demo_files
     from mindvla.supervision.store import SupervisionWriter
     from mindvla.train import train
 
@@ -186,7 +186,7 @@ def probe_data(tmp_path_factory):
 
 
 def test_samples_follow_the_assignment(probe_data):
-    from mindvla.probe import collect_samples
+    from mindvla.experiments.probe import collect_samples
 
     s = collect_samples(probe_data / "demos", probe_data / "sup", ("agentview_rgb", "eye_in_hand_rgb"), 32, stride=1)
     assert s.objects == [f"task_{k}__t0" for k in range(4)]
@@ -199,8 +199,8 @@ def test_samples_follow_the_assignment(probe_data):
 
 
 def test_control_instruction_changes_the_features(probe_data):
-    from mindvla.policy import load_policy
-    from mindvla.probe import collect_samples, extract_features
+    from mindvla.experiments.probe import collect_samples, extract_features
+    from mindvla.policies.learned import load_policy
 
     policy = load_policy(probe_data / "runs" / "A6")
     s = collect_samples(probe_data / "demos", probe_data / "sup", policy.config.model.cameras, 32, stride=4)

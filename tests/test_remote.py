@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from mindvla.config import make_config
-from mindvla.policy import load_policy
-from mindvla.remote import PolicyServer, RemotePolicy, packb, unpackb
+from mindvla.policies.learned import load_policy
+from mindvla.policies.remote import PolicyServer, RemotePolicy, packb, unpackb
 from mindvla.train import train
 
 websockets = pytest.importorskip("websockets")

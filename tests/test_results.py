@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from mindvla import bench
 from mindvla.evaluation.protocols import build_plan, entry_key
 from mindvla.evaluation.tables import mcnemar_exact
+from mindvla.experiments import bench
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 SHIPPED = sorted(p.parent for p in RESULTS.rglob(bench.MANIFEST))

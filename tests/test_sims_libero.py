@@ -175,7 +175,7 @@ def test_official_file_images_read_in_live_orientation(obj_env, tmp_path):
     import h5py
     from robosuite.utils.binding_utils import MjRenderContextOffscreen
 
-    from mindvla.data.hdf5 import DemoFile
+    from mindvla.formats.hdf5 import DemoFile
 
     obs = obj_env.reset(2)
     size = obj_env.image_size

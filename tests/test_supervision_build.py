@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mindvla.data.hdf5 import Demo, DemoFile, DemoWriter
 from mindvla.errors import UserError
+from mindvla.formats.hdf5 import Demo, DemoFile, DemoWriter
 from mindvla.supervision.build import bddl_goal_objects, build_supervision
 from mindvla.supervision.store import SupervisionStore
 

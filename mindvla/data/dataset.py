@@ -43,9 +43,9 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from mindvla.config import Config
-from mindvla.data.hdf5 import STATE_KEYS, DemoFile, DemoFileError, list_demo_files
 from mindvla.data.normalize import Stats, compute_stats
 from mindvla.errors import UserError
+from mindvla.formats.hdf5 import STATE_KEYS, DemoFile, DemoFileError, list_demo_files
 
 DYN_THRESHOLD = 0.05  # frame-difference threshold of the fallback dynamic-region mask
 DYN_DILATE = 5  # max-filter size that dilates it

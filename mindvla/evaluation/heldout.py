@@ -50,7 +50,7 @@ def training_render(run_dir: str | Path) -> dict[str, Any] | None:
 
 def files_render(files: list[Path]) -> dict[str, Any] | None:
     """Render settings the demo files were recorded with (the first file that says)."""
-    from mindvla.data.hdf5 import DemoFile
+    from mindvla.formats.hdf5 import DemoFile
 
     for f in files:
         with DemoFile(f) as d:
@@ -88,7 +88,7 @@ def check_render(expected: dict[str, Any] | None, have: dict[str, Any], where: s
 
 def _demo_fingerprints(path: Path) -> list[tuple[str, np.ndarray | None, int | None]]:
     """(demo name, fingerprint or None, legacy evaluation init-state index or None) per demo."""
-    from mindvla.data.hdf5 import DemoFile
+    from mindvla.formats.hdf5 import DemoFile
 
     out = []
     with DemoFile(path) as f:

@@ -7,7 +7,7 @@ evaluation) is compared with the demo's chunk in normalised units. Each task get
 the first action per dimension next to the variance of that dimension over the same windows: an MSE at or
 above the variance means the policy does no better than always predicting the mean, i.e. it has not learned
 to read that dimension off the observation. This is how the quick scale's settings were chosen
-(``mindvla/bench.py``).
+(``mindvla/experiments/bench.py``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def open_loop_fit(run_dir: str | Path, demos: str | Path, windows: int = 400, se
                   batch: int = 50) -> dict[str, dict[str, list[float]]]:
     """task -> {"mse": [A], "var": [A], "n": [count]} for the first action of each sampled chunk."""
     from mindvla.data.dataset import build_dataset
-    from mindvla.policy import load_policy
+    from mindvla.policies.learned import load_policy
 
     policy = load_policy(run_dir, checkpoint=checkpoint, seed=seed)
     # the model's inputs only (no supervision targets, no augmentation), normalised and tokenised as in training

@@ -15,13 +15,8 @@ Under ``torchrun --nproc-per-node N -m mindvla_cli eval ...`` rank r takes every
 and writes the tables. ``--shard i/n`` (one process) writes ``episodes.shard<i>of<n>.jsonl``; a
 later run or ``mindvla eval table`` on the same folder reads those parts too.
 
-Policies (all the same API: ``reset(batch_size)``, ``act(obs_batch) -> [B, A]``):
-    --run RUN_DIR        ``mindvla.policy.load_policy``
-    --policy expert      the suite's scripted expert; it needs privileged simulator state, so each
-                         worker runs it and puts ``expert_action`` into the observation, and
-                         ``ExpertPolicy.act`` returns those (same batching path as a network)
-    --policy replay:F    open-loop replay of a demo of another init state from F (one task's HDF5, or a
-                         folder of ``<task>.hdf5``); blind, the quick benchmark's floor
+Policies (``mindvla.policies``: learned, expert, replay, remote) share one API: ``reset(batch_size)``,
+``reset_env(i, seed)``, ``act(obs_batch) -> [B, A]``; the expert's actions are computed in the workers.
 """
 
 from __future__ import annotations
@@ -52,127 +47,6 @@ EPISODES = "episodes.jsonl"
 
 class EvalError(UserError):
     """An evaluation that cannot run as asked (dimension mismatch, foreign episodes.jsonl...)."""
-
-
-# ---------------------------------------------------------------- policies
-
-
-class ExpertPolicy:
-    """The suite's scripted expert through the policy API (actions computed in the workers)."""
-
-    needs_expert = True
-    needs_images = False
-    action_dim = None
-    state_dim = None
-    checkpoint_hash = "expert"
-    config: dict[str, Any] = {"policy": "expert"}
-
-    def reset(self, batch_size: int) -> None:
-        pass
-
-    def reset_env(self, i: int, seed: int | None = None) -> None:
-        pass
-
-    def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
-        return np.stack([np.asarray(o["expert_action"], np.float32) for o in obs_batch])
-
-
-class ReplayPolicy:
-    """Open-loop replay of a demonstration's actions (blind).
-
-    An episode on init state s replays a demo recorded on another init state (demo attr ``init_state``;
-    demos without it count as other): the k-th of those, k = episode mod their number. Replaying the demo
-    of the very same init state would reproduce it step for step in a deterministic simulator, which says
-    nothing about how much of the task can be done without looking.
-    """
-
-    needs_expert = False
-    needs_images = False
-    state_dim = None
-
-    def __init__(self, path: str | Path):
-        from mindvla.data.hdf5 import DemoFile
-        from mindvla.runs import file_sha256
-
-        self.path = Path(path)
-        if not self.path.exists():
-            raise EvalError(f"{self.path}: no such demo file or folder")
-        files = sorted(self.path.glob("*.hdf5")) if self.path.is_dir() else [self.path]
-        if not files:
-            raise EvalError(f"{self.path}: folder holds no .hdf5 demo files")
-        self.actions: dict[str, list[np.ndarray]] = {}
-        self.init_states: dict[str, list[int | None]] = {}
-        h = []
-        for f in files:
-            with DemoFile(f) as d:
-                names = d.demo_names()
-                self.actions[f.stem] = [np.asarray(d.require(n, "actions")[()], np.float32) for n in names]
-                self.init_states[f.stem] = [_int_or_none(d.data[n].attrs.get("init_state")) for n in names]
-            if not self.actions[f.stem]:
-                raise EvalError(f"{f}: holds no demos")
-            h.append(file_sha256(f))
-        self.action_dim = int(next(iter(self.actions.values()))[0].shape[-1])
-        import hashlib
-
-        self.checkpoint_hash = "replay-" + hashlib.sha256("".join(h).encode()).hexdigest()[:12]
-        self.config = {"policy": f"replay:{self.path}"}
-        self._t: list[int] = []
-
-    def _demos_for(self, task: str) -> str:
-        if task in self.actions:
-            return task
-        if len(self.actions) == 1:
-            return next(iter(self.actions))
-        raise EvalError(f"{self.path}: no demo file for task {task!r} (expected {task}.hdf5)")
-
-    def demo_for(self, task: str, episode: int, init_state: int | None) -> np.ndarray:
-        """The actions replayed in ``episode`` of ``task`` started from ``init_state``."""
-        key = self._demos_for(task)
-        demos, states = self.actions[key], self.init_states[key]
-        other = [a for a, s in zip(demos, states) if s is None or init_state is None or s != init_state] or demos
-        return other[int(episode) % len(other)]
-
-    def reset(self, batch_size: int) -> None:
-        self._t = [0] * batch_size
-
-    def reset_env(self, i: int, seed: int | None = None) -> None:
-        self._t[i] = 0
-
-    def act(self, obs_batch: list[dict[str, Any]]) -> np.ndarray:
-        out = np.zeros((len(obs_batch), self.action_dim), np.float32)
-        for i, o in enumerate(obs_batch):
-            acts = self.demo_for(o["eval_task"], o["eval_episode"], _int_or_none(o.get("eval_init_state")))
-            out[i] = acts[min(self._t[i], len(acts) - 1)]  # hold the last action past the demo's end
-            self._t[i] += 1
-        return out
-
-
-def _int_or_none(v: Any) -> int | None:
-    try:
-        return None if v is None else int(v)
-    except (TypeError, ValueError):
-        return None
-
-
-def make_policy(run: str | None = None, policy: str | None = None, device: str = "cpu",
-                checkpoint: str | None = None, seed: int = 0) -> Any:
-    """The policy named on the command line: ``--run RUN_DIR [--checkpoint C]``, ``expert``, ``replay:FILE`` or
-    ``ws://HOST:PORT`` (a policy server, ``mindvla.remote``)."""
-    if (run is None) == (policy is None):
-        raise UsageError("give exactly one of --run RUN_DIR or --policy expert|replay:FILE|ws://HOST:PORT")
-    if policy == "expert":
-        return ExpertPolicy()
-    if policy is not None and policy.startswith(("ws://", "wss://")):
-        from mindvla.remote import RemotePolicy
-
-        return RemotePolicy(policy)
-    if policy is not None:
-        if not policy.startswith("replay:") or len(policy) == len("replay:"):
-            raise UsageError(f"unknown --policy {policy!r}; valid: expert, replay:DEMO_HDF5, ws://HOST:PORT")
-        return ReplayPolicy(policy[len("replay:"):])
-    from mindvla.policy import load_policy
-
-    return load_policy(run, device=device, checkpoint=checkpoint, seed=seed)
 
 
 # ---------------------------------------------------------------- episodes.jsonl

@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mindvla.data.hdf5 import DemoFile, DemoFileError, list_demo_files
 from mindvla.errors import UserError
+from mindvla.formats.hdf5 import DemoFile, DemoFileError, list_demo_files
 from mindvla.runs import atomic_write_json, atomic_write_text, spawn_pool
 from mindvla.supervision import assign as assign_mod
 from mindvla.supervision import candidates as cand_mod

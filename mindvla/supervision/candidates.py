@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from mindvla.data.hdf5 import DemoFile, DemoFileError
+from mindvla.formats.hdf5 import DemoFile, DemoFileError
 
 NON_OBJECT = ("panda", "gripper", "robot", "mount", "arena", "background", "table", "floor", "wall", "world",
               "mocap", "tablelink", "retainingwall", "sawyer", "pedestal", "controller", "occluder", "right_",

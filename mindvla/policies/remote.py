@@ -41,8 +41,8 @@ from urllib.parse import parse_qs, urlparse
 import msgpack
 import numpy as np
 
-from mindvla.data.lerobot import ORIENTATIONS, mirror  # the LIBERO ports' image orientation, one definition
 from mindvla.errors import UsageError, UserError
+from mindvla.formats.lerobot import ORIENTATIONS, mirror  # the LIBERO ports' image orientation, one definition
 
 IMAGE_KEYS = {"observation/image": "agentview_rgb", "observation/wrist_image": "eye_in_hand_rgb"}
 STATE_KEY, PROMPT_KEY = "observation/state", "prompt"
@@ -146,7 +146,7 @@ class _Pending:
 
 
 class PolicyServer:
-    """Serves one ``mindvla.policy.Policy`` over the openpi protocol, batching concurrent requests."""
+    """Serves one ``mindvla.policies.learned.Policy`` over the openpi protocol, batching concurrent requests."""
 
     def __init__(self, policy: Any, host: str = "127.0.0.1", port: int = 8000, images: str = "libero",
                  wait_ms: float = 2.0, max_batch: int = 64):
@@ -279,7 +279,7 @@ class PolicyServer:
 def serve(run_dir: str | Path, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu",
           images: str = "libero", row_invariant: bool = False, checkpoint: str | None = None) -> None:
     """``mindvla serve``: load the run's policy and serve it until interrupted."""
-    from mindvla.policy import load_policy
+    from mindvla.policies.learned import load_policy
 
     policy = load_policy(run_dir, device=device, checkpoint=checkpoint)
     policy.row_invariant = row_invariant

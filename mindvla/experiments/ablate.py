@@ -207,8 +207,8 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
 def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
                   device: str | None = None, image_size: int | None = None, protocol: str = "dreamvla") -> Path:
     """Run ``plan`` for the run's last checkpoint into ``run_dir/eval/<suite>`` (finished episodes kept)."""
-    from mindvla.evaluation.rollout import make_policy
     from mindvla.evaluation.runner import evaluate
+    from mindvla.policies import make_policy
 
     out_dir = eval_dir_for(run_dir, suite, plan[0].get("init_stream", "benchmark") if plan else "benchmark")
     policy = make_policy(run=str(run_dir), device=device or ("cuda" if _cuda() else "cpu"))
@@ -266,7 +266,7 @@ def job_memory(cfg: C.Config, demos: Path) -> int:
     try:
         import h5py
 
-        from mindvla.data.hdf5 import list_demo_files
+        from mindvla.formats.hdf5 import list_demo_files
 
         for p in list_demo_files(demos):
             with h5py.File(p, "r") as f:

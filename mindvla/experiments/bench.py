@@ -141,8 +141,8 @@ def _supervise(demos: Path, out: Path, workers: int) -> dict[str, Any]:
 
 
 def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, workers: int, image_size: int) -> Path:
-    from mindvla.evaluation.rollout import ReplayPolicy
     from mindvla.evaluation.runner import evaluate
+    from mindvla.policies import ReplayPolicy
 
     evaluate(ReplayPolicy(demos), suite, plan, out, label="replay", workers=workers, image_size=image_size)
     return out
@@ -150,7 +150,7 @@ def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, work
 
 def _train_and_eval(scale: Scale, demos: Path, sup: Path, run_dir: Path, suite: str, plan: list[dict[str, Any]],
                     steps: int, seed: int) -> Path:
-    from mindvla.ablate import evaluate_cell, train_cell, variant_config
+    from mindvla.experiments.ablate import evaluate_cell, train_cell, variant_config
 
     overrides = scale.overrides + [f"train.steps={steps}", f"train.batch_size={scale.batch_size}",
                                    f"train.seed={seed}", f"train.checkpoint_every={steps}"]
@@ -291,8 +291,8 @@ def read_shipped(out: Path) -> tuple[dict[str, Any], dict[str, list[dict[str, An
 def paired_table(recs: dict[str, list[dict[str, Any]]], labels: dict[str, str], base: str = "A0") -> tuple[str, str]:
     """Exact McNemar of every policy against ``base`` (and the seed's A3-A2, A5-A4, A6-A5 pairs where both
     are present), per task and over all tasks: CSV and Markdown."""
-    from mindvla.ablate import grid_pairs
     from mindvla.evaluation.tables import compare, render
+    from mindvla.experiments.ablate import grid_pairs
 
     pairs = [(k, base) for k in recs if k != base] if base in recs else []
     pairs += [p for p in grid_pairs(list(recs)) if p not in pairs and p[0] in recs and p[1] in recs]
@@ -366,8 +366,8 @@ def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base
 
 
 def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str | None = None) -> dict[str, Any]:
-    from mindvla.ablate import run_ablation
     from mindvla.evaluation import protocols
+    from mindvla.experiments.ablate import run_ablation
 
     t0 = time.perf_counter()
     sha = git_sha()  # before this run writes its results (into the work tree, when --out is results/)
@@ -426,7 +426,7 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
         atomic_write_text(out / f"{ls}.md", md)
         sections.append((f"{ls}: {scale.libero_rollouts} rollouts per task (path check, not a result)", md))
         if scale.chains:
-            from mindvla.ablate import evaluate_cell
+            from mindvla.experiments.ablate import evaluate_cell
 
             cplan = protocols.build_plan("chains", chains=scale.chains, max_steps=scale.chain_max_steps, seed=seed)
             cdir = clock.run("eval chains", evaluate_cell, run_dir, "chains", cplan, workers=min(scale.chains, 2),
@@ -446,7 +446,7 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     """The seed's protocol: LIBERO-90 pretraining, per-suite finetuning, 20 rollouts per task on the four
     suites, 1000 chains, the A0–A6 grid. Meant for a multi-GPU machine: launch the same command under
     ``torchrun --nproc-per-node N -m mindvla_cli bench --scale paper ...``; every stage resumes."""
-    from mindvla.ablate import run_ablation, train_cell, variant_config
+    from mindvla.experiments.ablate import run_ablation, train_cell, variant_config
 
     if demos_root is None:
         raise UsageError("--scale paper needs --demos-root DIR holding <suite>/*.hdf5 "

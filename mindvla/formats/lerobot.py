@@ -1,6 +1,6 @@
 """LeRobot v3 datasets in and out (``mindvla demos import-lerobot`` / ``export-lerobot``).
 
-    from mindvla.data.lerobot import export_lerobot, import_lerobot
+    from mindvla.formats.lerobot import export_lerobot, import_lerobot
     export_lerobot("demos/libero_goal", "lerobot/libero_goal_mindvla")      # one dataset, every task file
     import_lerobot("/data/lerobot/libero", "demos/lerobot_libero")          # one HDF5 per task string
 
@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from mindvla.data.hdf5 import Demo, DemoFile, DemoWriter, list_demo_files
 from mindvla.errors import UserError
+from mindvla.formats.hdf5 import Demo, DemoFile, DemoWriter, list_demo_files
 from mindvla.sims.suites import SUITES
 
 CODEBASE_VERSION = "v3.0"

@@ -358,7 +358,7 @@ def collect_samples(demo_dir: str | Path, supervision: str | Path, cameras: Sequ
     spaced subset. Each object's descriptor is ``descriptor(geo_canonical(target))``.
     """
     from mindvla.data.dataset import resize_images
-    from mindvla.data.hdf5 import STATE_KEYS, DemoFile, list_demo_files
+    from mindvla.formats.hdf5 import STATE_KEYS, DemoFile, list_demo_files
     from mindvla.supervision.store import SupervisionStore
 
     if target not in ("first", "active"):
@@ -498,7 +498,7 @@ def probe_run(run_dir: str | Path, demos: str | Path, supervision: str | Path, *
               demos_per_task: int | None = 10, max_frames_per_object: int | None = 400, alpha: float | None = None,
               batch_size: int = 32) -> tuple[list[dict[str, Any]], list[dict[str, Any]], ProbeSamples]:
     """Probe one run's frozen model in both conditions: (rows per condition and layer, fold rows, samples)."""
-    from mindvla.policy import load_policy
+    from mindvla.policies.learned import load_policy
 
     policy = load_policy(run_dir, device=device)
     m = policy.config.model
