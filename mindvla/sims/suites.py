@@ -35,6 +35,7 @@ class Suite:
     openvla_max_steps: int | None = None  # the openvla protocol's cap (LIBERO suites; None: no such protocol)
     chained: bool = False  # episodes are chains of subtasks in one scene (CALVIN-style)
     scene_suite: str | None = None  # a chained suite's subtasks and scene come from this suite
+    metaworld_tasks: Literal["mt10", "all"] | None = None  # a metaworld suite's tasks: the ten of MT10, or all 50
 
     @property
     def control_hz(self) -> int:
@@ -66,11 +67,11 @@ class Suite:
             from mindvla.sims.chains import CHAIN_TASKS
 
             return list(CHAIN_TASKS)
-        if self.name == "metaworld_mt10":
+        if self.metaworld_tasks == "mt10":
             from mindvla.sims.metaworld import MT10
 
             return list(MT10)
-        if self.simulator == "metaworld":
+        if self.metaworld_tasks == "all":
             from mindvla.sims.metaworld import all_tasks
 
             return all_tasks()
@@ -129,8 +130,10 @@ SUITES: dict[str, Suite] = {s.name: s for s in [
     _libero("libero_10", "Long", "LIBERO-10 (long-horizon), 10 tasks", 520),
     _libero("libero_90", "LIBERO-90", "LIBERO-90, 90 tasks", 400),
     Suite("metaworld_mt10", "MT10", "metaworld 3.1.1, the ten MT10 tasks (4-D actions, scripted experts)",
-          "metaworld", 4, rollouts_per_task=20, wait_steps=0, max_steps=500, protocol="metaworld"),
-    Suite("metaworld", "metaworld", "metaworld 3.1.1, all 50 v3 tasks", "metaworld", 4, rollouts_per_task=None),
+          "metaworld", 4, rollouts_per_task=20, wait_steps=0, max_steps=500, protocol="metaworld",
+          metaworld_tasks="mt10"),
+    Suite("metaworld", "metaworld", "metaworld 3.1.1, all 50 v3 tasks", "metaworld", 4, rollouts_per_task=None,
+          metaworld_tasks="all"),
     # CALVIN's protocol: one episode per chain, 360 steps per subtask; the chains run in the LIBERO-Goal scene
     Suite("chains", "Chains", "CALVIN-style chains of five LIBERO-Goal subtasks in one scene", "libero", 7,
           rollouts_per_task=1, wait_steps=5, max_steps=360, protocol="calvin", chained=True,
