@@ -43,6 +43,7 @@ from tqdm import tqdm
 from mindvla.errors import UsageError
 from mindvla.formats.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
 from mindvla.runs import atomic_write_text, spawn_pool
+from mindvla.sims import make_env, make_expert, resolve_task, resolve_tasks
 from mindvla.sims.suites import get_suite
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
@@ -192,7 +193,6 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
                 noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
                 max_steps: int | None = None, progress: bool | None = None, queue: Any = None) -> TaskReport:
     """Record one task (see the module docstring); ``queue`` receives one item per finished attempt."""
-    from mindvla.sims import make_env, make_expert, resolve_task
 
     t0 = time.perf_counter()
     task = resolve_task(suite, task)
@@ -288,7 +288,6 @@ def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_d
                  noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
                  max_steps: int | None = None, progress: bool | None = None, command: str = "") -> DemoReport:
     """Record ``per_task`` successful demos of each task (see the module docstring); writes the report."""
-    from mindvla.sims import resolve_tasks
 
     if per_task < 1:
         raise UsageError(f"--per-task must be at least 1, got {per_task}")

@@ -17,6 +17,7 @@ import csv
 import datetime as _dt
 import hashlib
 import json
+import multiprocessing as mp
 import os
 import platform
 import shutil
@@ -26,9 +27,13 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 
 from mindvla.errors import UserError
 
@@ -167,8 +172,6 @@ def exit_with_parent(poll_s: float = 1.0) -> None:
 
 def spawn_pool(max_workers: int) -> Any:
     """A ``spawn`` ``ProcessPoolExecutor`` whose processes exit with their parent (:func:`exit_with_parent`)."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
 
     return ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"),
                                initializer=exit_with_parent)
@@ -230,7 +233,6 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
 def save_checkpoint(run_dir: str | Path, step: int, tensors: dict[str, Any], state: dict[str, Any],
                     optim_tensors: dict[str, Any] | None = None) -> Path:
     """Write ``checkpoints/step_N/`` atomically (safetensors + JSON), then point ``last`` at it."""
-    from safetensors.torch import save_file
 
     final = checkpoint_dir(run_dir, step)
     with atomic_path(final) as tmp:
@@ -245,8 +247,6 @@ def save_checkpoint(run_dir: str | Path, step: int, tensors: dict[str, Any], sta
 
 def load_checkpoint(path: str | Path, with_optim: bool = False) -> tuple[dict, dict, dict | None]:
     """``(model tensors, state, optim tensors or None)`` of a checkpoint dir; corrupt = RunError."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
 
     path = Path(path)
     model_file = path / "model.safetensors"

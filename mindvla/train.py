@@ -41,7 +41,10 @@ from mindvla import config as C
 from mindvla import runs
 from mindvla.data.dataset import WindowDataset, build_dataset, vocab_size
 from mindvla.data.normalize import load_stats, save_stats
+from mindvla.evaluation.heldout import files_render
 from mindvla.model.text import load_tokenizer
+from mindvla.model.vla import MindVLA
+from mindvla.objectives import compute_losses
 from mindvla.runs import RunError
 
 # ---------------------------------------------------------------- optimiser and schedule
@@ -176,7 +179,6 @@ class _Objective(nn.Module):
         self.objective = objective
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        from mindvla.objectives import compute_losses
 
         return compute_losses(self.model, batch, self.objective)
 
@@ -201,7 +203,6 @@ def _check_run_dir(run_dir: Path, resume: bool, cfg: C.Config) -> None:
 
 
 def build_model(cfg: C.Config, action_dim: int, state_dim: int, vocab: int | None) -> nn.Module:
-    from mindvla.model.vla import MindVLA
 
     return MindVLA(cfg.model, action_dim, state_dim, vocab, infer=cfg.infer)
 
@@ -305,7 +306,6 @@ def _write_run_files(cfg: C.Config, data: WindowDataset, run_dir: Path, demos: s
     if hasattr(data.tokenizer, "save"):
         data.tokenizer.save(run_dir / "tokenizer.json")
     files = sorted({str(ep.file) for ep in data.episodes})
-    from mindvla.evaluation.heldout import files_render
 
     runs.atomic_write_json(run_dir / "meta.json", runs.provenance(
         seed=cfg.train.seed, demos=str(demos), demo_files=files, render=files_render([Path(f) for f in files]),

@@ -25,7 +25,7 @@ def test_registry_lists_suites_and_tasks():
     assert len(mt10) == 10 and "drawer-close-v3" in mt10
     assert len(list_tasks("metaworld")) == 50
     assert resolve_tasks("metaworld_mt10", "0,drawer-close-v3,0") == ["reach-v3", "drawer-close-v3"]
-    with pytest.raises(SimError, match="suites: metaworld_mt10"):
+    with pytest.raises(SimError, match="unknown suite .no_such_suite.; suites: .*metaworld_mt10"):
         list_tasks("no_such_suite")
     with pytest.raises(SimError, match="0:reach-v3"):
         resolve_tasks("metaworld_mt10", "open-the-fridge")

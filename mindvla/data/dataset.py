@@ -46,6 +46,8 @@ from mindvla.config import Config
 from mindvla.data.normalize import Stats, compute_stats
 from mindvla.errors import UserError
 from mindvla.formats.hdf5 import STATE_KEYS, DemoFile, DemoFileError, list_demo_files
+from mindvla.model.text import WordTokenizer
+from mindvla.model.text import make_tokenizer as _make
 
 DYN_THRESHOLD = 0.05  # frame-difference threshold of the fallback dynamic-region mask
 DYN_DILATE = 5  # max-filter size that dilates it
@@ -85,14 +87,12 @@ def frame_difference_mask(frames: np.ndarray, offset: int) -> np.ndarray:
 
 def make_tokenizer(cfg: Config, texts: Sequence[str]) -> Any:
     """WordTokenizer built from ``texts`` (model.text="small") or the local CLIP tokenizer (``"clip"``)."""
-    from mindvla.model.text import make_tokenizer as _make
 
     return _make(cfg.model.text, cfg.model.text_path, sorted(set(texts)))
 
 
 def vocab_size(tokenizer: Any) -> int | None:
     """The vocabulary size the model's text embedding needs (None for CLIP, whose model brings its own)."""
-    from mindvla.model.text import WordTokenizer
 
     return tokenizer.vocab_size if isinstance(tokenizer, WordTokenizer) else None
 

@@ -20,6 +20,10 @@ from typing import Any
 import numpy as np
 
 from mindvla.errors import UsageError, UserError
+from mindvla.evaluation.protocols import VALIDATION_STREAM
+from mindvla.formats.hdf5 import DemoFile
+from mindvla.sims import init_fingerprints
+from mindvla.sims.suites import get_suite
 
 TOLERANCE = 1e-6
 
@@ -50,7 +54,6 @@ def training_render(run_dir: str | Path) -> dict[str, Any] | None:
 
 def files_render(files: list[Path]) -> dict[str, Any] | None:
     """Render settings the demo files were recorded with (the first file that says)."""
-    from mindvla.formats.hdf5 import DemoFile
 
     for f in files:
         with DemoFile(f) as d:
@@ -88,7 +91,6 @@ def check_render(expected: dict[str, Any] | None, have: dict[str, Any], where: s
 
 def _demo_fingerprints(path: Path) -> list[tuple[str, np.ndarray | None, int | None]]:
     """(demo name, fingerprint or None, legacy evaluation init-state index or None) per demo."""
-    from mindvla.formats.hdf5 import DemoFile
 
     out = []
     with DemoFile(path) as f:
@@ -110,7 +112,6 @@ def _demo_fingerprints(path: Path) -> list[tuple[str, np.ndarray | None, int | N
 
 def _plan_starts(plan: list[dict[str, Any]]) -> dict[tuple[str, str, str], list[int]]:
     """(suite, task, init stream) -> the init-state indices the plan starts from (chains: the LIBERO-Goal scene)."""
-    from mindvla.sims.suites import get_suite
 
     starts: dict[tuple[str, str, str], list[int]] = {}
     for e in plan:
@@ -126,8 +127,6 @@ def check_held_out(run_dir: str | Path, plan: list[dict[str, Any]], allow: bool 
     """Refuse (HeldOutError) a plan that starts where a training demo started; returns the check's record.
 
     With ``allow`` the overlaps are counted and returned instead (a deliberate fitting check)."""
-    from mindvla.evaluation.protocols import VALIDATION_STREAM
-    from mindvla.sims import init_fingerprints
 
     files = demo_files(run_dir)
     record: dict[str, Any] = {"demos_checked": 0, "plan_starts": 0, "overlaps": 0, "allowed": bool(allow),

@@ -21,13 +21,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mindvla.data.dataset import build_dataset
+from mindvla.errors import UserError
+from mindvla.policies.learned import load_policy
+
 
 def open_loop_fit(run_dir: str | Path, demos: str | Path, windows: int = 400, seed: int = 0,
                   checkpoint: str | None = None, cfg_scale: float | None = None,
                   batch: int = 50) -> dict[str, dict[str, list[float]]]:
     """task -> {"mse": [A], "var": [A], "n": [count]} for the first action of each sampled chunk."""
-    from mindvla.data.dataset import build_dataset
-    from mindvla.policies.learned import load_policy
 
     policy = load_policy(run_dir, checkpoint=checkpoint, seed=seed)
     # the model's inputs only (no supervision targets, no augmentation), normalised and tokenised as in training
@@ -64,7 +66,6 @@ def format_fit(fit: dict[str, dict[str, list[float]]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mindvla.errors import UserError
 
     p = argparse.ArgumentParser(prog="python -m mindvla.evaluation.openloop", description=__doc__.splitlines()[0])
     p.add_argument("--run", required=True, help="run directory")

@@ -37,8 +37,11 @@ import numpy as np
 from tqdm import tqdm
 
 from mindvla.errors import UsageError, UserError
+from mindvla.evaluation.heldout import check_held_out, resolve_image_size, training_render
 from mindvla.evaluation.protocols import entry_key, entry_signature
+from mindvla.runs import atomic_write_json, atomic_write_text
 from mindvla.seeding import stable_seed
+from mindvla.sims import make_expert
 from mindvla.sims.chains import GoalView, goal_of
 from mindvla.sims.suites import get_suite
 
@@ -96,7 +99,6 @@ def read_episodes(out_dir_or_file: str | Path, repair: bool = False) -> list[dic
 
 def _merge_in_plan_order(out_dir: Path, entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Rewrite ``episodes.jsonl`` with every part merged, plan order first; remove merged parts."""
-    from mindvla.runs import atomic_write_text
 
     records = read_episodes(out_dir)
     order = {entry_key(e): i for i, e in enumerate(entries)}
@@ -183,7 +185,6 @@ class EpisodeRunner:
     def _new_expert(self, obs: dict[str, Any]) -> None:
         """The scripted expert for the episode (chains: for the current subtask's BDDL goal), seeded
         from the plan entry so that resumed and sharded runs act the same."""
-        from mindvla.sims import make_expert
 
         env = GoalView(self.env, goal_of(self.entry["subtasks"][self.sub])) if self.chained else self.env
         self.expert = make_expert(env)
@@ -468,8 +469,6 @@ def run_plan(policy: Any, suite: str, entries: list[dict[str, Any]], out_dir: st
     camera images; the episodes are the same either way. Under torchrun (WORLD_SIZE > 1) each rank runs its
     part and rank 0 merges.
     """
-    from mindvla.evaluation.heldout import check_held_out, resolve_image_size, training_render
-    from mindvla.runs import atomic_write_json
 
     out_dir = Path(out_dir)
     full_plan = full_plan if full_plan is not None else entries

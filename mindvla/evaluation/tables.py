@@ -24,7 +24,9 @@ from typing import Any
 from scipy import stats
 
 from mindvla.errors import UsageError, UserError
-from mindvla.evaluation.protocols import entry_key, entry_signature
+from mindvla.evaluation.protocols import entry_key, entry_signature, task_names
+from mindvla.evaluation.rollout import episode_files, read_episodes
+from mindvla.runs import atomic_write_json, atomic_write_text
 from mindvla.sims.suites import get_suite
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
@@ -65,7 +67,6 @@ def rate(k: int, n: int) -> dict[str, Any]:
 
 def find_episode_dirs(path: str | Path) -> list[Path]:
     """Folders holding episodes files under ``path``: itself, or ``path/eval/*`` for a run dir."""
-    from mindvla.evaluation.rollout import episode_files
 
     p = Path(path)
     if p.is_file():
@@ -82,7 +83,6 @@ def find_episode_dirs(path: str | Path) -> list[Path]:
 
 def load_records(path: str | Path) -> list[dict[str, Any]]:
     """Every finished episode under a run dir, evaluation folder or episodes file."""
-    from mindvla.evaluation.rollout import read_episodes
 
     out = []
     for d in find_episode_dirs(path):
@@ -294,7 +294,6 @@ def build_tables(paths: list[str | Path], layout: str | None = None) -> tuple[st
 
 def write_tables(out_dir: str | Path, records: list[dict[str, Any]], layout: str | None = None) -> dict[str, Any]:
     """``summary.json``, ``table.csv`` and ``table.md`` (plus ``tasks.csv/md``) of one evaluation folder."""
-    from mindvla.runs import atomic_write_json, atomic_write_text
 
     out_dir = Path(out_dir)
     summ = summarize(records)
@@ -325,7 +324,6 @@ def eval_info(records: list[dict[str, Any]], eval_s: float | None = None) -> dic
     (chains: 0); ``pc_success`` in percent, with its Wilson 95% interval as ``pc_success_ci95``;
     ``eval_s`` = wall seconds the evaluation invocations spent (null when unknown); videos are not listed.
     """
-    from mindvla.evaluation.protocols import task_names
 
     def agg(rs: list[dict[str, Any]]) -> dict[str, Any]:
         k, n = sum(bool(r["success"]) for r in rs), len(rs)

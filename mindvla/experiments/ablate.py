@@ -44,12 +44,18 @@ from pathlib import Path
 from typing import Any
 
 import psutil
+import torch
 
 from mindvla import config as C
 from mindvla.errors import UsageError, UserError
+from mindvla.evaluation.protocols import build_plan, check_suite, entry_key, entry_signature
+from mindvla.evaluation.rollout import read_episodes
+from mindvla.evaluation.runner import evaluate
 from mindvla.evaluation.tables import mcnemar_exact, wilson
+from mindvla.policies import make_policy
 from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint, read_json, spawn_pool
 from mindvla.sims.suites import SUITES
+from mindvla.train import train
 
 # The paired comparisons of the seed's §IV-C: (variant, reference).
 PAIRS: tuple[tuple[str, str], ...] = (("A3", "A2"), ("A5", "A4"), ("A6", "A5"))
@@ -183,7 +189,6 @@ def _trained(run_dir: Path, steps: int) -> bool:
 
 def train_cell(cfg: C.Config, demos: Path, supervision: Path | None, run_dir: Path, init: str | None = None) -> Path:
     """Train one variant into ``run_dir`` unless it is already trained; resumes an interrupted run."""
-    from mindvla.train import train
 
     if _trained(run_dir, cfg.train.steps):
         saved = C.load_config(run_dir / "config.json")
@@ -197,7 +202,6 @@ def train_cell(cfg: C.Config, demos: Path, supervision: Path | None, run_dir: Pa
 
 
 def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
-    from mindvla.evaluation.protocols import build_plan
 
     return build_plan(suite, tasks=spec.tasks, protocol=spec.protocol, rollouts_per_task=spec.rollouts_per_task,
                       chains=spec.chains if _chained(suite) else None, seed=spec.seed, max_steps=spec.max_steps,
@@ -207,8 +211,6 @@ def plan_for(spec: GridSpec, suite: str) -> list[dict[str, Any]]:
 def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers: int = 1,
                   device: str | None = None, image_size: int | None = None, protocol: str = "dreamvla") -> Path:
     """Run ``plan`` for the run's last checkpoint into ``run_dir/eval/<suite>`` (finished episodes kept)."""
-    from mindvla.evaluation.runner import evaluate
-    from mindvla.policies import make_policy
 
     out_dir = eval_dir_for(run_dir, suite, plan[0].get("init_stream", "benchmark") if plan else "benchmark")
     policy = make_policy(run=str(run_dir), device=device or ("cuda" if _cuda() else "cpu"))
@@ -217,7 +219,6 @@ def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers
 
 
 def _cuda() -> bool:
-    import torch
 
     return torch.cuda.is_available()
 
@@ -225,7 +226,6 @@ def _cuda() -> bool:
 def run_cell(spec_d: dict[str, Any], suite: str, variant: str, demos: str, supervision: str | None, out: str,
              workers: int, threads: int = 0) -> dict[str, Any]:
     """Train and evaluate one (suite, variant); the unit a ``--jobs`` process runs."""
-    import torch
 
     if threads:
         torch.set_num_threads(threads)
@@ -298,7 +298,6 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
 
     Returns ``{"csv": ..., "md": ..., "paired": ...}``.
     """
-    from mindvla.evaluation.protocols import check_suite
 
     out = Path(out)
     suites = list(suites)
@@ -394,15 +393,12 @@ def _episode_success(rec: dict[str, Any]) -> bool:
 
 
 def _episode_key(rec: dict[str, Any]) -> str:
-    from mindvla.evaluation.protocols import entry_key
 
     return rec.get("key") or entry_key(rec)
 
 
 def load_cell_episodes(out: Path, spec: GridSpec, suite: str, variant: str) -> dict[str, dict[str, Any]]:
     """The finished episodes of one cell that belong to the grid's plan, by episode key."""
-    from mindvla.evaluation.protocols import entry_key, entry_signature
-    from mindvla.evaluation.rollout import read_episodes
 
     d = eval_dir_for(run_dir_for(out, suite, variant, len(spec.suites)), suite, spec.init_stream)
     if not d.exists():

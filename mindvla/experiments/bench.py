@@ -15,6 +15,7 @@ Every stage is resumable: rerunning the command skips what is finished.
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import platform
@@ -23,8 +24,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from mindvla.demos import record_demos
 from mindvla.errors import UsageError
-from mindvla.runs import atomic_write_json, atomic_write_text, git_sha, package_versions
+from mindvla.evaluation import protocols
+from mindvla.evaluation.runner import evaluate
+from mindvla.evaluation.tables import compare, mcnemar_exact, render, summarize, wilson
+from mindvla.experiments.ablate import evaluate_cell, grid_pairs, run_ablation, train_cell, variant_config
+from mindvla.policies import ReplayPolicy
+from mindvla.runs import atomic_write_bytes, atomic_write_json, atomic_write_text, git_sha, package_versions
+from mindvla.supervision.build import build_supervision
+from mindvla.supervision.store import SupervisionStore
 
 
 @dataclass
@@ -117,7 +128,6 @@ def hardware() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    import torch
 
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     return {"cpu": cpu, "cores": os.cpu_count(), "gpu": gpu, "platform": platform.platform()}
@@ -127,7 +137,6 @@ def hardware() -> dict[str, Any]:
 
 
 def _demos(suite: str, tasks: list[str], per_task: int, out: Path, image_size: int, seed: int, workers: int) -> Path:
-    from mindvla.demos import record_demos
 
     record_demos(suite, tasks, per_task, out, seed=seed, workers=workers, with_depth_seg=True,
                  image_size=image_size, command=f"mindvla bench ({suite})")
@@ -135,14 +144,11 @@ def _demos(suite: str, tasks: list[str], per_task: int, out: Path, image_size: i
 
 
 def _supervise(demos: Path, out: Path, workers: int) -> dict[str, Any]:
-    from mindvla.supervision.build import build_supervision
 
     return build_supervision(demos, out, workers=workers, rrd=False)
 
 
 def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, workers: int, image_size: int) -> Path:
-    from mindvla.evaluation.runner import evaluate
-    from mindvla.policies import ReplayPolicy
 
     evaluate(ReplayPolicy(demos), suite, plan, out, label="replay", workers=workers, image_size=image_size)
     return out
@@ -150,7 +156,6 @@ def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, work
 
 def _train_and_eval(scale: Scale, demos: Path, sup: Path, run_dir: Path, suite: str, plan: list[dict[str, Any]],
                     steps: int, seed: int) -> Path:
-    from mindvla.experiments.ablate import evaluate_cell, train_cell, variant_config
 
     overrides = scale.overrides + [f"train.steps={steps}", f"train.batch_size={scale.batch_size}",
                                    f"train.seed={seed}", f"train.checkpoint_every={steps}"]
@@ -171,7 +176,6 @@ def learning_table(rows: list[tuple[str, dict[str, Any]]]) -> tuple[str, str]:
 
     Markdown cells read ``k/n (rate %)``; the last column pools every task with its Wilson 95% interval.
     """
-    from mindvla.evaluation.tables import render, wilson
 
     tasks = list(dict.fromkeys(t for _, summ in rows for s in summ["suites"].values() for t in s.get("tasks", {})))
     csv_rows, md = [], []
@@ -191,7 +195,6 @@ def learning_table(rows: list[tuple[str, dict[str, Any]]]) -> tuple[str, str]:
 
 
 def _teachers(sup: Path) -> dict[str, str]:
-    from mindvla.supervision.store import SupervisionStore
 
     try:
         return SupervisionStore(sup).teachers
@@ -251,9 +254,7 @@ def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sh
     """Copy each policy's ``episodes.jsonl`` to ``out/episodes/<key>.jsonl.gz`` (reproducible gzip) and its
     ``heldout.json`` to ``out/heldout/<key>.json``, and write ``out/manifest.json``: the command, git SHAs,
     each policy's label, checkpoint hash and training SHA."""
-    import gzip
 
-    from mindvla.runs import atomic_write_bytes
 
     policies = {}
     for key, eval_dir in sources.items():
@@ -280,7 +281,6 @@ def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sh
 
 def read_shipped(out: Path) -> tuple[dict[str, Any], dict[str, list[dict[str, Any]]]]:
     """(manifest, policy key -> its episode records) of a results folder."""
-    import gzip
 
     manifest = json.loads((out / MANIFEST).read_text())
     recs = {k: [json.loads(line) for line in gzip.decompress((out / p["episodes"]).read_bytes()).decode().splitlines()
@@ -291,8 +291,6 @@ def read_shipped(out: Path) -> tuple[dict[str, Any], dict[str, list[dict[str, An
 def paired_table(recs: dict[str, list[dict[str, Any]]], labels: dict[str, str], base: str = "A0") -> tuple[str, str]:
     """Exact McNemar of every policy against ``base`` (and the seed's A3-A2, A5-A4, A6-A5 pairs where both
     are present), per task and over all tasks: CSV and Markdown."""
-    from mindvla.evaluation.tables import compare, render
-    from mindvla.experiments.ablate import grid_pairs
 
     pairs = [(k, base) for k in recs if k != base] if base in recs else []
     pairs += [p for p in grid_pairs(list(recs)) if p not in pairs and p[0] in recs and p[1] in recs]
@@ -314,7 +312,6 @@ def paired_table(recs: dict[str, list[dict[str, Any]]], labels: dict[str, str], 
 
 def quick_tables(out: Path) -> dict[str, str]:
     """Every table of a quick results folder, computed from its shipped episodes alone."""
-    from mindvla.evaluation.tables import summarize
 
     manifest, recs = read_shipped(out)
     labels = {k: p["label"] for k, p in manifest["policies"].items()}
@@ -334,7 +331,6 @@ def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base
     """Per seed (one results folder each) every policy's success, the mean over seeds, and a pooled paired test
     against ``base``: the exact McNemar test on the discordant pairs summed over seeds (under the null each
     discordant pair is equally likely either way in every seed, so the pooled count is Binomial(b + c, 1/2))."""
-    from mindvla.evaluation.tables import compare, mcnemar_exact, render
 
     shipped = [read_shipped(d) for d in dirs]
     csv_rows, md = [], []
@@ -366,8 +362,6 @@ def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base
 
 
 def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str | None = None) -> dict[str, Any]:
-    from mindvla.evaluation import protocols
-    from mindvla.experiments.ablate import run_ablation
 
     t0 = time.perf_counter()
     sha = git_sha()  # before this run writes its results (into the work tree, when --out is results/)
@@ -446,7 +440,6 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
     """The seed's protocol: LIBERO-90 pretraining, per-suite finetuning, 20 rollouts per task on the four
     suites, 1000 chains, the A0–A6 grid. Meant for a multi-GPU machine: launch the same command under
     ``torchrun --nproc-per-node N -m mindvla_cli bench --scale paper ...``; every stage resumes."""
-    from mindvla.experiments.ablate import run_ablation, train_cell, variant_config
 
     if demos_root is None:
         raise UsageError("--scale paper needs --demos-root DIR holding <suite>/*.hdf5 "

@@ -45,8 +45,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
+from mindvla.data.dataset import resize_images
 from mindvla.errors import UserError
+from mindvla.formats.hdf5 import STATE_KEYS, DemoFile, list_demo_files
+from mindvla.policies.learned import load_policy
+from mindvla.runs import atomic_path, atomic_write_text
+from mindvla.supervision.store import SupervisionStore
 
 # Ridge strengths, relative to trace(G)/d of the training features (inner CV picks one per fold).
 ALPHAS: tuple[float, ...] = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
@@ -91,7 +98,6 @@ class _GroupStats:
     """Per-object sufficient statistics of one layer's features (torch float64 on ``device``)."""
 
     def __init__(self, X: Any, labels: np.ndarray, n_objects: int, device: Any = "cpu"):
-        import torch
 
         X = torch.as_tensor(np.asarray(X), dtype=torch.float64, device=device)  # [N, d]
         lab = torch.as_tensor(labels, device=device)
@@ -117,7 +123,6 @@ class _RidgeSolver:
     """Closed-form ridge (targets constant per object) for every alpha from one eigendecomposition."""
 
     def __init__(self, G: Any, A: Any, mu: Any):
-        import torch
 
         evals, V = torch.linalg.eigh(G)
         self.evals = evals.clamp(min=0.0)  # [d]
@@ -141,7 +146,6 @@ def _centred_gram(YY: Any, train_objects: Sequence[int]) -> Any:
 
 def _cosines(Bt: Any, M: Any, train_objects: Sequence[int]) -> Any:
     """``[N, K]`` cosines of the centred predictions ``Bt @ (Y_tr - c)`` with every centred descriptor."""
-    import torch
 
     tr = list(train_objects)
     num = Bt @ M[tr]  # [N, K]
@@ -214,7 +218,6 @@ def probe_layer(X: np.ndarray, labels: np.ndarray, Y: np.ndarray, layer: int = 0
     otherwise it is chosen per fold by an inner cross-validation over the K-1 training objects, split
     into ``inner_folds`` held-out groups (``inner_folds >= K-1``: inner leave-one-object-out).
     """
-    import torch
 
     X = np.asarray(X)
     Y = np.asarray(Y, np.float64)
@@ -253,7 +256,6 @@ def probe_layer(X: np.ndarray, labels: np.ndarray, Y: np.ndarray, layer: int = 0
 def _inner_alpha(stats: _GroupStats, YY: Any, train_objects: Sequence[int], alphas: Sequence[float],
                  inner_folds: int) -> float:
     """The alpha with the best mean inner decodability (over held-out objects) on ``train_objects``."""
-    import torch
 
     scores = np.zeros(len(alphas))
     for group in inner_groups(list(train_objects), inner_folds):
@@ -273,7 +275,6 @@ def probe_layers(feats: np.ndarray, labels: np.ndarray, Y: np.ndarray, layers: S
                  alphas: Sequence[float] = ALPHAS, alpha: float | None = None, inner_folds: int = INNER_FOLDS,
                  device: Any = "cpu") -> list[LayerProbe]:
     """``probe_layer`` for each layer of ``feats [N, L, d]`` (layer numbers default to 0..L-1)."""
-    from tqdm import tqdm
 
     layers = list(range(feats.shape[1])) if layers is None else list(layers)
     return [probe_layer(feats[:, i], labels, Y, layer=lay, alphas=alphas, alpha=alpha, inner_folds=inner_folds,
@@ -357,9 +358,6 @@ def collect_samples(demo_dir: str | Path, supervision: str | Path, cameras: Sequ
     ``stride``-th step; an object with more than ``max_frames_per_object`` frames keeps an evenly
     spaced subset. Each object's descriptor is ``descriptor(geo_canonical(target))``.
     """
-    from mindvla.data.dataset import resize_images
-    from mindvla.formats.hdf5 import STATE_KEYS, DemoFile, list_demo_files
-    from mindvla.supervision.store import SupervisionStore
 
     if target not in ("first", "active"):
         raise ProbeError(f"target must be 'first' or 'active', got {target!r}")
@@ -434,7 +432,6 @@ def visual_token_means(model: Any, batch: dict[str, Any]) -> Any:
     Visual tokens are the camera latents and CLS tokens of ``step_layout``'s ``visual`` slice, the tokens
     L_geo pools; block j's output is ``hidden_states[j + 1]``.
     """
-    import torch
 
     with torch.no_grad():
         out = model(batch, heads=False)
@@ -445,7 +442,6 @@ def visual_token_means(model: Any, batch: dict[str, Any]) -> Any:
 
 def _windows(policy: Any, ep: ProbeEpisode, frames: np.ndarray, control: bool) -> dict[str, Any]:
     """The model inputs for the windows ending at ``frames`` of ``ep`` (as in training and the policy)."""
-    import torch
 
     T = policy.config.model.history
     steps = frames[:, None] - T + 1 + np.arange(T)[None]  # [n, T]
@@ -463,7 +459,6 @@ def _windows(policy: Any, ep: ProbeEpisode, frames: np.ndarray, control: bool) -
 
 def extract_features(policy: Any, samples: ProbeSamples, control: bool = False, batch_size: int = 32) -> np.ndarray:
     """``[N, n_layer, E]`` float32 features of every sample (frozen model, eval mode, no gradients)."""
-    from tqdm import tqdm
 
     model = policy.model.eval()
     feats = []
@@ -498,7 +493,6 @@ def probe_run(run_dir: str | Path, demos: str | Path, supervision: str | Path, *
               demos_per_task: int | None = 10, max_frames_per_object: int | None = 400, alpha: float | None = None,
               batch_size: int = 32) -> tuple[list[dict[str, Any]], list[dict[str, Any]], ProbeSamples]:
     """Probe one run's frozen model in both conditions: (rows per condition and layer, fold rows, samples)."""
-    from mindvla.policies.learned import load_policy
 
     policy = load_policy(run_dir, device=device)
     m = policy.config.model
@@ -531,7 +525,6 @@ def probe_layerwise(runs: Sequence[str | Path], suite: str, demos: str | Path, s
 
     ``out`` defaults to ``RUN/probe/<suite>`` for a single run.
     """
-    from mindvla.runs import atomic_write_text
 
     if not runs:
         raise ProbeError("no runs to probe")
@@ -589,7 +582,6 @@ def plot_layerwise(rows: Sequence[dict[str, Any]], path: str | Path, title: str 
     import matplotlib.pyplot as plt
     import matplotlib.ticker
 
-    from mindvla.runs import atomic_path
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
     runs = list(dict.fromkeys(r["run"] for r in rows))

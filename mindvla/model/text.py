@@ -20,6 +20,7 @@ import torch
 import torch.nn as nn
 
 from mindvla.errors import UserError
+from mindvla.runs import atomic_write_text
 
 
 class TextModelError(UserError):
@@ -69,7 +70,6 @@ class WordTokenizer:
         return cls([str(w) for w in data["words"]])
 
     def save(self, path: str | Path) -> None:
-        from mindvla.runs import atomic_write_text
 
         atomic_write_text(path, self.to_json() + "\n")
 

@@ -40,7 +40,9 @@ from mindvla import runs
 from mindvla.data.dataset import resize_images
 from mindvla.data.normalize import Stats, load_stats
 from mindvla.errors import UserError
+from mindvla.model.text import WordTokenizer, load_tokenizer
 from mindvla.runs import RunError
+from mindvla.train import build_model
 
 ENSEMBLE_K = 0.01  # temporal-ensembling weight decay (ACT's default)
 
@@ -239,8 +241,6 @@ def load_policy(run_dir: str | Path, device: str = "cpu", checkpoint: str | Path
     normalisation statistics are never skipped. ``seed`` seeds each slot's sampler at ``reset`` (the harness
 reseeds it per episode with ``reset_env``).
     """
-    from mindvla.model.text import load_tokenizer
-    from mindvla.train import build_model
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -253,7 +253,6 @@ reseeds it per episode with ``reset_env``).
     tokenizer = load_tokenizer(cfg.model, run_dir)
     ckpt = resolve_checkpoint(run_dir, checkpoint)
     tensors, _, _ = runs.load_checkpoint(ckpt)
-    from mindvla.model.text import WordTokenizer
 
     vocab = tokenizer.vocab_size if isinstance(tokenizer, WordTokenizer) else None
     model = build_model(cfg, stats.action_dim, stats.state_dim, vocab)

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mindvla.sims import libero
 from mindvla.sims.base import SimEnv, SimError
 
 Simulator = Literal["metaworld", "libero"]
@@ -75,7 +76,6 @@ class Suite:
             from mindvla.sims.metaworld import all_tasks
 
             return all_tasks()
-        from mindvla.sims import libero
 
         return libero.task_names(self.name)
 

@@ -27,6 +27,7 @@ Workers (``workers > 1``) run steps 1-4 except the teachers; the main process en
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections import Counter
 from pathlib import Path
@@ -466,7 +467,6 @@ class _Recorder:
                 rec.log(f"{base}/view{v}/depth", rr.DepthImage(mesh["views"]["depth"][v]), static=True)
 
     def close(self) -> None:
-        import os
 
         self.rec.flush()
         self.rec.disconnect()

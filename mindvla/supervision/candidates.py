@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from mindvla.formats.hdf5 import DemoFile, DemoFileError
+from mindvla.supervision.rank import motion_scores
 
 NON_OBJECT = ("panda", "gripper", "robot", "mount", "arena", "background", "table", "floor", "wall", "world",
               "mocap", "tablelink", "retainingwall", "sawyer", "pedestal", "controller", "occluder", "right_",
@@ -313,7 +314,6 @@ def locate(view: DemoView, c: Candidate, parts: list[str] | None = None) -> None
 
 def candidate_motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
     """Motion cue per candidate in [0, 1] (``rank.motion_scores`` on the key frames)."""
-    from mindvla.supervision.rank import motion_scores
 
     if not cands:
         return np.zeros(0)

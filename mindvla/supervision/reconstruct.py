@@ -28,8 +28,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mindvla.errors import UserError
+from mindvla.supervision.candidates import is_object_name
+from mindvla.supervision.canonical import canonical_frame
+from mindvla.supervision.rank import lexical_similarity
 
 NEAR_M = 0.12
 MAX_FUSION_FRAMES = 8
@@ -56,7 +60,6 @@ class TargetMesh:
 
     def geometry_hash(self) -> str:
         """Hash of the canonicalised geometry and colours: equal objects in different poses share it."""
-        from mindvla.supervision.canonical import canonical_frame
 
         fr = canonical_frame(self.vertices, self.faces)
         v = np.round(fr.apply(self.vertices), 3)
@@ -262,7 +265,6 @@ def instance_geoms(env: Any, name: str) -> tuple[list[int], int]:
 
 def scene_instances(env: Any) -> list[str]:
     """Object instance names of a rebuilt env (robot, table and arena excluded)."""
-    from mindvla.supervision.candidates import is_object_name
 
     if hasattr(env, "env") and hasattr(env.env, "model") and hasattr(env.env.model, "geom_ids_to_instances"):
         names = list(dict.fromkeys(env.env.model.geom_ids_to_instances.values()))
@@ -274,7 +276,6 @@ def scene_instances(env: Any) -> list[str]:
 def match_scene_instance(scenes: SceneModels, path: Any, env_args: dict, bddl: str | None, phrase: str) -> str:
     """The rebuilt scene's instance whose name best matches ``phrase`` (for SAM 3 candidates, which have no
     simulator name; identical distractors share their mesh, so the choice among them does not matter)."""
-    from mindvla.supervision.rank import lexical_similarity
 
     names = scene_instances(scenes.env(path, env_args, bddl))
     if not names:
@@ -322,7 +323,6 @@ def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005) -> TargetMesh:
     """Convex hull of the candidate's fused, pre-contact, world-frame point cloud (see module docstring)."""
     import cv2
     import trimesh
-    from scipy.spatial import cKDTree
 
     for key, val in (("agentview_depth", view.depth), ("camera_K", view.K), ("camera_T_world", view.T_world)):
         if val is None:

@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from safetensors import SafetensorError
+from safetensors.numpy import load_file, save_file
 
 from mindvla.errors import UserError
 from mindvla.runs import atomic_path, atomic_write_json
@@ -38,15 +40,12 @@ class SupervisionError(UserError):
 
 
 def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    from safetensors.numpy import save_file
 
     with atomic_path(path) as tmp:
         save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp))
 
 
 def _load(path: Path) -> dict[str, np.ndarray]:
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
 
     if not path.exists():
         raise SupervisionError(f"{path}: missing supervision file")
