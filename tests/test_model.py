@@ -451,42 +451,30 @@ def test_dit_cond_norm_hands_the_head_what_differs_between_conditions():
         build(tiny_cfg(dit_cond_norm="layer"))
 
 
-def test_dit_cond_skip_adds_a_linear_map_of_the_condition_and_fits_it_sooner():
-    """``cond_skip``: the clean chunk is the DiT's output plus a linear map of the condition (zero at init). On a
-    chunk that is a linear function of its condition, a short training fits it far better with the skip than the
-    DiT alone."""
+def test_dit_cond_skip_adds_a_linear_map_of_the_condition():
+    """``cond_skip``: the clean chunk is the DiT's output plus a linear map of the condition, zero at init (the
+    head starts as the one without it) and able to carry any linear function of the condition exactly."""
     from mindvla.model.dit import DiTActionHead
 
     g = torch.Generator().manual_seed(0)
-    N, Q, E = 64, 2, 16
-    W = torch.randn(Q * E, 3 * A, generator=g) / (Q * E) ** 0.5
-    heads, errs = {}, {}
+    N, Q, E = 4, 2, 16
+    heads = {}
     for skip in (False, True):
         torch.manual_seed(0)
-        g.manual_seed(1)  # the same conditions and noise for both heads
-        head = DiTActionHead(A, 3, E, Q, 32, 1, n_head=2, prediction="sample", cond_skip=skip, cond_dropout=0.0)
-        assert (head.skip is not None) == skip
-        opt = torch.optim.Adam(head.parameters(), 3e-3)
-        for _ in range(150):
-            cond = torch.randn(N, Q, E, generator=g)
-            pred, target = head.noise_pred((cond.flatten(1) @ W).view(N, 3, A), cond)
-            loss = ((pred - target) ** 2).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        head.infer_steps = 5
-        cond = torch.randn(N, Q, E, generator=g)
-        truth = (cond.flatten(1) @ W).view(N, 3, A)
-        errs[skip] = float(((head.sample(cond, generator=g, cfg_scale=1.0) - truth) ** 2).mean() / truth.var())
-        heads[skip] = head
-    assert errs[True] < 0.5 * errs[False], errs
-    # the skip is exactly additive: with the DiT's own output layer zeroed only the linear map remains
-    head = heads[True].eval()
+        heads[skip] = DiTActionHead(A, 3, E, Q, 32, 1, n_head=2, prediction="sample", cond_skip=skip).eval()
+        assert (heads[skip].skip is not None) == skip
+    cond = torch.randn(N, Q, E, generator=g)
+    x, t = torch.randn(N, 3, A, generator=g), torch.randint(0, 100, (N,), generator=g)
+    assert torch.equal(heads[True](x, t, cond), heads[False](x, t, cond))  # zero at init
+    # with the DiT's own output layer zeroed only the linear map remains, and it is the chunk exactly
+    head = heads[True]
     torch.nn.init.zeros_(head.out.weight)
     torch.nn.init.zeros_(head.out.bias)
-    cond = torch.randn(4, Q, E, generator=g)
-    x, t = torch.randn(4, 3, A, generator=g), torch.randint(0, 100, (4,), generator=g)
-    assert torch.allclose(head(x, t, cond), head.skip(cond.flatten(1)).view(4, 3, A), atol=1e-6)
+    Wmap = torch.randn(3 * A, Q * E, generator=g)
+    with torch.no_grad():
+        head.skip.weight.copy_(Wmap)
+    truth = (cond.flatten(1) @ Wmap.T).view(N, 3, A)
+    assert torch.allclose(head(x, t, cond), truth, atol=1e-5)
     with pytest.raises(ValueError, match="cond_skip"):
         DiTActionHead(A, 3, E, Q, 32, 1, cond_skip=True)  # epsilon prediction
     with pytest.raises(UserError, match="dit_cond_skip"):

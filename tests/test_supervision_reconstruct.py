@@ -1,0 +1,68 @@
+"""Target reconstruction by RGB-D fusion: pre-contact frames only, metric extent, pose-free geometry hash."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from mindvla.supervision.candidates import Candidate, DemoView
+from mindvla.supervision.reconstruct import NEAR_M, ReconstructError, TargetMesh, fusion_frames, rgbd_fusion
+
+H = W = 64
+K = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])  # 100 px per metre at 1 m
+
+
+def _view(F: int = 6, depth: bool = True, ee: np.ndarray | None = None) -> tuple[DemoView, Candidate]:
+    """A camera at the world origin looking along +z at a 20 px (0.2 m at 1 m) square standing at z = 1 m."""
+    masks = np.zeros((F, H, W), bool)
+    masks[:, 22:42, 22:42] = True
+    d = np.where(masks, 1.0, 0.0).astype(np.float32)
+    rgb = np.zeros((F, H, W, 3), np.uint8)
+    rgb[masks] = (200, 30, 30)
+    view = DemoView(path=Path("demo.hdf5"), name="demo_0", T=F, frames=np.arange(F), rgb=rgb,
+                    depth=d if depth else None, seg=None, ee=ee, closed=np.zeros(F, bool), poses={}, K=K,
+                    T_world=np.eye(4), instance_names={})
+    cand = Candidate(instance=1, name="red block", masks=masks, seg_score=1.0, source="recorded",
+                     position=np.tile([0.0, 0.0, 1.0], (F, 1)), valid=np.ones(F, bool), world=True)
+    return view, cand
+
+
+def test_fusion_uses_only_frames_before_the_gripper_comes_near():
+    F = 6
+    ee = np.tile([0.0, 0.0, 0.0], (F, 1))
+    ee[3:] = [0.0, 0.0, 1.0 - NEAR_M / 2]  # within reach of the target from step 3 on
+    view, cand = _view(F, ee=ee)
+    assert fusion_frames(view, cand) == [0, 1, 2]
+
+
+def test_fused_cloud_has_the_metric_size_and_colour_of_the_target():
+    view, cand = _view()
+    mesh = rgbd_fusion(view, cand)
+    extent = mesh.points.max(0) - mesh.points.min(0)
+    # the mask is eroded by one pixel against edge bleeding: 18 px of 1 cm at 1 m, less one pixel centre to centre
+    assert extent[:2] == pytest.approx([0.17, 0.17], abs=0.011)
+    assert np.allclose(mesh.points[:, 2], 1.0)
+    assert (mesh.colors == (200, 30, 30)).all() and mesh.method == "rgbd-fusion"
+
+
+def test_without_depth_the_error_names_the_file_and_what_is_missing():
+    view, cand = _view(depth=False)
+    with pytest.raises(ReconstructError, match=r"demo.hdf5: obs has no 'agentview_depth'") as e:
+        rgbd_fusion(view, cand)
+    assert "\n" not in str(e.value)
+
+
+def test_geometry_hash_ignores_pose_and_sees_shape():
+    rng = np.random.default_rng(0)
+    box = np.array([[x, y, z] for x in (0, 0.1) for y in (0, 0.04) for z in (0, 0.02)], float)
+    hull = trimesh.convex.convex_hull(box)
+    v, f = np.asarray(hull.vertices), np.asarray(hull.faces)
+    colors = np.full((len(v), 3), 90, np.uint8)
+    moved = Rotation.from_rotvec(rng.normal(size=3)).apply(v) + rng.normal(size=3)
+    a = TargetMesh(v, f, colors, "sim-mesh").geometry_hash()
+    assert a == TargetMesh(moved, f, colors, "sim-mesh").geometry_hash()
+    assert a != TargetMesh(v * [1, 2, 1], f, colors, "sim-mesh").geometry_hash()
