@@ -32,8 +32,6 @@ number of completed subtasks (95% normal interval) and stay out of ``Avg``; thei
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import os
@@ -51,7 +49,7 @@ from mindvla.errors import UsageError, UserError
 from mindvla.evaluation.protocols import build_plan, check_suite, entry_key, entry_signature
 from mindvla.evaluation.rollout import read_episodes
 from mindvla.evaluation.runner import evaluate
-from mindvla.evaluation.tables import mcnemar_exact, wilson
+from mindvla.evaluation.tables import Table, mcnemar_exact, render, wilson
 from mindvla.policies import make_policy
 from mindvla.runs import atomic_write_json, atomic_write_text, latest_checkpoint, read_json, spawn_pool
 from mindvla.sims.suites import SUITES
@@ -517,66 +515,70 @@ def write_tables(out: Path, spec: GridSpec) -> dict[str, Path]:
     rows = ablation_rows(out, spec)
     tests = paired_tests(out, spec)
     cols = [*spec.suites, "avg"]
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    head = ["id", "configuration", "l_tri", "vggt_target"]
-    for s in cols:
-        head += [f"{s}_rate", f"{s}_lo", f"{s}_hi", f"{s}_k", f"{s}_n"]
-    w.writerow(head)
-    for r in rows:
-        line = [r["id"], r["configuration"], int(r["l_tri"]), r["vggt_target"]]
-        for s in cols:
-            c = r["avg"] if s == "avg" else r["suites"][s]
-            line += ["", "", "", "", 0] if c is None else [f"{c.rate:.4f}", f"{c.lo:.4f}", f"{c.hi:.4f}", c.k, c.n]
-        w.writerow(line)
-    atomic_write_text(out / "ablation.csv", buf.getvalue())
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["variant", "reference", "suite", "n_paired", "both", "only_variant", "only_reference", "neither",
-                "rate_variant", "rate_reference", "p_mcnemar_exact"])
-    for t in tests:
-        w.writerow([t["variant"], t["reference"], t["suite"], t["n_paired"], t["both"], t["only_a"], t["only_b"],
-                    t["neither"], f"{t['rate_a']:.4f}", f"{t['rate_b']:.4f}", f"{t['p_mcnemar']:.4g}"])
-    atomic_write_text(out / "ablation_paired.csv", buf.getvalue())
-
-    atomic_write_text(out / "ablation.md", _markdown(rows, tests, spec, cols))
+    grid_csv, grid_md = render(_grid_table(rows, cols))
+    paired_csv, paired_md = render(_paired_table(tests))
+    paired_csv = paired_csv or ",".join(PAIRED_FIELDS) + "\n"  # no pair: the header alone
+    atomic_write_text(out / "ablation.csv", grid_csv)
+    atomic_write_text(out / "ablation_paired.csv", paired_csv)
+    atomic_write_text(out / "ablation.md", _markdown(grid_md, paired_md if tests else None, spec))
     return {"csv": out / "ablation.csv", "md": out / "ablation.md", "paired": out / "ablation_paired.csv"}
 
 
-def _markdown(rows: list[dict[str, Any]], tests: list[dict[str, Any]], spec: GridSpec, cols: list[str]) -> str:
+def _grid_table(rows: list[dict[str, Any]], cols: list[str]) -> Table:
+    """One row per variant: its switches and, per suite and pooled, rate [95% interval] (n when it varies)."""
     ns: dict[str, set[int]] = {s: set() for s in cols}
     for r in rows:
         for s in cols:
             c = r["avg"] if s == "avg" else r["suites"][s]
             if c is not None:
                 ns[s].add(c.n)
-    heads = []
+    header = ["ID", "Configuration", "L_tri", "VGGT target"]
     for s in cols:
         name = "Avg" if s == "avg" else _label(s)
-        heads.append(f"{name} (n={next(iter(ns[s]))})" if len(ns[s]) == 1 else name)
+        header.append(f"{name} (n={next(iter(ns[s]))})" if len(ns[s]) == 1 else name)
+    csv_rows, md = [], []
+    for r in rows:
+        line: dict[str, Any] = {"id": r["id"], "configuration": r["configuration"], "l_tri": int(r["l_tri"]),
+                                "vggt_target": r["vggt_target"]}
+        for s in cols:
+            c = r["avg"] if s == "avg" else r["suites"][s]
+            vals = ["", "", "", "", 0] if c is None else [f"{c.rate:.4f}", f"{c.lo:.4f}", f"{c.hi:.4f}", c.k, c.n]
+            line.update(zip((f"{s}_rate", f"{s}_lo", f"{s}_hi", f"{s}_k", f"{s}_n"), vals))
+        csv_rows.append(line)
+        md.append([r["id"], r["configuration"], "✓" if r["l_tri"] else "✗", r["vggt_target"],
+                   *(_fmt_cell(r["avg"] if s == "avg" else r["suites"][s], s, len(ns[s]) > 1) for s in cols)])
+    return csv_rows, md, header
+
+
+PAIRED_FIELDS = ("variant", "reference", "suite", "n_paired", "both", "only_variant", "only_reference", "neither",
+                 "rate_variant", "rate_reference", "p_mcnemar_exact")
+
+
+def _paired_table(tests: list[dict[str, Any]]) -> Table:
+    """One row per (pair, suite): the discordant counts and the exact McNemar p-value."""
+    header = ["Pair", "Suite", "n", "both", "only variant", "only reference", "neither", "Δ (pp)", "p"]
+    csv_rows, md = [], []
+    for t in tests:
+        csv_rows.append({"variant": t["variant"], "reference": t["reference"], "suite": t["suite"],
+                         "n_paired": t["n_paired"], "both": t["both"], "only_variant": t["only_a"],
+                         "only_reference": t["only_b"], "neither": t["neither"], "rate_variant": f"{t['rate_a']:.4f}",
+                         "rate_reference": f"{t['rate_b']:.4f}", "p_mcnemar_exact": f"{t['p_mcnemar']:.4g}"})
+        delta = 100 * (t["rate_a"] - t["rate_b"]) if t["n_paired"] else float("nan")
+        suite = "all" if t["suite"] == "all" else _label(t["suite"])
+        md.append([f"{t['variant']} vs {t['reference']}", suite, str(t["n_paired"]), str(t["both"]), str(t["only_a"]),
+                   str(t["only_b"]), str(t["neither"]), f"{delta:+.1f}", f"{t['p_mcnemar']:.3g}"])
+    return csv_rows, md, header
+
+
+def _markdown(grid_md: str, paired_md: str | None, spec: GridSpec) -> str:
     lines = ["# Ablation grid", "", f"Preset `{spec.preset}`" + (f", overrides `{' '.join(spec.overrides)}`"
                                                                 if spec.overrides else "") + ".",
              "", "Success rate % [95% Wilson interval]" + (" (chains: mean completed subtasks [95% CI])"
                                                        if any(map(_chained, spec.suites)) else "") + ".", "",
-             "| ID | Configuration | L_tri | VGGT target | " + " | ".join(heads) + " |",
-             "|" + "---|" * (4 + len(cols))]
-    for r in rows:
-        cells = [_fmt_cell(r["avg"] if s == "avg" else r["suites"][s], s,
-                           len(ns[s]) > 1) for s in cols]
-        lines.append(f"| {r['id']} | {r['configuration']} | {'✓' if r['l_tri'] else '✗'} | {r['vggt_target']} | "
-                     + " | ".join(cells) + " |")
-    lines += ["", "## Paired tests (identical episodes, exact McNemar)", ""]
-    if not tests:
+             grid_md.rstrip("\n"), "", "## Paired tests (identical episodes, exact McNemar)", ""]
+    if paired_md is None:
         lines.append("No pair of the grid's variants is one of " + ", ".join(f"{a} vs {b}" for a, b in PAIRS)
                      + f" or has {BASE} as reference.")
     else:
-        lines += ["| Pair | Suite | n | both | only variant | only reference | neither | Δ (pp) | p |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        for t in tests:
-            delta = 100 * (t["rate_a"] - t["rate_b"]) if t["n_paired"] else float("nan")
-            suite = "all" if t["suite"] == "all" else _label(t["suite"])
-            lines.append(f"| {t['variant']} vs {t['reference']} | {suite} | {t['n_paired']} | {t['both']} | "
-                         f"{t['only_a']} | {t['only_b']} | {t['neither']} | {delta:+.1f} | {t['p_mcnemar']:.3g} |")
+        lines.append(paired_md.rstrip("\n"))
     return "\n".join(lines) + "\n"
