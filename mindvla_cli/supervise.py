@@ -2,6 +2,7 @@
 
     mindvla supervise parse "put both moka pots on the stove" "turn on the stove"
     mindvla supervise parse --parser qwen:/models/Qwen3-VL-2B "open the drawer"
+    mindvla supervise parse --roles "put the potato and then the banana into the basket"  # + destinations
     mindvla supervise build --demos demos/libero_10 --out supervision/libero_10 \\
         [--vggt PATH --vae PATH --clip PATH --sam3 PATH --parser qwen:PATH] \\
         [--reconstruct sim-mesh|rgbd-fusion] [--workers N] [--no-rrd]
@@ -20,6 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("parse", help="print the ordered target phrases of each instruction (one JSON array a line)")
     p.add_argument("text", nargs="+", help="instructions")
     p.add_argument("--parser", default="rules", help="'rules' (default, the embedded parser) or qwen:PATH")
+    p.add_argument("--roles", action="store_true",
+                   help='print {"targets": [...], "destinations": [...]}: destinations as a separate role')
     b = sub.add_parser("build", help="build supervision/<suite>/ from a directory of demo files")
     b.add_argument("--demos", required=True, help="directory of task HDF5 files (searched recursively)")
     b.add_argument("--out", required=True, help="output supervision directory")
@@ -48,13 +51,19 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "parse":
         path = _parser_path(args.parser)
         if path is None:
-            from mindvla.supervision.parse import parse_targets as fn
+            from mindvla.supervision.parse import RuleParser
+
+            parser = RuleParser()
         else:
             from mindvla.teachers.registry import load_teachers
 
-            fn = load_teachers(parser=path).parser.parse
+            parser = load_teachers(parser=path).parser
         for text in args.text:
-            print(json.dumps(fn(text)), flush=True)
+            if args.roles:
+                roles = parser.roles(text)
+                print(json.dumps({"targets": roles.targets, "destinations": roles.destinations}), flush=True)
+            else:
+                print(json.dumps(parser.parse(text)), flush=True)
         return 0
     from mindvla.supervision.build import build_supervision
 

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from mindvla.supervision.parse import parse, parse_targets, singular, target_ids
+from mindvla.supervision.parse import RuleParser, parse, parse_roles, parse_targets, singular, target_ids
 
 LIBERO_EXPECTED = {
     'pick up the black bowl between the plate and the ramekin and place it on the plate': ['black bowl'],
@@ -229,3 +229,21 @@ def test_cli_parse_prints_one_array_per_line() -> None:
                           "put both moka pots on the stove", "turn on the stove"],
                          capture_output=True, text=True, check=True).stdout.splitlines()
     assert [json.loads(x) for x in out] == [["moka pot", "moka pot"], ["stove"]]
+    roles = subprocess.run([sys.executable, "-m", "mindvla_cli", "supervise", "parse", "--roles",
+                            "put both moka pots on the stove"], capture_output=True, text=True, check=True).stdout
+    assert json.loads(roles) == {"targets": ["moka pot", "moka pot"], "destinations": ["stove"]}
+
+
+@pytest.mark.parametrize("text,targets,destinations", [
+    ("put the potato and then the banana into the basket", ["potato", "banana"], ["basket"]),
+    ("put the bowl in the drawer and close it", ["bowl", "drawer"], ["drawer"]),
+    ("pick up the black bowl between the plate and the ramekin and place it on the plate", ["black bowl"], ["plate"]),
+    ("turn on the stove", ["stove"], []),
+    ("put the white mug on the left plate and put the yellow and white mug on the right plate",
+     ["white mug", "yellow and white mug"], ["left plate", "right plate"]),
+])
+def test_roles_keep_destinations_apart_from_the_manipulated_targets(text, targets, destinations) -> None:
+    roles = parse_roles(text)
+    assert roles.targets == targets == parse_targets(text)
+    assert roles.destinations == destinations
+    assert RuleParser().roles(text) == roles and RuleParser().parse(text) == targets

@@ -272,6 +272,16 @@ def test_qwen_parser_answers_and_errors(tmp_path):
     good.max_new_tokens = 3
     assert good.parse("put the black bowl on the plate") == ["black bowl", "plate"]
     assert "put the black bowl on the plate" in good.prompt("put the black bowl on the plate")
+    answer = '{"targets": ["potato", "banana"], "destinations": ["basket"]}'
+    ids = tiny_tokenizer(tmp_path / "roles", first=answer)
+    tiny_qwen(tmp_path / "roles", ids, silent=True)
+    roles = load_teachers(parser=str(tmp_path / "roles")).parser
+    roles.max_new_tokens = 1
+    instruction = "put the potato and then the banana into the basket"
+    assert (roles.roles(instruction).targets, roles.roles(instruction).destinations) == (["potato", "banana"],
+                                                                                          ["basket"])
+    assert roles.parse(instruction) == ["potato", "banana"]
+    assert '"destinations"' in roles.prompt(instruction)
 
 
 def test_parse_answer():
@@ -284,6 +294,18 @@ def test_parse_answer():
         with pytest.raises(ParserAnswerError, match="unparsable answer"):
             parse_answer(bad, "pick up the mug")
     assert issubclass(ParserAnswerError, UserError)
+
+
+def test_parse_roles_answer_reads_targets_and_destinations():
+    from mindvla.teachers.qwen import ParserAnswerError, parse_roles_answer
+
+    r = parse_roles_answer('ok {"targets": ["Potato", "banana"], "destinations": ["basket"]}')
+    assert (r.targets, r.destinations) == (["potato", "banana"], ["basket"])
+    assert parse_roles_answer('{"targets": ["mug"]}').destinations == []
+    assert parse_roles_answer('["mug", "plate"]').targets == ["mug", "plate"]  # a bare list: the targets
+    for bad in ['{"targets": [], "destinations": ["basket"]}', '{"destinations": ["basket"]}', "none"]:
+        with pytest.raises(ParserAnswerError, match="want a JSON object of targets and destinations"):
+            parse_roles_answer(bad, "put the mug on the plate")
 
 
 # ----------------------------------------------------------------------------- tracking

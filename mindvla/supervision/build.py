@@ -43,7 +43,7 @@ from mindvla.supervision import assign as assign_mod
 from mindvla.supervision import candidates as cand_mod
 from mindvla.supervision.canonical import canonical_views
 from mindvla.supervision.dynamic import dynamic_masks
-from mindvla.supervision.parse import parse
+from mindvla.supervision.parse import parse, parse_roles
 from mindvla.supervision.rank import rank
 from mindvla.supervision.reconstruct import (
     METHODS,
@@ -88,12 +88,14 @@ def bddl_goal_objects(bddl: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- task analysis (worker)
-def _parse_task(language: str, parser: Any) -> tuple[list[str], list[int], list[str]]:
+def _parse_task(language: str, parser: Any) -> tuple[list[str], list[int], list[str], list[str]]:
+    """(target phrases, entity ids, verbs, destination phrases) of one instruction."""
     if parser is not None:
-        phrases = [str(p) for p in parser.parse(language)]
-        return phrases, list(range(len(phrases))), ["" for _ in phrases]
+        roles = parser.roles(language)
+        phrases = [str(p) for p in roles.targets]
+        return phrases, list(range(len(phrases))), ["" for _ in phrases], list(roles.destinations)
     ts = parse(language)
-    return [t.phrase for t in ts], [t.entity for t in ts], [t.verb for t in ts]
+    return [t.phrase for t in ts], [t.entity for t in ts], [t.verb for t in ts], parse_roles(language).destinations
 
 
 def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: Any
@@ -129,7 +131,7 @@ def analyse_task(path: str, reconstruct: str = "sim-mesh", teachers: Any = None,
 def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, key_frames: int,
              max_demos: int | None, scenes: SceneModels) -> dict[str, Any]:
     language = f.language
-    phrases, entities, verbs = _parse_task(language, parser)
+    phrases, entities, verbs, destinations = _parse_task(language, parser)
     demos = f.demo_names()[:max_demos] if max_demos else f.demo_names()
     if not demos:
         raise DemoFileError(f"{f.path}: no demo_* groups in data")
@@ -216,7 +218,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     bddl = f.bddl
     goal = bddl_goal_objects(bddl) if bddl else None
     return {"path": str(f.path), "task": f.path.stem, "language": language, "phrases": phrases,
-            "entities": entities, "verbs": verbs, "ranking": first_ranking,
+            "destinations": destinations, "entities": entities, "verbs": verbs, "ranking": first_ranking,
             "votes": [dict(v) for v in votes], "instances": task_names, "meshes": meshes, "demos": demos_out,
             "goal_objects": goal, "env_args": {k: v for k, v in f.env_args.items() if k in ("suite", "task")},
             "rrd": rrd}
@@ -366,7 +368,8 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
     goal = res["goal_objects"]
     chosen = [n for n in res["instances"] if n]
     audit = {
-        "language": res["language"], "phrases": res["phrases"], "verbs": res["verbs"], "entities": res["entities"],
+        "language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
+        "verbs": res["verbs"], "entities": res["entities"],
         "ranking": res["ranking"], "votes": res["votes"], "instances": res["instances"],
         "goal_objects": goal,
         # every chosen instance is one of the goal's objects (a goal may hold more: "Turnon flat_stove_1"
@@ -376,7 +379,8 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         "phase_ok": sum(v["phase_ok"] for v in demos_info.values()), "demos": len(demos_info),
         "phase_failures": {d: v["reasons"] for d, v in demos_info.items() if not v["phase_ok"]},
     }
-    info = {"language": res["language"], "phrases": res["phrases"], "targets": [t for t in targets if t],
+    info = {"language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
+            "targets": [t for t in targets if t],
             "target_slots": targets, "demos": demos_info, "audit": audit, **res["env_args"]}
     writer.add_task(task, info, per_demo)
     if recorder is not None:

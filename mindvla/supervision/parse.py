@@ -122,6 +122,15 @@ class Target:
 
 
 @dataclass
+class Roles:
+    """An instruction's objects by role: the manipulated targets in execution order (what the seed's parse
+    yields), and apart from them the destinations and references they are put on, in or next to."""
+
+    targets: list[str]
+    destinations: list[str] = field(default_factory=list)
+
+
+@dataclass
 class _NP:
     phrase: str
     modifier: str
@@ -411,9 +420,10 @@ class InstructionParser:
         return j < len(self.toks) and _match(self.toks, j, _PREPS_SORTED) is not None
 
 
-def _resolve(clauses: list[_Clause]) -> list[Target]:
-    """Pronouns → previous arguments; clause objects → ordered targets."""
+def _resolve(clauses: list[_Clause]) -> tuple[list[Target], list[_NP]]:
+    """Pronouns → previous arguments; clause objects → ordered targets; clause destinations, in order."""
     targets: list[Target] = []
+    destinations: list[_NP] = []
     history: list[tuple[str, _NP]] = []  # (role, np), most recent last: role "obj" or "dest"
     last_grasp_only = False
     prev_entities: set[int] = set()
@@ -461,13 +471,34 @@ def _resolve(clauses: list[_Clause]) -> list[Target]:
         last_grasp_only = vclass == "grasp"
         history.extend(("obj", o) for o in objs)
         history.extend(("dest", d) for d in dests if d.phrase not in REGION_NOUNS)
+        if vclass == "transport":  # where things are put; a grasp's "between the plate and ..." is a reference
+            destinations.extend(d for d in dests if d.phrase not in REGION_NOUNS)
         prev = cl
-    return targets
+    return targets, destinations
 
 
 def parse(text: str) -> list[Target]:
     """Ordered targets of one instruction (see the module docstring for the conventions)."""
-    return _resolve(InstructionParser(text).parse())
+    return _resolve(InstructionParser(text).parse())[0]
+
+
+def parse_roles(text: str) -> Roles:
+    """Targets in execution order and, as a separate role, where transport verbs put them (each phrase once):
+    ``"put the potato and then the banana into the basket"`` → targets potato, banana; destinations basket."""
+    targets, dests = _resolve(InstructionParser(text).parse())
+    return Roles([t.phrase for t in targets], list(dict.fromkeys(d.phrase for d in dests)))
+
+
+class RuleParser:
+    """The embedded parser behind the same interface as the Qwen3-VL one (``parse``, ``roles``)."""
+
+    name = "default:rule-parser-v1"
+
+    def parse(self, instruction: str) -> list[str]:
+        return parse_targets(instruction)
+
+    def roles(self, instruction: str) -> Roles:
+        return parse_roles(instruction)
 
 
 def parse_targets(text: str) -> list[str]:

@@ -1,8 +1,10 @@
 """Instruction parser on Qwen3-VL (``Qwen3VLForConditionalGeneration`` + tokenizer, from a local directory).
 
-A fixed prompt asks for the instruction's target objects as an ordered JSON list of short noun phrases;
-decoding is greedy (deterministic). The answer must contain a JSON list of 1..8 non-empty strings,
-otherwise ``ParserAnswerError`` says which instruction and what came back. The embedded (no-weights)
+A fixed prompt asks for the objects the robot manipulates, in the order it manipulates them (the targets),
+and apart from them the places it puts them (the destinations), as a JSON object of short noun phrases;
+decoding is greedy (deterministic). The answer must contain ``{"targets": [1..8 phrases], "destinations":
+[0..8 phrases]}`` (a bare JSON list is read as the targets), otherwise ``ParserAnswerError`` says which
+instruction and what came back. The embedded (no-weights)
 parser lives in ``mindvla/supervision/parse.py``.
 """
 
@@ -11,17 +13,20 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from mindvla.errors import UserError
+from mindvla.supervision.parse import Roles
 from mindvla.teachers.vggt import TeacherLoadError, load_failure
 
 PROMPT = (
     "A robot arm must carry out this instruction: \"{instruction}\"\n"
-    "List the objects the robot acts on or places things relative to, in the order it uses them, "
-    "as short noun phrases copied from the instruction. Answer with a JSON list of strings only, "
-    "for example [\"black bowl\", \"plate\"]."
+    "List the objects the robot grasps, moves, pushes, opens, closes or turns, in the order it manipulates "
+    "them (\"targets\"), and separately the objects or places it puts them on, in or next to "
+    "(\"destinations\"), as short noun phrases copied from the instruction. Answer with JSON only, for example "
+    "{{\"targets\": [\"potato\", \"banana\"], \"destinations\": [\"basket\"]}}."
 )
 MAX_TARGETS = 8
 
@@ -30,19 +35,42 @@ class ParserAnswerError(UserError):
     """The parser model's answer is not a usable JSON list of phrases."""
 
 
-def parse_answer(text: str, instruction: str = "", source: str = "qwen") -> list[str]:
-    """The first JSON list of 1..8 non-empty strings in ``text`` (lower-cased, stripped), else an error."""
+def _phrases(items: Any, least: int) -> list[str] | None:
+    if (isinstance(items, list) and least <= len(items) <= MAX_TARGETS
+            and all(isinstance(s, str) and s.strip() for s in items)):
+        return [" ".join(s.lower().split()) for s in items]
+    return None
+
+
+def parse_roles_answer(text: str, instruction: str = "", source: str = "qwen") -> Roles:
+    """The first ``{"targets": [...], "destinations": [...]}`` object in ``text`` (phrases lower-cased), else
+    the first JSON list of 1..8 phrases as the targets, else an error naming the instruction."""
     text = re.sub(r"<think>.*?</think>", "", text, flags=re.S)
-    for m in re.finditer(r"\[[^\[\]]*\]", text):
+    for m in re.finditer(r"\{[^{}]*\}", text):
         try:
-            items = json.loads(m.group(0))
+            obj = json.loads(m.group(0))
         except json.JSONDecodeError:
             continue
-        if (isinstance(items, list) and 1 <= len(items) <= MAX_TARGETS
-                and all(isinstance(s, str) and s.strip() for s in items)):
-            return [" ".join(s.lower().split()) for s in items]
+        if isinstance(obj, dict):
+            targets, dests = _phrases(obj.get("targets"), 1), _phrases(obj.get("destinations", []), 0)
+            if targets is not None and dests is not None:
+                return Roles(targets, dests)
+    bare = re.sub(r"\{[^{}]*\}", " ", text)  # a list inside an unusable object is not a bare answer
+    for m in re.finditer(r"\[[^\[\]]*\]", bare):
+        try:
+            targets = _phrases(json.loads(m.group(0)), 1)
+        except json.JSONDecodeError:
+            continue
+        if targets is not None:
+            return Roles(targets, [])
     shown = " ".join(text.split())[:80]
-    raise ParserAnswerError(f"{source}: unparsable answer for {instruction!r} (want a JSON list of phrases): {shown!r}")
+    raise ParserAnswerError(f"{source}: unparsable answer for {instruction!r} (want a JSON object of targets and "
+                            f"destinations): {shown!r}")
+
+
+def parse_answer(text: str, instruction: str = "", source: str = "qwen") -> list[str]:
+    """The targets of ``parse_roles_answer``."""
+    return parse_roles_answer(text, instruction, source).targets
 
 
 class QwenParser:
@@ -70,8 +98,11 @@ class QwenParser:
                                   max_new_tokens=self.max_new_tokens, pad_token_id=pad)
         return self.tokenizer.decode(out[0, tok["input_ids"].shape[1]:], skip_special_tokens=True)
 
+    def roles(self, instruction: str) -> Roles:
+        return parse_roles_answer(self.answer(instruction), instruction, self.source)
+
     def parse(self, instruction: str) -> list[str]:
-        return parse_answer(self.answer(instruction), instruction, self.source)
+        return self.roles(instruction).targets
 
 
 def load_qwen_parser(path: str | Path, device: str = "cpu") -> QwenParser:

@@ -25,7 +25,7 @@ class TeacherSet:
     vae: Any  # .encode_views(rgb, mask) -> [3, C, h, w]
     clip: Any = None  # .similarity(crops, phrases) -> [N, P]
     sam3: Any = None  # .segment(frame, prompts, threshold) -> [(mask, score, prompt)]
-    parser: Any = None  # .parse(instruction) -> [phrase, ...]
+    parser: Any = None  # .parse(instruction) -> [target, ...]; .roles(instruction) -> Roles (targets, destinations)
     names: dict[str, str] = field(default_factory=dict)  # slot -> "default:..." or "<kind>:<path>"
 
 
