@@ -46,6 +46,7 @@ from mindvla.model.text import load_tokenizer
 from mindvla.model.vla import MindVLA
 from mindvla.objectives import compute_losses
 from mindvla.runs import RunError
+from mindvla.teachers.registry import teacher_labels
 
 # ---------------------------------------------------------------- optimiser and schedule
 
@@ -312,6 +313,7 @@ def _write_run_files(cfg: C.Config, data: WindowDataset, run_dir: Path, demos: s
         n_demos=len(data.episodes),
         n_windows=len(data), supervision=None if supervision is None else str(supervision),
         teachers=data.store.teachers if data.store is not None else None,
+        teacher_labels=teacher_labels(data.store.teachers) if data.store is not None else None,
         action_dim=data.action_dim, state_dim=data.state_dim, n_params=n_params, world_size=world,
         device=str(dev), resumed=[]))
 

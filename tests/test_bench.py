@@ -66,10 +66,12 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     assert "--seeds 0 --out" in (root / "README.md").read_text()
     readme = (out / "README.md").read_text()
     assert "scale `micro`" in readme and "git SHA" in readme and "teachers:" in readme and "30-step cap" in readme
+    assert "Target supervision per task" in readme and "not VGGT weights" in readme
+    assert "(privileged)" in (out / "supervision.md").read_text()
     stages = json.loads((out / "timings.json").read_text())
     assert {"demos (metaworld)", "supervision (metaworld)", "open-loop replay baseline"} <= set(stages)
     md = (out / "metaworld.md").read_text()
-    assert "open-loop replay (blind)" in md and "A0 (tiny, 2 steps)" in md and "A6 (tiny, 2 steps)" in md
+    assert "open-loop replay (blind)" in md and "A0 (test, 2 steps)" in md and "A6 (test, 2 steps)" in md
     for v in ("A0", "A6"):
         eps = [json.loads(x) for x in open(work / "grid" / "runs" / v / "eval" / "metaworld_mt10" / "episodes.jsonl")]
         assert [e["task"] for e in eps] == [TASK] and eps[0]["max_steps"] == 30
@@ -81,7 +83,7 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     assert all(json.loads((out / p["heldout"]).read_text())["overlaps"] == 0 for p in trained)
     for name, text in bench.quick_tables(out).items():
         assert (out / name).read_text() == text
-    assert "A6 (tiny, 2 steps) vs A0 (tiny, 2 steps)" in (out / "paired.md").read_text()
+    assert "A6 (test, 2 steps) vs A0 (test, 2 steps)" in (out / "paired.md").read_text()
     assert res["out"] == str(root)
     # a second run resumes: the trained runs and the demos are not redone
     last = work / "grid" / "runs" / "A6" / "last"

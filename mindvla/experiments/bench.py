@@ -34,8 +34,9 @@ from mindvla.evaluation.tables import compare, mcnemar_exact, render, summarize,
 from mindvla.experiments.ablate import evaluate_cell, grid_pairs, run_ablation, train_cell, variant_config
 from mindvla.policies import ReplayPolicy
 from mindvla.runs import atomic_write_bytes, atomic_write_json, atomic_write_text, git_sha, package_versions
-from mindvla.supervision.build import build_supervision
+from mindvla.supervision.build import build_supervision, candidates_label, reconstruction_label
 from mindvla.supervision.store import SupervisionStore
+from mindvla.teachers.registry import teacher_labels
 
 
 @dataclass
@@ -202,14 +203,6 @@ def _teachers(sup: Path) -> dict[str, str]:
         return {}
 
 
-def _teacher_label(slot: str, name: str) -> str:
-    """``vggt = `default:...` (embedded stand-in, not VGGT weights)``: what produced the features, plainly."""
-    if name.startswith("default:"):
-        real = {"vggt": "VGGT", "vae": "SD-VAE"}.get(slot, slot)
-        return f"{slot} = `{name}` (embedded geometric stand-in, not {real} weights)"
-    return f"{slot} = `{name}`"
-
-
 def _trained_at(out: Path) -> list[str]:
     """The README line naming the git SHA each shipped policy was trained at (none without a manifest)."""
     if not (out / MANIFEST).exists():
@@ -230,7 +223,7 @@ def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[st
         *_trained_at(out),
         f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
         f"- versions: {', '.join(f'{k} {v}' for k, v in package_versions().items() if v)}",
-        f"- teachers: {', '.join(_teacher_label(k, v) for k, v in teachers.items()) or 'unknown'}",
+        f"- teachers: {teacher_labels(teachers)}",
         f"- wall time: {wall / 60:.1f} min in all; per stage: "
         + ", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items()),
         f"- scale: {json.dumps(asdict(scale))}", "",
@@ -238,6 +231,24 @@ def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[st
     for title, body in sections:
         lines += [f"## {title}", "", body, ""]
     return "\n".join(lines)
+
+
+def supervision_table(sup: Path) -> str:
+    """Which tasks had target supervision (L_tri, L_geo) and from what, read from the supervision audit: a task
+    without a target, or a demo whose phase check failed, trains with the base objectives only."""
+    audit = json.loads((sup / "audit.json").read_text())
+    s = audit["summary"]
+    lines = ["| task | instruction | targets | chosen instances | demos with target supervision |",
+             "|---|---|---|---|---|"]
+    for task, a in audit["tasks"].items():
+        targets = ", ".join(a.get("phrases") or []) or "none"
+        chosen = ", ".join(str(x) for x in a.get("instances") or [] if x) or "none"
+        lines.append(f"| {task} | {a.get('language', '')} | {targets} | {chosen} | "
+                     f"{a.get('phase_ok', 0)}/{a.get('demos', 0)} |")
+    cands = s.get("candidates") or candidates_label(s.get("teachers") or {})  # audits before the field: derived
+    recon = reconstruction_label(s.get("reconstruct"))
+    lines += ["", f"Teachers: {teacher_labels(s.get('teachers'))}. Candidates: {cands}; reconstruction: {recon}."]
+    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------- shipped episodes and re-derivable tables
@@ -398,6 +409,8 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
         sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task on held-out init "
                          f"states, {plan[0]['max_steps']}-step cap; n, Wilson 95%)", tables["metaworld.md"]))
         sections.append(("Paired tests (identical episodes, exact McNemar)", tables["paired.md"]))
+        atomic_write_text(out / "supervision.md", supervision_table(sup))
+        sections.append(("Target supervision per task (from the supervision audit)", supervision_table(sup)))
 
     if scale.libero_suite:
         ls = scale.libero_suite

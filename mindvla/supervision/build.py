@@ -53,6 +53,7 @@ from mindvla.supervision.reconstruct import (
     sim_mesh,
 )
 from mindvla.supervision.store import SupervisionWriter
+from mindvla.teachers.registry import teacher_labels
 
 BUILD_VERSION = 1
 DYN_SIZE = 32  # dynamic-mask resolution
@@ -387,6 +388,17 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         recorder.log_task(res, tids)
 
 
+def reconstruction_label(method: str | None) -> str | None:
+    """The reconstruction method as the audit names it: sim-mesh reads the simulator's own geoms."""
+    return "sim-mesh (the simulator's own geoms, privileged)" if method == "sim-mesh" else method
+
+
+def candidates_label(teachers: dict[str, str]) -> str:
+    """Where the candidate instances came from: SAM 3, or the simulator's segmentation and names."""
+    return ("SAM 3 text-prompted masks" if "sam3" in teachers else
+            "the simulator's instance segmentation and object names (privileged)")
+
+
 def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
     tasks = writer.index["tasks"]
     rows = {t: info.get("audit", {}) for t, info in sorted(tasks.items())}
@@ -395,7 +407,8 @@ def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
                "bddl_tasks": len(bddl), "bddl_match": sum(bool(a["goal_match"]) for a in bddl),
                "demos": sum(a.get("demos", 0) for a in rows.values()),
                "phase_ok": sum(a.get("phase_ok", 0) for a in rows.values()),
-               "teachers": writer.index["teachers"], "reconstruct": writer.index.get("reconstruct")}
+               "teachers": writer.index["teachers"], "reconstruct": writer.index.get("reconstruct"),
+               "candidates": candidates_label(writer.index["teachers"])}
     audit = {"summary": summary, "tasks": rows}
     atomic_write_json(out / "audit.json", audit)
     atomic_write_text(out / "audit.md", audit_markdown(audit))
@@ -408,7 +421,9 @@ def audit_markdown(audit: dict[str, Any]) -> str:
              f"- tasks: {s['tasks']}, distinct target geometries: {s['targets']}",
              f"- chosen instances = BDDL goal objects: {s['bddl_match']}/{s['bddl_tasks']} tasks",
              f"- phase consistency: {s['phase_ok']}/{s['demos']} demos",
-             f"- teachers: {s['teachers']}; reconstruction: {s['reconstruct']}", "",
+             f"- teachers: {teacher_labels(s['teachers'])}",
+             f"- candidates: {s.get('candidates', 'unknown')}; "
+             f"reconstruction: {reconstruction_label(s['reconstruct'])}", "",
              "| task | phrases | instances | goal objects | match | phase ok |", "|---|---|---|---|---|---|"]
     for t, a in audit["tasks"].items():
         lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "

@@ -29,6 +29,23 @@ class TeacherSet:
     names: dict[str, str] = field(default_factory=dict)  # slot -> "default:..." or "<kind>:<path>"
 
 
+# what each slot's teacher is, for a reader: the embedded defaults are stand-ins, not the networks they replace
+SLOT_NETWORKS = {"vggt": "VGGT", "vae": "SD-VAE", "clip": "CLIP", "sam3": "SAM 3", "parser": "Qwen3-VL"}
+
+
+def teacher_label(slot: str, name: str) -> str:
+    """``vggt = `default:geom-descriptors-v1` (embedded geometric stand-in, not VGGT weights)``, or the loaded
+    weights' name: what produced a slot's output, plainly, for tables, audits and run metadata."""
+    if name.startswith("default:"):
+        return f"{slot} = `{name}` (embedded geometric stand-in, not {SLOT_NETWORKS.get(slot, slot)} weights)"
+    return f"{slot} = `{name}`"
+
+
+def teacher_labels(names: dict[str, str] | None) -> str:
+    """Every slot's ``teacher_label``, comma-separated ("unknown" without names)."""
+    return ", ".join(teacher_label(k, v) for k, v in (names or {}).items()) or "unknown"
+
+
 def load_teachers(vggt: str | None = None, vae: str | None = None, clip: str | None = None,
                   sam3: str | None = None, parser: str | None = None, device: str = "cpu",
                   teacher_layers: Sequence[int] = (4, 11, 17, 23), latent_grid: int = 28) -> TeacherSet:
