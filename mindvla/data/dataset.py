@@ -47,7 +47,7 @@ from mindvla.data.normalize import Stats, compute_stats
 from mindvla.errors import UserError
 from mindvla.formats.hdf5 import STATE_KEYS, DemoFile, DemoFileError, list_demo_files
 from mindvla.model.text import WordTokenizer
-from mindvla.model.text import make_tokenizer as _make
+from mindvla.model.text import make_tokenizer as make_text_tokenizer
 
 DYN_THRESHOLD = 0.05  # frame-difference threshold of the fallback dynamic-region mask
 DYN_DILATE = 5  # max-filter size that dilates it
@@ -87,8 +87,7 @@ def frame_difference_mask(frames: np.ndarray, offset: int) -> np.ndarray:
 
 def make_tokenizer(cfg: Config, texts: Sequence[str]) -> Any:
     """WordTokenizer built from ``texts`` (model.text="small") or the local CLIP tokenizer (``"clip"``)."""
-
-    return _make(cfg.model.text, cfg.model.text_path, sorted(set(texts)))
+    return make_text_tokenizer(cfg.model.text, cfg.model.text_path, sorted(set(texts)))
 
 
 def vocab_size(tokenizer: Any) -> int | None:
@@ -344,7 +343,6 @@ class WindowDataset:
             if ep.dyn is None:
                 ep.dyn = _frame_masks(ep, m.future_offset)
         self.index = np.array([(e, t) for e, ep in enumerate(episodes) for t in range(len(ep))], np.int64)
-        self.order = np.arange(len(self.index))
 
     @property
     def action_dim(self) -> int:
@@ -364,15 +362,15 @@ class WindowDataset:
     # --- data order
     def indices_for_step(self, step: int, batch_size: int, seed: int, rank: int = 0, world: int = 1) -> np.ndarray:
         """Window indices of rank ``rank`` at optimiser step ``step``: positions ``step*B*world + rank*B ...``
-        of the sequence of epoch-wise permutations of ``self.order`` seeded by (seed, epoch)."""
-        N = len(self.order)
+        of the sequence of epoch-wise permutations of the windows seeded by (seed, epoch)."""
+        N = len(self)
         start = (step * world + rank) * batch_size
         pos = np.arange(start, start + batch_size)
         out = np.empty(batch_size, np.int64)
         for epoch in np.unique(pos // N):
             perm = np.random.default_rng([seed, int(epoch)]).permutation(N)
             sel = pos // N == epoch
-            out[sel] = self.order[perm[pos[sel] % N]]
+            out[sel] = perm[pos[sel] % N]
         return out
 
     def batch_for_step(self, step: int, batch_size: int, seed: int, rank: int = 0,

@@ -64,6 +64,8 @@ def grid_pairs(variants: Sequence[str]) -> list[tuple[str, str]]:
     """Every variant vs A0 (when A0 is in the grid), then the seed's pairs, each pair once."""
     pairs = [(v, BASE) for v in variants if v != BASE] if BASE in variants else []
     return pairs + [p for p in PAIRS if p not in pairs]
+
+
 GEO_TARGET_LABELS = {"canonical": "canonical views", "scene": "scene frame", "crop": "target crop"}
 GRID_FILE = "grid.json"
 
