@@ -44,6 +44,7 @@ from mindvla.errors import UsageError
 from mindvla.formats.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
 from mindvla.runs import atomic_write_text, spawn_pool
 from mindvla.sims import make_env, make_expert, resolve_task, resolve_tasks
+from mindvla.sims.lod import default_meshes, parse_meshes, with_legacy_render
 from mindvla.sims.suites import get_suite
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
@@ -175,6 +176,8 @@ def _finished(path: Path, per_task: int, settings: dict[str, Any]) -> TaskReport
         return None
     for key, want in settings.items():
         have = env_args.get(key, want)
+        if key == "meshes":
+            have = with_legacy_render(dict(env_args.get("render") or {}), env_args.get("suite")).get("meshes", want)
         if have != want:
             raise UsageError(f"{path}: recorded with {key}={have}, this run asks for {key}={want}; "
                              f"use another --out directory or remove the file")
@@ -191,7 +194,8 @@ def _finished(path: Path, per_task: int, settings: dict[str, Any]) -> TaskReport
 def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None, seed: int = 0,
                 with_depth_seg: bool = False, image_size: int = 128, cameras: bool = True,
                 noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
-                max_steps: int | None = None, progress: bool | None = None, queue: Any = None) -> TaskReport:
+                max_steps: int | None = None, progress: bool | None = None, queue: Any = None,
+                meshes: str | None = None) -> TaskReport:
     """Record one task (see the module docstring); ``queue`` receives one item per finished attempt."""
 
     t0 = time.perf_counter()
@@ -199,6 +203,11 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
     table_mode = not cameras
     path = task_path(out_dir, task) if out_dir is not None and not table_mode else None
     settings = {"image_size": image_size, "with_depth_seg": bool(with_depth_seg), "occlusion": occlusion}
+    if get_suite(suite).is_libero:
+        settings["meshes"] = meshes or default_meshes(image_size)
+        parse_meshes(settings["meshes"])
+    elif meshes not in (None, "full"):
+        raise UsageError(f"--meshes {meshes}: {suite} renders its full meshes (decimated meshes are LIBERO-only)")
     if path is not None:
         row = _finished(path, per_task, settings)
         if row is not None:
@@ -210,7 +219,7 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
             stale.unlink(missing_ok=True)
     cap = per_task if table_mode else (max_attempts or 3 * per_task + 5)
     env = make_env(suite, task, image_size=image_size, cameras=cameras, depth_seg=with_depth_seg and cameras,
-                   occlusion=occlusion, seed=seed)
+                   occlusion=occlusion, seed=seed, meshes=settings.get("meshes"))
     expert = make_expert(env, noise=_default_noise(suite, noise), seed=seed)
     row = TaskReport(suite=suite, task=env.task)
     lengths, fractions = [], []
@@ -286,7 +295,8 @@ def _record_task_worker(kwargs: dict[str, Any]) -> TaskReport:
 def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_dir: str | Path, seed: int = 0,
                  workers: int = 1, with_depth_seg: bool = False, image_size: int = 128, cameras: bool = True,
                  noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
-                 max_steps: int | None = None, progress: bool | None = None, command: str = "") -> DemoReport:
+                 max_steps: int | None = None, progress: bool | None = None, command: str = "",
+                 meshes: str | None = None) -> DemoReport:
     """Record ``per_task`` successful demos of each task (see the module docstring); writes the report."""
 
     if per_task < 1:
@@ -300,7 +310,7 @@ def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_d
     out_dir.mkdir(parents=True, exist_ok=True)
     common = dict(suite=suite, per_task=per_task, out_dir=str(out_dir), seed=seed, with_depth_seg=with_depth_seg,
                   image_size=image_size, cameras=cameras, noise=noise, occlusion=occlusion,
-                  max_attempts=max_attempts, max_steps=max_steps)
+                  max_attempts=max_attempts, max_steps=max_steps, meshes=meshes)
     rows: dict[str, TaskReport] = {}
     if workers == 1 or len(names) == 1:
         for name in tqdm(names, desc=suite, unit="task", disable=None if progress is None else not progress):

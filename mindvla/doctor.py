@@ -34,7 +34,13 @@ _RENDER_PROBE = textwrap.dedent("""
     t = time.perf_counter(); n = 50
     for _ in range(n):
         mujoco.mj_step(m, d); r.update_scene(d); r.render()
-    print(n / (time.perf_counter() - t))
+    fps = n / (time.perf_counter() - t)
+    try:
+        from OpenGL import GL
+        gl = GL.glGetString(GL.GL_RENDERER).decode().split(" (")[0]
+    except Exception:
+        gl = "unknown renderer"
+    print(fps, gl, sep="|")
     r.close()
 """)
 
@@ -76,7 +82,10 @@ def probe_gl_backend(backend: str, timeout: float = 60.0) -> tuple[bool, str]:
         err = proc.stderr.split("Exception ignored")[0]
         lines = [ln for ln in err.strip().splitlines() if ln.strip()]
         return False, lines[-1][:160] if lines else f"exit {proc.returncode}"
-    return True, f"{float(proc.stdout.strip()):.0f} frames/s at 128²"
+    fps, _, gl = proc.stdout.strip().rpartition("\n")[2].partition("|")
+    soft = " (software: a LIBERO frame costs ~10 ms with decimated meshes, ~40 ms with full ones)" \
+        if "llvmpipe" in gl or "softpipe" in gl else ""
+    return True, f"{float(fps):.0f} frames/s at 128², {gl or 'unknown renderer'}{soft}"
 
 
 def check_gl() -> list[Check]:

@@ -33,6 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--with-depth-seg", action="store_true",
                    help="also record agentview depth, instance segmentation and object poses")
     p.add_argument("--image-size", type=int, default=128, help="square image size (pixels)")
+    p.add_argument("--meshes", help="LIBERO visual meshes: 'lod-N' (at most N triangles each, drawn from a "
+                   "render-only model; default lod-500 up to 128², physics unchanged) or 'full'")
     p.add_argument("--occlusion", type=float, default=None, metavar="F",
                    help="add a static occluder hiding fraction F of the target's agentview pixels")
     p.add_argument("--noise", type=float, default=None,
@@ -58,7 +60,8 @@ def _command(args: argparse.Namespace) -> str:
         parts += ["--workers", str(args.workers)]
     if args.image_size != 128:
         parts += ["--image-size", str(args.image_size)]
-    for flag, v in (("--occlusion", args.occlusion), ("--noise", args.noise), ("--max-attempts", args.max_attempts),
+    for flag, v in (("--meshes", args.meshes), ("--occlusion", args.occlusion),
+                     ("--noise", args.noise), ("--max-attempts", args.max_attempts),
                     ("--max-steps", args.max_steps)):
         if v is not None:
             parts += [flag, str(v)]
@@ -102,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         args.suite, args.tasks, args.per_task, args.out, seed=args.seed, workers=args.workers,
         with_depth_seg=args.with_depth_seg, image_size=args.image_size, cameras=not args.table_only,
         noise=args.noise, occlusion=args.occlusion, max_attempts=args.max_attempts, max_steps=args.max_steps,
-        command=command)
+        command=command, meshes=args.meshes)
     print(report.to_markdown(), end="")
     print(f"wrote {report.table_path}")
     short = [r.task for r in report.rows if not args.table_only and r.kept < args.per_task]

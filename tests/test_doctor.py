@@ -52,7 +52,8 @@ def test_gl_probe_renders_with_the_backend_ci_uses():
     backend = os.environ.get("MUJOCO_GL", "egl")
     ok, detail = doctor.probe_gl_backend(backend)
     assert ok, detail
-    assert detail.endswith("frames/s at 128²")
+    fps, _, renderer = detail.partition(" frames/s at 128², ")
+    assert float(fps) > 0 and renderer  # the GL renderer is named (llvmpipe: software)
 
 
 def test_format_prints_one_line_per_check_and_fixes_only_for_failures():

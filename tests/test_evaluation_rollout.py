@@ -265,3 +265,29 @@ def test_replay_never_replays_the_demo_of_the_episodes_own_init_state(tmp_path: 
     assert {float(policy.demo_for("t", e, 1)[0, 0]) for e in range(4)} == {0.0, 2.0}
     # an init state no demo was recorded on may replay any demo
     assert {float(policy.demo_for("t", e, 7)[0, 0]) for e in range(3)} == {0.0, 1.0, 2.0}
+
+
+def test_libero_envs_are_drawn_as_the_training_demos_were(tmp_path: Path) -> None:
+    """The run's training demos say which meshes were drawn and whether collision geoms showed: the
+    evaluation env is built the same way (an older LIBERO run: full meshes, collision geoms)."""
+
+    class Built(Exception):
+        pass
+
+    seen: dict = {}
+
+    def factory(suite: str, task: str, **kw: object) -> None:
+        seen.update(kw)
+        raise Built
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "meta.json").write_text(json.dumps({"render": {"image_size": 32, "meshes": "full",
+                                                          "collision_geoms": True}}))
+    policy = _Zero()
+    policy.needs_images, policy.run_dir = True, run  # type: ignore[attr-defined]
+    entry = {**P.build_plan("libero_goal", rollouts_per_task=1)[0], "max_steps": 2}
+    with pytest.raises(Built):
+        run_plan(policy, "libero_goal", [entry], tmp_path / "eval", plan_hash="h", workers=0, progress=False,
+                 env_factory=factory)
+    assert (seen["image_size"], seen["meshes"], seen["collision_geoms"]) == (32, "full", True)

@@ -181,6 +181,7 @@ def test_official_file_images_read_in_live_orientation(obj_env, tmp_path):
     size = obj_env.image_size
     if obj_env.sim._render_context_offscreen is None:  # what robosuite's camera observables render with
         MjRenderContextOffscreen(obj_env.sim, device_id=-1)
+    obj_env.sim._render_context_offscreen.vopt.geomgroup[0] = 0  # as robosuite's env sets it: no collision geoms
     raw = np.asarray(obj_env.sim.render(camera_name="agentview", width=size, height=size))  # as robosuite stores it
     obs = obj_env.observe()
     path = tmp_path / "official.hdf5"
@@ -196,4 +197,4 @@ def test_official_file_images_read_in_live_orientation(obj_env, tmp_path):
     live = obs["agentview_rgb"].astype(float)
     err = np.abs(read - live).mean()
     assert err < 0.5 * np.abs(read[::-1] - live).mean()  # matches the live view, not its upside-down copy
-    assert err < 20  # the two renderers differ in lighting details only
+    assert err < 20  # decimated meshes (the fixture's default) differ in detail only; full meshes: test_sims_lod

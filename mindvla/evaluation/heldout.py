@@ -8,7 +8,8 @@ difference) is an overlap: ``mindvla eval`` refuses it with one line naming the 
 unless ``--allow-train-init-states`` asks for a deliberate fitting check (the summary records it).
 
 ``training_render(run_dir)`` is what the training demos' images were rendered with (``env_args.render``,
-or ``image_size`` for older files): evaluation renders the same way and refuses a different size.
+or ``image_size`` for older files; LIBERO: which meshes, whether collision geoms were drawn): evaluation
+renders the same way and refuses a different size.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from mindvla.errors import UsageError, UserError
 from mindvla.evaluation.protocols import VALIDATION_STREAM
 from mindvla.formats.hdf5 import DemoFile
 from mindvla.sims import init_fingerprints
+from mindvla.sims.lod import with_legacy_render
 from mindvla.sims.suites import get_suite
 
 TOLERANCE = 1e-6
@@ -47,9 +49,9 @@ def demo_files(run_dir: str | Path) -> list[Path]:
 def training_render(run_dir: str | Path) -> dict[str, Any] | None:
     """Render settings of the run's training demos (``meta.json`` ``render``, else the demo files)."""
     meta = _meta(Path(run_dir))
-    if meta.get("render"):
+    if meta.get("render") and "meshes" in meta["render"]:
         return dict(meta["render"])
-    return files_render(demo_files(run_dir))
+    return files_render(demo_files(run_dir)) or (dict(meta["render"]) if meta.get("render") else None)
 
 
 def files_render(files: list[Path]) -> dict[str, Any] | None:
@@ -59,12 +61,12 @@ def files_render(files: list[Path]) -> dict[str, Any] | None:
         with DemoFile(f) as d:
             args = d.env_args
         if args.get("render"):
-            return dict(args["render"])
+            return with_legacy_render(dict(args["render"]), args.get("suite"))
         if args.get("image_size"):
-            return {"image_size": int(args["image_size"])}
+            return with_legacy_render({"image_size": int(args["image_size"])}, args.get("suite"))
         kw = args.get("env_kwargs", {})
-        if kw.get("camera_heights"):
-            return {"image_size": int(kw["camera_heights"])}
+        if kw.get("camera_heights"):  # an official LIBERO file: robosuite's renderer, full meshes
+            return {"image_size": int(kw["camera_heights"]), "meshes": "full", "collision_geoms": False}
     return None
 
 

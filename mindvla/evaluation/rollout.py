@@ -153,6 +153,9 @@ class EpisodeRunner:
             if factory is None:
                 from mindvla.sims import make_env as factory
             kw: dict[str, Any] = {"image_size": self.image_size, "cameras": self.cameras}
+            for k in ("meshes", "collision_geoms"):  # LIBERO: draw as the training demos were drawn
+                if self.render and k in self.render:
+                    kw[k] = self.render[k]
             if entry.get("occlusion") is not None:
                 kw["occlusion"] = entry["occlusion"]
             env = factory(suite, task, **kw)

@@ -113,13 +113,24 @@ def resolve_tasks(suite: str, spec: str | list[str] | None) -> list[str]:
 
 
 def make_env(suite: str, task: int | str, *, image_size: int = 128, cameras: bool = True,
-             depth_seg: bool = False, occlusion: float | None = None, seed: int = 0) -> SimEnv:
-    """Build one task's env (once; reuse it across episodes with ``reset``)."""
+             depth_seg: bool = False, occlusion: float | None = None, seed: int = 0,
+             meshes: str | None = None, collision_geoms: bool | None = None) -> SimEnv:
+    """Build one task's env (once; reuse it across episodes with ``reset``).
+
+    ``meshes`` / ``collision_geoms``: LIBERO rendering (``mindvla.sims.libero.LiberoEnv``); None: its
+    default. metaworld draws its full meshes and collision geoms, as its own renderer does."""
     name = resolve_task(suite, task)
     if image_size < 8 or image_size > 2048:
         raise SimError(f"image size must be in [8, 2048], got {image_size}")
-    return get_suite(suite).make_env(name, image_size=image_size, cameras=cameras, depth_seg=depth_seg,
-                                     occlusion=occlusion, seed=seed)
+    spec = get_suite(suite)
+    kw: dict[str, Any] = {}
+    if spec.is_libero:
+        kw = {k: v for k, v in (("meshes", meshes), ("collision_geoms", collision_geoms)) if v is not None}
+    elif meshes not in (None, "full") or collision_geoms is False:
+        raise SimError(f"{suite} renders full meshes with collision geoms; meshes={meshes!r} "
+                       f"collision_geoms={collision_geoms!r} is LIBERO-only")
+    return spec.make_env(name, image_size=image_size, cameras=cameras, depth_seg=depth_seg,
+                         occlusion=occlusion, seed=seed, **kw)
 
 
 def make_expert(env: SimEnv, noise: float | None = None, seed: int = 0) -> Expert:

@@ -6,7 +6,10 @@ instead of rebuilding the model (2-3 s). Actions: 7-D OSC_POSE deltas in [-1, 1]
 gripper -1 open / +1 close) at 20 Hz. Success: the task's BDDL goal predicates.
 
 Images are rendered by ``mindvla.sims.render.CameraRenderer`` (upright, no shadows/reflections/AA)
-instead of robosuite's camera observables, so ``cameras=False`` renders nothing at all. Extra keys with
+instead of robosuite's camera observables, so ``cameras=False`` renders nothing at all. As robosuite does,
+collision geoms (group 0) are not drawn (``collision_geoms=True``: drawn, as mindvla demos before
+2026-12-20 were). ``meshes``: ``"lod-500"`` (default up to 128²) draws decimated visual meshes from a
+render-only model (``mindvla.sims.lod``; physics unchanged), ``"full"`` the original ones. Extra keys with
 ``depth_seg=True`` (agentview camera)::
 
     agentview_depth   [H, W] float32   metric z-depth (m)
@@ -174,7 +177,8 @@ class LiberoEnv(SimEnv):
     action_dim = 7
 
     def __init__(self, suite: str, task: int | str, *, image_size: int = 128, cameras: bool = True,
-                 depth_seg: bool = False, occlusion: float | None = None, seed: int = 0):
+                 depth_seg: bool = False, occlusion: float | None = None, seed: int = 0,
+                 meshes: str | None = None, collision_geoms: bool = False):
         self.suite = suite
         self.task_index = resolve_task(suite, task)
         self.task = task_names(suite)[self.task_index]
@@ -186,6 +190,11 @@ class LiberoEnv(SimEnv):
         self.cameras = cameras
         self.depth_seg = depth_seg
         self.occlusion = occlusion
+        from mindvla.sims import lod
+
+        self.meshes = meshes or lod.default_meshes(image_size)
+        self._lod_faces = lod.parse_meshes(self.meshes)
+        self.collision_geoms = bool(collision_geoms)  # robosuite hides them; older mindvla demos drew them
         self._init_states = init_states(suite, self.task_index)
         from libero.libero.envs import OffScreenRenderEnv  # noqa: F401  (registers problem classes)
         from libero.libero.envs.env_wrapper import ControlEnv
@@ -205,10 +214,8 @@ class LiberoEnv(SimEnv):
         self.env = self._wrapper.env  # the robosuite / BDDL problem env
         self.env.seed(seed)
         self.occlusion_info = None
-        if occlusion is not None:
-            from mindvla.sims import occlusion as occ
-
-            self.env.set_xml_processor(occ.inject_occluder)  # applied when the model is (re)compiled
+        self._xml = ""
+        self.env.set_xml_processor(self._process_xml)  # applied when the model is (re)compiled
         self._wrapper.reset()  # builds the model once (with the occluder if requested)
         self.env.hard_reset = False  # later resets keep the compiled model
         self._renderer = None
@@ -219,6 +226,15 @@ class LiberoEnv(SimEnv):
     @property
     def sim(self) -> Any:
         return self.env.sim
+
+    def _process_xml(self, xml: str) -> str:
+        """Add the occluder (occlusion variant); keep the compiled MJCF for the render-only model."""
+        if self.occlusion is not None:
+            from mindvla.sims import occlusion as occ
+
+            xml = occ.inject_occluder(xml)
+        self._xml = xml
+        return xml
 
     def _setup_render(self) -> None:
         """Instance lookup tables and the camera renderer for the current compiled model."""
@@ -240,9 +256,13 @@ class LiberoEnv(SimEnv):
             self._renderer.close()
             self._renderer = None
         if self.cameras or self.depth_seg or self.occlusion is not None:
+            from mindvla.sims.lod import RenderModel
             from mindvla.sims.render import CameraRenderer
 
-            self._renderer = CameraRenderer(mj_model, self.image_size, self.image_size)
+            low_poly = RenderModel(self._xml, mj_model, self._lod_faces) if self._lod_faces else None
+            self._renderer = CameraRenderer(mj_model, self.image_size, self.image_size,
+                                            hidden_groups=() if self.collision_geoms else (0,),
+                                            render_model=low_poly)
         self._occluder = None
         if self.occlusion is not None:
             from mindvla.sims import occlusion as occ
@@ -290,7 +310,8 @@ class LiberoEnv(SimEnv):
 
     def render_settings(self) -> dict[str, Any]:
         return {"image_size": int(self.image_size), "camera_names": {"agentview": CAMERAS[0],
-                                                                     "eye_in_hand": CAMERAS[1]}}
+                                                                     "eye_in_hand": CAMERAS[1]},
+                "meshes": self.meshes, "collision_geoms": self.collision_geoms}
 
     def set_state(self, flat_state: np.ndarray) -> None:
         """Load a flattened MuJoCo state (as stored in the init-state files / HDF5 ``states``)."""

@@ -102,18 +102,28 @@ class CameraRenderer:
     """One ``mujoco.Renderer`` per env, shared by its cameras; fast settings applied.
 
     ``flip_cameras``: names of cameras whose images are rotated 180 degrees to come out upright.
+    ``hidden_groups``: geom groups not drawn (robosuite hides its collision geoms, group 0).
+    ``render_model``: a ``mindvla.sims.lod.RenderModel`` (decimated visual meshes) to draw instead of
+    ``model``; the physics state is copied into it before each frame.
     """
 
-    def __init__(self, model: mujoco.MjModel, height: int, width: int, flip_cameras: tuple[str, ...] = ()):
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, flip_cameras: tuple[str, ...] = (),
+                 hidden_groups: tuple[int, ...] = (), render_model: object | None = None):
         check_gl()
-        fast_render_settings(model)
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
-        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        self.render_model = render_model
+        drawn = render_model.model if render_model is not None else model
+        for m in {id(model): model, id(drawn): drawn}.values():
+            fast_render_settings(m)
+            m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
+            m.vis.global_.offheight = max(m.vis.global_.offheight, height)
         self.model, self.height, self.width = model, height, width
         self.flip_cameras = set(flip_cameras)
-        self._r = mujoco.Renderer(model, height, width)
+        self._r = mujoco.Renderer(drawn, height, width)
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
             self._r.scene.flags[flag] = False
+        self._opt = mujoco.MjvOption()
+        for g in hidden_groups:
+            self._opt.geomgroup[g] = 0
         self._mode = "rgb"
 
     def _set_mode(self, mode: str) -> None:
@@ -129,7 +139,9 @@ class CameraRenderer:
 
     def _render(self, data: mujoco.MjData, camera: str, mode: str) -> np.ndarray:
         self._set_mode(mode)
-        self._r.update_scene(data, camera=camera)
+        if self.render_model is not None:
+            data = self.render_model.sync(self.model, data)
+        self._r.update_scene(data, camera=camera, scene_option=self._opt)
         img = self._r.render()
         if camera in self.flip_cameras:
             img = img[::-1, ::-1]
