@@ -8,7 +8,11 @@ Both models are built from the same preset with the same seed; the only differen
 ``model.object_queries`` (the 9 object queries stay at inference: the action queries attend to them).
 Nothing of L_tri / L_geo runs at inference. One timed call = encode the observation window and sample
 one action chunk (DDIM 10 steps with classifier-free guidance), batch 1. Warm-up calls first, then the
-median of ``repeats`` calls; the two models alternate call by call so drift hits both alike.
+median of ``repeats`` calls; the models alternate call by call so drift hits all alike. Inference computes
+no query of a past window step (``MindVLA.last_action_cond``); the ``full_window`` legs time the path
+that did (every step's queries, as training needs), same models and condition, for the before/after.
+Each leg's floating-point operations (torch's FLOP counter) are reported too: on a shared CPU the paper
+preset's wall clock varies by more than the difference being measured.
 
 The paper preset's frozen encoders (ViTMAE ViT-B/16, CLIP text) need local weights; for timing they are
 random ViT-B/16 MAE and CLIP-B/32 text models of the official sizes, saved once to a cache dir
@@ -51,7 +55,10 @@ def random_paper_encoders(root: Path) -> dict[str, str]:
 
 def _write_tiny_clip_tokenizer(path: Path) -> None:
     """A byte-level BPE vocabulary covering lowercase words (enough to tokenise instructions)."""
-    from transformers.models.clip.tokenization_clip import bytes_to_unicode
+    try:  # transformers < 5 kept it with the CLIP tokenizer
+        from transformers.models.clip.tokenization_clip import bytes_to_unicode
+    except ImportError:
+        from transformers.convert_slow_tokenizer import bytes_to_unicode
 
     chars = sorted(set(bytes_to_unicode().values()))
     vocab = {c: i for i, c in enumerate(chars)}
@@ -92,33 +99,63 @@ def make_obs(cfg: Any, device: str, batch: int = 1, seed: int = 0) -> dict[str, 
     }
 
 
-def _timed(model: MindVLA, obs: dict[str, torch.Tensor], device: str) -> float:
+def _timed(model: MindVLA, obs: dict[str, torch.Tensor], device: str, full_window: bool = False) -> float:
+    """One action chunk; ``full_window``: the earlier inference path, which also computed every past step's
+    queries (no token reads them; the condition is the same)."""
     gen = torch.Generator(device=device).manual_seed(0)
     if device.startswith("cuda"):
         torch.cuda.synchronize()
     t = time.perf_counter()
-    model.sample_actions(obs, generator=gen)
+    if full_window:
+        model.action_head.sample(model(obs, heads=False).action_cond[:, -1], generator=gen)
+    else:
+        model.sample_actions(obs, generator=gen)
     if device.startswith("cuda"):
         torch.cuda.synchronize()
     return (time.perf_counter() - t) * 1000.0
+
+
+def _flops(model: MindVLA, obs: dict[str, torch.Tensor], device: str, full_window: bool = False) -> int:
+    """Floating-point operations of one timed call (torch's FLOP counter: matmuls, convolutions,
+    attention), a machine-independent figure beside the noisy wall clock."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    flags = [p.requires_grad for p in model.parameters()]
+    model.requires_grad_(False)  # the counter's module tracker hooks tensors that require grad
+    try:
+        with FlopCounterMode(display=False) as counter:
+            _timed(model, obs, device, full_window)
+    finally:
+        for p, f in zip(model.parameters(), flags):
+            p.requires_grad_(f)
+    return int(counter.get_total_flops())
 
 
 def measure(preset: str, device: str = "cpu", warmup: int = 3, repeats: int = 20,
             encoders: Path = DEFAULT_ENCODERS) -> dict[str, Any]:
     base, mind, cfg = build_models(preset, device, encoders)
     obs = make_obs(cfg, device)
+    legs = {"base": (base, False), "mindvla": (mind, False), "base_full": (base, True), "mindvla_full": (mind, True)}
+    times: dict[str, list[float]] = {k: [] for k in legs}
     with torch.inference_mode():
-        for _ in range(warmup):
-            _timed(base, obs, device)
-            _timed(mind, obs, device)
-        tb, tm = [], []
-        for _ in range(repeats):
-            tb.append(_timed(base, obs, device))
-            tm.append(_timed(mind, obs, device))
-    b, m = statistics.median(tb), statistics.median(tm)
+        for i in range(warmup + repeats):
+            for k, (model, full) in legs.items():
+                ms = _timed(model, obs, device, full)
+                if i >= warmup:
+                    times[k].append(ms)
+    with torch.no_grad():  # the FLOP counter does not run under inference_mode
+        flops = {k: _flops(model, obs, device, full) for k, (model, full) in legs.items()}
+    med = {k: statistics.median(v) for k, v in times.items()}
+    b, m = med["base"], med["mindvla"]
     n_params = lambda mod: sum(p.numel() for p in mod.parameters())  # noqa: E731
     return {"preset": preset, "device": device, "base_ms": round(b, 3), "mindvla_ms": round(m, 3),
-            "ratio": round(m / b, 4), "repeats": repeats, "warmup": warmup,
+            "ratio": round(m / b, 4), "base_full_window_ms": round(med["base_full"], 3),
+            "mindvla_full_window_ms": round(med["mindvla_full"], 3),
+            "ratio_full_window": round(med["mindvla_full"] / med["base_full"], 4),
+            "gflops_base": round(flops["base"] / 1e9, 3), "gflops_mindvla": round(flops["mindvla"] / 1e9, 3),
+            "flops_ratio": round(flops["mindvla"] / flops["base"], 4),
+            "flops_ratio_full_window": round(flops["mindvla_full"] / flops["base_full"], 4), "repeats": repeats,
+            "warmup": warmup,
             "tokens_per_step_base": base.tokens_per_step, "tokens_per_step_mindvla": mind.tokens_per_step,
             "history": cfg.history, "params_base": n_params(base), "params_mindvla": n_params(mind),
             "threads": torch.get_num_threads()}
@@ -141,10 +178,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(rows[0] if len(rows) == 1 else {"rows": rows}))
     else:
-        print(f"{'preset':<8} {'device':<6} {'base ms':>9} {'Mind-VLA ms':>12} {'ratio':>7}  tokens/step")
+        print(f"{'preset':<8} {'device':<6} {'base ms':>9} {'Mind-VLA ms':>12} {'ratio':>7}  "
+              f"{'(past queries computed: base, Mind-VLA, ratio)':>48}  tokens/step")
         for r in rows:
             print(f"{r['preset']:<8} {r['device']:<6} {r['base_ms']:>9.2f} {r['mindvla_ms']:>12.2f} "
-                  f"{r['ratio']:>7.3f}  {r['tokens_per_step_base']} -> {r['tokens_per_step_mindvla']}")
+                  f"{r['ratio']:>7.3f}  {r['base_full_window_ms']:>20.2f} {r['mindvla_full_window_ms']:>12.2f} "
+                  f"{r['ratio_full_window']:>7.3f}     {r['tokens_per_step_base']} -> {r['tokens_per_step_mindvla']}")
     return 0
 
 

@@ -6,7 +6,7 @@
 Legs (one env each, all built first, then stepped in lockstep with the same seeded random actions from
 the same init state; each leg's time counts only its own steps):
 
-    before    full meshes, collision geoms drawn (mindvla's rendering until 2026-12-20)
+    before    full meshes, collision geoms drawn (mindvla's rendering before dcee226)
     full      full meshes, collision geoms hidden (robosuite's and the official datasets' look)
     lod-N     decimated visual meshes drawn from a render-only model (the default up to 128²)
     physics   no camera at all (the floor)

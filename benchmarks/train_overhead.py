@@ -2,8 +2,10 @@
 
     mindvla bench train-overhead                          # tiny preset, CPU, small VGGT for the online row
     mindvla bench train-overhead --preset paper --vggt official --device cuda --json
+    mindvla bench train-overhead --preset paper --batch 2 --repeats 3 --no-online-vggt   # CPU, ~15 GB
 
-Three rows, same preset, batch and seed, timed side by side (interleaved step by step):
+Three rows, same preset, batch and seed, timed side by side (interleaved step by step), and each row's
+floating-point operations for one step (torch's FLOP counter, forward + backward; machine-independent):
 
 - ``base``: DreamVLA objectives only (L_act + L_pred + L_dyn), no object queries.
 - ``mindvla``: + L_tri + L_geo with the teacher features read from the supervision cache (as training
@@ -105,32 +107,48 @@ class Row:
 
 
 def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kind: str = "small",
-            warmup: int = 2, repeats: int = 10) -> dict[str, Any]:
+            warmup: int = 2, repeats: int = 10, online: bool = True) -> dict[str, Any]:
     action_dim, state_dim = 7, 8
-    base_cfg = make_config(preset, None, ["model.object_queries=false", "objective.use_tri=false",
-                                          "objective.use_geo=false"])
-    mind_cfg = make_config(preset, "A6")
-    sf_cfg = make_config(preset, "A2")
+    enc: list[str] = []
+    if preset == "paper":  # frozen encoders of the official sizes, random weights (same compute)
+        from benchmarks.latency import DEFAULT_ENCODERS, random_paper_encoders
+
+        paths = random_paper_encoders(DEFAULT_ENCODERS)
+        enc = [f"model.vision_path={paths['vision_path']}", f"model.text_path={paths['text_path']}"]
+    base_cfg = make_config(preset, None, enc + ["model.object_queries=false", "objective.use_tri=false",
+                                                "objective.use_geo=false"])
+    mind_cfg = make_config(preset, "A6", enc)
+    sf_cfg = make_config(preset, "A2", enc)
     vcfg = _vggt_config(vggt_kind)
     for cfg in (base_cfg, mind_cfg, sf_cfg):  # the projection heads map to this VGGT's width
         cfg.model.teacher_dim = 2 * vcfg.embed_dim
     torch.manual_seed(0)
     vggt = Aggregator(vcfg).to(device).eval().requires_grad_(False)
     rows = [Row("base", base_cfg, device, action_dim, state_dim),
-            Row("mindvla", mind_cfg, device, action_dim, state_dim),
-            Row("online-vggt", sf_cfg, device, action_dim, state_dim, vggt)]
+            Row("mindvla", mind_cfg, device, action_dim, state_dim)]
+    if online:
+        rows.append(Row("online-vggt", sf_cfg, device, action_dim, state_dim, vggt))
     data = make_batch(mind_cfg.model, batch, action_dim, state_dim)
+    from torch.utils.flop_counter import FlopCounterMode
+
+    flops = {}
+    for r in rows:  # one counted step each (forward, backward, optimizer): machine-independent
+        with FlopCounterMode(display=False) as counter:
+            r.step(data)
+        flops[r.name] = counter.get_total_flops()
     for i in range(warmup + repeats):
         for r in rows:
             ms = r.step(data)
             if i >= warmup:
                 r.times.append(ms)
-    med = {r.name: statistics.median(r.times) for r in rows}
+    med = {r.name: statistics.median(r.times) if r.times else float("nan") for r in rows}
     return {"preset": preset, "device": device, "batch": batch, "vggt": vggt_kind, "repeats": repeats,
             "base_ms": round(med["base"], 2), "mindvla_ms": round(med["mindvla"], 2),
-            "online_vggt_ms": round(med["online-vggt"], 2),
+            "online_vggt_ms": round(med["online-vggt"], 2) if online else None,
             "mindvla_ratio": round(med["mindvla"] / med["base"], 4),
-            "online_vggt_ratio": round(med["online-vggt"] / med["base"], 4),
+            "gflops_base": round(flops["base"] / 1e9, 2), "gflops_mindvla": round(flops["mindvla"] / 1e9, 2),
+            "mindvla_flops_ratio": round(flops["mindvla"] / flops["base"], 4),
+            "online_vggt_ratio": round(med["online-vggt"] / med["base"], 4) if online else None,
             "threads": torch.get_num_threads()}
 
 
@@ -143,11 +161,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--no-online-vggt", action="store_true", help="time base and Mind-VLA only")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    r = measure(args.preset, args.batch, args.device, args.vggt, args.warmup, args.repeats)
+    r = measure(args.preset, args.batch, args.device, args.vggt, args.warmup, args.repeats,
+                online=not args.no_online_vggt)
     if args.json:
         print(json.dumps(r))
     else:
@@ -155,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'row':<12} {'ms/step':>9} {'x base':>7}")
         print(f"{'base':<12} {r['base_ms']:>9.1f} {1.0:>7.3f}")
         print(f"{'mindvla':<12} {r['mindvla_ms']:>9.1f} {r['mindvla_ratio']:>7.3f}")
-        print(f"{'online-vggt':<12} {r['online_vggt_ms']:>9.1f} {r['online_vggt_ratio']:>7.3f}")
+        if r["online_vggt_ms"] is not None:
+            print(f"{'online-vggt':<12} {r['online_vggt_ms']:>9.1f} {r['online_vggt_ratio']:>7.3f}")
     return 0
 
 

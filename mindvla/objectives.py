@@ -94,7 +94,9 @@ def compute_losses(model: torch.nn.Module, batch: dict[str, torch.Tensor],
     """
     if obj.use_tri and getattr(model, "latent_head", None) is None:
         raise ObjectiveError("objective.use_tri needs a model with object queries (model.object_queries=true)")
-    out = model(batch, heads=obj.use_pred or obj.use_dyn)
+    heads = [h for h, on in (("future", obj.use_pred or obj.use_dyn), ("latent", obj.use_tri),
+                             ("geo", obj.use_geo)) if on]
+    out = model(batch, heads=heads)  # only the heads of the terms that are on
     valid = batch["valid"].bool()
     terms: dict[str, tuple[float, torch.Tensor]] = {}
     if obj.use_act:

@@ -480,3 +480,17 @@ def test_dit_cond_skip_adds_a_linear_map_of_the_condition():
     with pytest.raises(UserError, match="dit_cond_skip"):
         make_config("tiny", "A0", ["model.dit_cond_skip=true"])
     assert "action_head.skip.weight" in build(tiny_cfg(diffusion_prediction="sample", dit_cond_skip=True)).state_dict()
+
+
+@pytest.mark.parametrize("object_queries", [True, False])
+def test_inference_without_past_queries_gives_the_same_condition(object_queries):
+    """At inference no query of a past step is computed; the last step's action condition is the same,
+    also with a padded first step."""
+    m = build(tiny_cfg(object_queries=object_queries)).eval()
+    batch = make_batch(m.cfg, targets=False)
+    batch["valid"][0, 0] = False  # window 0 starts after the episode start (front padding)
+    with torch.no_grad():
+        full = m(batch, heads=False).action_cond[:, -1]
+        pruned = m.last_action_cond(batch)
+    assert m.cfg.history > 1 and pruned.shape == full.shape
+    assert torch.allclose(full, pruned, atol=1e-5)

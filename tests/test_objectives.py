@@ -158,3 +158,32 @@ def test_padded_and_finished_steps_do_not_enter_the_action_loss():
     torch.manual_seed(0)
     out = compute_losses(model, batch, ObjectiveConfig(use_pred=False, use_dyn=False, use_tri=False, use_geo=False))
     assert out["loss_act"].item() < 100
+
+
+def test_only_the_heads_of_the_terms_that_are_on_run():
+    """The base model (no L_tri / L_geo) runs no L_geo projector; L_tri without the dream terms still gets
+    the object queries' latent head."""
+    from mindvla.config import make_config
+    from mindvla.model.vla import MindVLA
+
+    cfg = make_config("test", "A6")
+    torch.manual_seed(0)
+    model = MindVLA(cfg.model, action_dim=2, state_dim=3, vocab_size=16)
+    called: list[str] = []
+    for name in ("geo_heads", "latent_head", "dream_decoder"):
+        getattr(model, name).register_forward_hook(lambda *a, n=name: called.append(n))
+        if name == "geo_heads":
+            for h in model.geo_heads:
+                h.register_forward_hook(lambda *a: called.append("geo"))
+    m, T, S = cfg.model, cfg.model.history, cfg.model.image_size
+    B, C = 2, len(m.cameras)
+    batch = dict(images=torch.rand(B, T, C, 3, S, S), future_images=torch.rand(B, T, C, 3, S, S),
+                 state=torch.randn(B, T, 3), text=torch.randint(1, 16, (B, m.max_text_tokens)),
+                 text_mask=torch.ones(B, m.max_text_tokens, dtype=torch.bool), valid=torch.ones(B, T, dtype=torch.bool),
+                 actions=torch.zeros(B, T, m.chunk, 2), action_mask=torch.ones(B, T, m.chunk, dtype=torch.bool),
+                 tri_target=torch.zeros(B, T, *m.latent_shape), tri_valid=torch.ones(B, T, dtype=torch.bool))
+    compute_losses(model, batch, ObjectiveConfig(use_tri=False, use_geo=False))
+    assert "geo" not in called and "latent_head" not in called and "dream_decoder" in called
+    called.clear()
+    out = compute_losses(model, batch, ObjectiveConfig(use_pred=False, use_dyn=False, use_geo=False))
+    assert called == ["latent_head"] and "loss_tri" in out

@@ -27,6 +27,7 @@ Frozen encoders (CLIP text, ViTMAE) load from their local paths and are left out
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import torch
@@ -41,6 +42,7 @@ from mindvla.model.text import ClipTextEncoder, SmallTextEncoder
 from mindvla.model.vision import VisionTokenizer
 
 OBS, DREAM, OBJECT, ACTION = 0, 1, 2, 3  # token groups
+HEADS = ("future", "latent", "geo")  # training-only heads (L_pred/L_dyn, L_tri, L_geo)
 
 
 class BatchError(UserError):
@@ -182,9 +184,13 @@ class MindVLA(nn.Module):
 
     # ------------------------------------------------------------ forward
 
-    def forward(self, batch: dict[str, torch.Tensor], heads: bool = True) -> VLAOutput:
+    def forward(self, batch: dict[str, torch.Tensor], heads: bool | Collection[str] = True) -> VLAOutput:
         """One pass over the window; ``heads=False`` (inference) skips the training-only heads: the future-frame
-        decoder, the object queries' latent head and the L_geo projectors."""
+        decoder (``"future"``), the object queries' latent head (``"latent"``) and the L_geo projectors
+        (``"geo"``); a collection of those names runs only the named ones (the objectives that are on)."""
+        want = set(HEADS if heads is True else () if heads is False else heads)
+        if want - set(HEADS):
+            raise ValueError(f"unknown heads {sorted(want - set(HEADS))}; known: {', '.join(HEADS)}")
         x = self.embed(batch)
         B, T, S, E = x.shape
         valid = batch["valid"].bool()
@@ -192,15 +198,30 @@ class MindVLA(nn.Module):
         final, hidden = self.backbone(x.flatten(1, 2), mask)
         tokens = final.view(B, T, S, E)
         sl = self.slices
-        latent, geo, future = None, [], None
-        if heads:  # training-only heads; at inference only the queries' tokens remain
-            if self.latent_head is not None:
-                latent = self.latent_head(tokens[:, :, sl["object"]])
+        latent, geo, future = None, [], None  # training-only heads; at inference only the queries' tokens remain
+        if "latent" in want and self.latent_head is not None:
+            latent = self.latent_head(tokens[:, :, sl["object"]])
+        if "geo" in want:
             geo = [head(hidden[j + 1].view(B, T, S, E)[:, :, sl["visual"]])
                    for head, j in zip(self.geo_heads, self.cfg.align_layers)]
+        if "future" in want:
             future = self.dream_decoder(tokens[:, :, sl["dream"]].flatten(0, 1)).unflatten(0, (B, T))
         return VLAOutput(tokens=tokens, hidden_states=hidden, action_cond=tokens[:, :, sl["action"]],
                          latent_pred=latent, geo_proj=geo, future_pred=future)
+
+    def last_action_cond(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[B, n_action, E] action-query outputs of the window's last step, computing no query of a past
+        step: observation tokens never attend to queries and queries never to a past step's queries, so
+        no token the result depends on reads them. Equals ``forward(batch).action_cond[:, -1]``."""
+        x = self.embed(batch)
+        B, T, S, E = x.shape
+        n_obs = self.slices["obs"].stop
+        idx = torch.arange(T * S).view(T, S)
+        keep = torch.cat([idx[:, :n_obs].flatten(), idx[-1, n_obs:]]).to(x.device)
+        mask = attention_mask(self.cfg, T, batch["valid"].bool()).to(x.device)
+        mask = mask[:, :, keep][:, :, :, keep]
+        final, _ = self.backbone(x.flatten(1, 2)[:, keep], mask)
+        return final[:, -self.cfg.n_action_queries:]
 
     @torch.no_grad()
     def sample_actions(self, batch_obs: dict[str, torch.Tensor], generator: torch.Generator | None = None,
@@ -210,13 +231,15 @@ class MindVLA(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            out = self(batch_obs, heads=False)
             valid = batch_obs["valid"].bool()
             if not valid.any(1).all():
                 raise BatchError("sample_actions: a window has no valid step")
-            T = valid.shape[1]
-            last = T - 1 - valid.flip(1).long().argmax(1)  # [B]
-            cond = out.action_cond[torch.arange(valid.shape[0]), last]  # [B, n_action, E]
+            if valid[:, -1].all():  # the policy's windows: padding precedes the episode start
+                cond = self.last_action_cond(batch_obs)
+            else:
+                out = self(batch_obs, heads=False)
+                last = valid.shape[1] - 1 - valid.flip(1).long().argmax(1)  # [B]
+                cond = out.action_cond[torch.arange(valid.shape[0]), last]  # [B, n_action, E]
             return self.action_head.sample(cond, generator=generator, cfg_scale=cfg_scale, noise=noise)
         finally:
             self.train(was_training)

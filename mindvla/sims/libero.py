@@ -7,8 +7,8 @@ gripper -1 open / +1 close) at 20 Hz. Success: the task's BDDL goal predicates.
 
 Images are rendered by ``mindvla.sims.render.CameraRenderer`` (upright, no shadows/reflections/AA)
 instead of robosuite's camera observables, so ``cameras=False`` renders nothing at all. As robosuite does,
-collision geoms (group 0) are not drawn (``collision_geoms=True``: drawn, as mindvla demos before
-2026-12-20 were). ``meshes``: ``"lod-500"`` (default up to 128²) draws decimated visual meshes from a
+collision geoms (group 0) are not drawn (``collision_geoms=True``: drawn, as mindvla demos without a
+``meshes`` render setting were). ``meshes``: ``"lod-500"`` (default up to 128²) draws decimated visual meshes from a
 render-only model (``mindvla.sims.lod``; physics unchanged), ``"full"`` the original ones. Extra keys with
 ``depth_seg=True`` (agentview camera)::
 
