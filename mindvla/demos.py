@@ -48,7 +48,7 @@ from mindvla.sims.lod import default_meshes, parse_meshes, with_legacy_render
 from mindvla.sims.suites import get_suite
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
-DEPTH_SEG_KEYS = ("agentview_depth", "agentview_seg")
+DEPTH_SEG_KEYS = ("agentview_depth", "agentview_seg", "agentview_robot_mask")
 DEFAULT_NOISE = {"metaworld": 0.1}  # suite prefix -> action noise std; others: the expert's own default
 
 

@@ -5,7 +5,7 @@
     mindvla supervise parse --roles "put the potato and then the banana into the basket"  # + destinations
     mindvla supervise build --demos demos/libero_10 --out supervision/libero_10 \\
         [--vggt PATH --vae PATH --clip PATH --sam3 PATH --parser qwen:PATH] \\
-        [--reconstruct sim-mesh|rgbd-fusion] [--workers N] [--no-rrd]
+        [--reconstruct sim-mesh|rgbd-fusion] [--candidates recorded|rgbd] [--workers N] [--no-rrd]
 """
 
 from __future__ import annotations
@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--sam3", help="local SAM 3 directory (candidate backend instead of recorded segmentation)")
     b.add_argument("--parser", default="rules", help="'rules' (default) or qwen:PATH")
     b.add_argument("--reconstruct", choices=("sim-mesh", "rgbd-fusion"), default="sim-mesh")
+    b.add_argument("--candidates", choices=("recorded", "rgbd"), default="recorded",
+                   help="'recorded': the simulator's instance segmentation and names (privileged); 'rgbd': "
+                   "class-agnostic objects from depth, calibration and the robot's own body mask")
     b.add_argument("--workers", type=int, default=1, help="processes (one task per worker)")
     b.add_argument("--device", default="cpu", help="torch device for the teachers")
     b.add_argument("--no-rrd", action="store_true", help="do not write supervision.rrd")
@@ -71,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--workers {args.workers}: must be >= 1")
     audit = build_supervision(
         args.demos, args.out, teachers=None, workers=args.workers, reconstruct=args.reconstruct,
+        candidates=args.candidates,
         teacher_paths={"vggt": args.vggt, "vae": args.vae, "clip": args.clip, "sam3": args.sam3,
                        "parser": _parser_path(args.parser), "device": args.device},
         rrd=not args.no_rrd)

@@ -45,6 +45,7 @@ def test_legacy_libero_render_settings_are_completed():
         "image_size": 64, "meshes": "full", "collision_geoms": True}
     assert with_legacy_render({"image_size": 64, "meshes": "lod-500"}, "libero_goal")["meshes"] == "lod-500"
     assert with_legacy_render({"image_size": 64}, "metaworld_mt10") == {"image_size": 64}
+    assert with_legacy_render({"image_size": 64}, "lerobot") == {"image_size": 64}  # an imported dataset
 
 
 def _sphere_obj(path, subdivisions=4):

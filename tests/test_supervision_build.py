@@ -24,7 +24,7 @@ import pytest
 
 from mindvla.errors import UserError
 from mindvla.formats.hdf5 import Demo, DemoFile, DemoWriter
-from mindvla.supervision.build import bddl_goal_objects, build_supervision
+from mindvla.supervision.build import BuildError, bddl_goal_objects, build_supervision
 from mindvla.supervision.store import SupervisionStore
 
 SCENE = """
@@ -254,3 +254,24 @@ def test_build_recorded_libero_demo(tmp_path: Path, suite: str, task: str, n_tar
     a = audit["tasks"][task]
     assert len(a["instances"]) == n_targets and a["goal_match"] is True
     assert audit["summary"]["phase_ok"] == 1
+
+
+@pytest.mark.sim
+def test_build_from_the_demonstration_alone_on_libero_goal(tmp_path: Path) -> None:
+    """Candidates from depth, calibration and the robot's own body; the simulator's masks only audit them:
+    the bowl the demo carries is chosen (IoU >= 0.5) and the audit says how it was found."""
+    os.environ.setdefault("LIBERO_CONFIG_PATH", str(tmp_path / "libero_config"))
+    from mindvla.demos import record_demos
+
+    task = "put_the_bowl_on_the_plate"
+    record_demos("libero_goal", [task], per_task=1, out_dir=tmp_path / "demos", with_depth_seg=True,
+                 image_size=64, max_attempts=2, progress=False)
+    audit = build_supervision(tmp_path / "demos", tmp_path / "sup", reconstruct="rgbd-fusion", progress=False,
+                              rrd=False, candidates="rgbd")
+    a = audit["tasks"][task]
+    assert a["goal_match"] is None  # unnamed candidates are not compared by name
+    assert a["oracle_targets"] == 1 and a["oracle_targets_ok"] == 1 and a["oracle_iou_median"] >= 0.5
+    assert "no simulator labels" in audit["summary"]["candidates"]
+    with pytest.raises(BuildError, match="candidates"):  # a resume must not mix candidate sources
+        build_supervision(tmp_path / "demos", tmp_path / "sup", reconstruct="rgbd-fusion", progress=False,
+                          rrd=False)

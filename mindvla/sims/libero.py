@@ -13,6 +13,7 @@ render-only model (``mindvla.sims.lod``; physics unchanged), ``"full"`` the orig
 ``depth_seg=True`` (agentview camera)::
 
     agentview_depth   [H, W] float32   metric z-depth (m)
+    agentview_robot_mask [H, W] uint8  1 on the robot's own body (its kinematic model at its joint state)
     agentview_seg     [H, W] int32     instance id; ``env.instance_names[id]`` is the BDDL name
                                        ("akita_black_bowl_1", "wooden_cabinet_1", ...), robot parts
                                        ("OnTheGroundPanda0", "PandaGripper0", ...),
@@ -238,6 +239,7 @@ class LiberoEnv(SimEnv):
 
     def _setup_render(self) -> None:
         """Instance lookup tables and the camera renderer for the current compiled model."""
+        self.__dict__.pop("_robot_geoms", None)
         import mujoco
 
         mj_model = self.sim.model._model
@@ -387,10 +389,25 @@ class LiberoEnv(SimEnv):
         if self.depth_seg:
             obs["agentview_depth"] = self._renderer.depth(data, "agentview")
             obs["agentview_seg"] = self.segmentation("agentview")
+            obs["agentview_robot_mask"] = self.robot_mask("agentview").astype(np.uint8)
             obs["object_poses"] = self.object_poses()
             obs["camera_K"] = self._renderer.K("agentview")
             obs["camera_T_world"] = self._renderer.T_world(data, "agentview")
         return obs
+
+    def robot_mask(self, camera: str = "agentview") -> np.ndarray:
+        """[H, W] bool: the robot's own body (arm, gripper, mount) at its joint state, as a robot knows it
+        from its kinematic model and calibration; the one mask the demonstration-only supervision may read."""
+        if self._renderer is None:
+            raise SimError("robot_mask needs LiberoEnv(..., depth_seg=True) or cameras=True")
+        if not hasattr(self, "_robot_geoms"):
+            import mujoco
+
+            m = self.sim.model._model
+            bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(b)) or "" for b in m.geom_bodyid]
+            self._robot_geoms = np.array([g for g, n in enumerate(bodies)
+                                          if n.startswith(("robot0_", "gripper0_", "mount0_"))], int)
+        return np.isin(self._renderer.geom_ids(self.sim.data._data, camera), self._robot_geoms)
 
     def segmentation(self, camera: str = "agentview") -> np.ndarray:
         """[H, W] int32 instance ids (see ``instance_names``) of ``camera``, upright."""

@@ -54,9 +54,10 @@ def meshes_label(max_faces: int | None) -> str:
 def with_legacy_render(render: dict[str, Any], suite: str | None) -> dict[str, Any]:
     """Render settings of a demo file, completed for LIBERO files recorded before the render-only model
     (no ``meshes`` key): those were drawn with full meshes and collision geoms, and evaluation draws the same."""
-    from mindvla.sims.suites import get_suite
+    from mindvla.sims.suites import SUITES
 
-    if suite and get_suite(suite).is_libero and "meshes" not in render:
+    spec = SUITES.get(suite or "")  # an imported dataset may name no simulated suite ("lerobot")
+    if spec is not None and spec.is_libero and "meshes" not in render:
         render = {**render, "meshes": "full", "collision_geoms": True}
     return render
 

@@ -41,6 +41,7 @@ from mindvla.formats.hdf5 import DemoFile, DemoFileError, list_demo_files
 from mindvla.runs import atomic_write_json, atomic_write_text, spawn_pool
 from mindvla.supervision import assign as assign_mod
 from mindvla.supervision import candidates as cand_mod
+from mindvla.supervision import oracle as oracle_mod
 from mindvla.supervision.canonical import canonical_views
 from mindvla.supervision.dynamic import dynamic_masks
 from mindvla.supervision.parse import parse, parse_roles
@@ -59,6 +60,9 @@ BUILD_VERSION = 1
 DYN_SIZE = 32  # dynamic-mask resolution
 CROP_SIZE = 112  # target-crop resolution for crop features
 GEO_FRAMES = 16  # key frames with scene / crop teacher features per demo
+
+
+CANDIDATE_SOURCES = ("recorded", "rgbd")
 
 
 class BuildError(UserError):
@@ -99,12 +103,14 @@ def _parse_task(language: str, parser: Any) -> tuple[list[str], list[int], list[
     return [t.phrase for t in ts], [t.entity for t in ts], [t.verb for t in ts], parse_roles(language).destinations
 
 
-def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: Any
+def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: Any, source: str = "recorded"
                 ) -> tuple[list[cand_mod.Candidate], np.ndarray | None]:
     if sam3 is not None:
         cands: list[cand_mod.Candidate] = []
         for j, p in enumerate(dict.fromkeys(phrases)):
             cands += cand_mod.sam3_candidates(view, sam3, p, start_id=1000 * (j + 1))
+    elif source == "rgbd":
+        cands = cand_mod.rgbd_candidates(view)
     else:
         cands = cand_mod.recorded_candidates(view)
     sem = None
@@ -114,7 +120,8 @@ def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: An
 
 
 def analyse_task(path: str, reconstruct: str = "sim-mesh", teachers: Any = None, key_frames: int = 32,
-                 max_demos: int | None = None, scenes: SceneModels | None = None) -> dict[str, Any]:
+                 max_demos: int | None = None, scenes: SceneModels | None = None,
+                 candidates: str = "recorded") -> dict[str, Any]:
     """Everything of one task that needs no VGGT/VAE: parse, candidates, rank, meshes, views, m_t, dyn."""
     sam3 = getattr(teachers, "sam3", None)
     clip = getattr(teachers, "clip", None)
@@ -123,14 +130,15 @@ def analyse_task(path: str, reconstruct: str = "sim-mesh", teachers: Any = None,
     scenes = scenes or SceneModels()
     try:
         with DemoFile(path) as f:
-            return _analyse(f, reconstruct, sam3, clip, parser, key_frames, max_demos, scenes)
+            return _analyse(f, reconstruct, sam3, clip, parser, key_frames, max_demos, scenes, candidates)
     finally:
         if own_scenes:
             scenes.close()
 
 
 def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, key_frames: int,
-             max_demos: int | None, scenes: SceneModels) -> dict[str, Any]:
+             max_demos: int | None, scenes: SceneModels, candidates: str = "recorded") -> dict[str, Any]:
+    named = sam3 is None and candidates == "recorded"  # candidates carry the simulator's stable names
     language = f.language
     phrases, entities, verbs, destinations = _parse_task(language, parser)
     demos = f.demo_names()[:max_demos] if max_demos else f.demo_names()
@@ -140,8 +148,8 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     votes: list[Counter] = [Counter() for _ in phrases]
     first_ranking: list[dict] = []
     for name in demos:
-        view = cand_mod.load_demo_view(f, name, need_seg=sam3 is None, key_frames=key_frames)
-        cands, sem = _candidates(view, phrases, sam3, clip)
+        view = cand_mod.load_demo_view(f, name, need_seg=named, key_frames=key_frames, privileged=named)
+        cands, sem = _candidates(view, phrases, sam3, clip, candidates)
         mot = cand_mod.candidate_motion(view, cands)
         ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
                       np.array([c.seg_score for c in cands]), mot, sem)
@@ -149,7 +157,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
         for j, c in enumerate(chosen):
             if c is not None:
-                votes[j][c.name if sam3 is None else f"{phrases[j]}#{j}"] += 1
+                votes[j][c.name if named else f"{phrases[j]}#{j}"] += 1
         if not first_ranking:
             first_ranking = [{"phrase": r.phrase, "candidates": r.scores[:6], "why": r.why} for r in ranked]
         per_demo[name] = {"view": view, "cands": cands, "chosen": chosen, "ranked": ranked}
@@ -163,7 +171,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         if inst_name is None or inst_name in meshes:
             continue
         src = next((d for d, pd in per_demo.items() if pd["chosen"][j] is not None
-                    and (sam3 is not None or pd["chosen"][j].name == inst_name)), None)
+                    and (not named or pd["chosen"][j].name == inst_name)), None)
         pd = per_demo[src]
         cand = pd["chosen"][j]
         label = inst_name
@@ -184,9 +192,9 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     demos_out: dict[str, dict[str, Any]] = {}
     for name, pd in per_demo.items():
         view = pd["view"]
-        chosen = [c if (c is not None and (sam3 is not None or c.name == task_names[j])) else None
+        chosen = [c if (c is not None and (not named or c.name == task_names[j])) else None
                   for j, c in enumerate(pd["chosen"])]
-        if sam3 is None:  # the task's choice, located in this demo
+        if named:  # the task's choice, located in this demo
             by_name = {c.name: c for c in pd["cands"]}
             chosen = [by_name.get(n) if n else None for n in task_names]
         inst = [c.instance if c is not None else None for c in chosen]
@@ -207,8 +215,12 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         gk = np.unique(np.linspace(0, len(view.frames) - 1, min(GEO_FRAMES, len(view.frames))).round().astype(int))
         steps = view.frames[gk]
         crops, crop_masks, crop_ok = _target_crops(view, gk, a.m[steps], chosen)
+        oracle = None if named else [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None,
+                                                             bddl_goal_objects(f.bddl) if f.bddl else None)
+                                     for c in chosen]
         demos_out[name] = {
-            "m": a.m, "dyn": dyn, "summary": dict(a.summary(), chosen=[c.name if c else None for c in chosen]),
+            "m": a.m, "dyn": dyn, "summary": dict(a.summary(), chosen=[c.name if c else None for c in chosen],
+                                                  oracle_iou=oracle),
             "geo_steps": steps.astype(np.int32), "scene_frames": view.rgb[gk],
             "scene_depth": None if view.depth is None else view.depth[gk], "crops": crops, "crop_masks": crop_masks,
             "crop_ok": crop_ok,
@@ -221,7 +233,8 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     return {"path": str(f.path), "task": f.path.stem, "language": language, "phrases": phrases,
             "destinations": destinations, "entities": entities, "verbs": verbs, "ranking": first_ranking,
             "votes": [dict(v) for v in votes], "instances": task_names, "meshes": meshes, "demos": demos_out,
-            "goal_objects": goal, "env_args": {k: v for k, v in f.env_args.items() if k in ("suite", "task")},
+            "goal_objects": goal, "named": named,
+            "env_args": {k: v for k, v in f.env_args.items() if k in ("suite", "task")},
             "rrd": rrd}
 
 
@@ -254,24 +267,29 @@ def _target_crops(view: cand_mod.DemoView, gk: np.ndarray, m: np.ndarray, chosen
 
 
 def _worker(args: tuple) -> dict[str, Any]:
-    path, reconstruct, key_frames, max_demos, paths = args
+    path, reconstruct, key_frames, max_demos, paths, candidates = args
     teachers = None
     if paths and any(paths.get(k) for k in ("clip", "sam3", "parser")):
         from mindvla.teachers.registry import load_teachers
 
         teachers = load_teachers(clip=paths.get("clip"), sam3=paths.get("sam3"), parser=paths.get("parser"),
                                  device=paths.get("device", "cpu"))
-    return analyse_task(path, reconstruct, teachers, key_frames, max_demos)
+    return analyse_task(path, reconstruct, teachers, key_frames, max_demos, candidates=candidates)
 
 
 # ---------------------------------------------------------------------------- main process
 def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any = None, workers: int = 1,
                       reconstruct: str = "sim-mesh", teacher_paths: dict[str, Any] | None = None,
                       rrd: bool = True, key_frames: int = 32, max_demos: int | None = None,
-                      progress: bool | None = None) -> dict[str, Any]:
-    """Build (or resume) ``out_dir`` from every demo file under ``demos_dir``; returns the audit dict."""
+                      progress: bool | None = None, candidates: str = "recorded") -> dict[str, Any]:
+    """Build (or resume) ``out_dir`` from every demo file under ``demos_dir``; returns the audit dict.
+
+    ``candidates``: "recorded" (the simulator's instance segmentation and names, privileged) or "rgbd"
+    (class-agnostic objects from depth, calibration and the robot's own body mask: ``objects3d.py``)."""
     if reconstruct not in METHODS:
         raise BuildError(f"--reconstruct {reconstruct!r}: expected one of {', '.join(METHODS)}")
+    if candidates not in CANDIDATE_SOURCES:
+        raise BuildError(f"--candidates {candidates!r}: expected one of {', '.join(CANDIDATE_SOURCES)}")
     files = list_demo_files(demos_dir)
     paths = {k: v for k, v in (teacher_paths or {}).items() if v is not None}
     if teachers is None:
@@ -287,10 +305,13 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
             prev = json.loads(old.read_text())
         except json.JSONDecodeError as e:
             raise BuildError(f"{old}: not valid JSON ({e.msg}); remove it or use another --out") from None
-        if prev.get("teachers") != names or prev.get("reconstruct", reconstruct) != reconstruct:
-            raise BuildError(f"{old}: built with teachers {prev.get('teachers')} / {prev.get('reconstruct')}, "
-                             f"not {names} / {reconstruct}; use another --out")
+        if (prev.get("teachers") != names or prev.get("reconstruct", reconstruct) != reconstruct
+                or prev.get("candidates", "recorded") != candidates):
+            raise BuildError(f"{old}: built with teachers {prev.get('teachers')} / {prev.get('reconstruct')} / "
+                             f"{prev.get('candidates', 'recorded')} candidates, not {names} / {reconstruct} / "
+                             f"{candidates}; use another --out")
     writer = SupervisionWriter(out, names, tuple(), layers, extra={"reconstruct": reconstruct,
+                                                                   "candidates": candidates,
                                                                    "build_version": BUILD_VERSION})
     if old.exists():
         writer.index["latent_shape"] = json.loads(old.read_text()).get("latent_shape", [])
@@ -314,7 +335,7 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
             scenes = SceneModels()
             try:
                 for p in todo:
-                    res = analyse_task(str(p), reconstruct, teachers, key_frames, max_demos, scenes)
+                    res = analyse_task(str(p), reconstruct, teachers, key_frames, max_demos, scenes, candidates)
                     _finish(res, writer, teachers, recorder)
                     _write_audit(out, writer)
                     bar.update(1)
@@ -322,7 +343,7 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
                 scenes.close()
         else:
             with spawn_pool(workers) as pool:
-                jobs = [(str(p), reconstruct, key_frames, max_demos, paths) for p in todo]
+                jobs = [(str(p), reconstruct, key_frames, max_demos, paths, candidates) for p in todo]
                 for res in pool.map(_worker, jobs):
                     _finish(res, writer, teachers, recorder)
                     _write_audit(out, writer)
@@ -366,13 +387,13 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         demos_info[name] = dict(d["summary"], phase_ok=bool(ok))
         del demos_info[name]["stages"]
         demos_info[name]["stages"] = d["summary"]["stages"]
-    goal = res["goal_objects"]
+    goal = res["goal_objects"] if res.get("named", True) else None  # unnamed candidates: the oracle audits them
     chosen = [n for n in res["instances"] if n]
     audit = {
         "language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
         "verbs": res["verbs"], "entities": res["entities"],
         "ranking": res["ranking"], "votes": res["votes"], "instances": res["instances"],
-        "goal_objects": goal,
+        "goal_objects": res["goal_objects"],
         # every chosen instance is one of the goal's objects (a goal may hold more: "Turnon flat_stove_1"
         # in "put both moka pots on the stove"); goal_missing lists those that no target chose
         "goal_match": None if goal is None else bool(chosen) and set(chosen) <= set(goal),
@@ -380,6 +401,12 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         "phase_ok": sum(v["phase_ok"] for v in demos_info.values()), "demos": len(demos_info),
         "phase_failures": {d: v["reasons"] for d, v in demos_info.items() if not v["phase_ok"]},
     }
+    checks = [x for v in demos_info.values() for x in (v.get("oracle_iou") or []) if x is not None]
+    if checks:  # demonstration-only candidates, audited against the simulator's instance masks
+        audit["oracle_iou_median"] = float(np.median([x[0] for x in checks]))
+        audit["oracle_coverage_median"] = float(np.median([x[1] for x in checks]))
+        audit["oracle_targets_ok"] = sum(x[0] >= oracle_mod.IOU_OK for x in checks)
+        audit["oracle_targets"] = len(checks)
     info = {"language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
             "targets": [t for t in targets if t],
             "target_slots": targets, "demos": demos_info, "audit": audit, **res["env_args"]}
@@ -393,10 +420,13 @@ def reconstruction_label(method: str | None) -> str | None:
     return "sim-mesh (the simulator's own geoms, privileged)" if method == "sim-mesh" else method
 
 
-def candidates_label(teachers: dict[str, str]) -> str:
-    """Where the candidate instances came from: SAM 3, or the simulator's segmentation and names."""
-    return ("SAM 3 text-prompted masks" if "sam3" in teachers else
-            "the simulator's instance segmentation and object names (privileged)")
+def candidates_label(teachers: dict[str, str], source: str = "recorded") -> str:
+    """Where the candidate instances came from: SAM 3, RGB-D, or the simulator's segmentation and names."""
+    if "sam3" in teachers:
+        return "SAM 3 text-prompted masks"
+    if source == "rgbd":
+        return "class-agnostic RGB-D objects (depth, calibration, the robot's own body; no simulator labels)"
+    return "the simulator's instance segmentation and object names (privileged)"
 
 
 def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
@@ -408,7 +438,9 @@ def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
                "demos": sum(a.get("demos", 0) for a in rows.values()),
                "phase_ok": sum(a.get("phase_ok", 0) for a in rows.values()),
                "teachers": writer.index["teachers"], "reconstruct": writer.index.get("reconstruct"),
-               "candidates": candidates_label(writer.index["teachers"])}
+               "candidates": candidates_label(writer.index["teachers"], writer.index.get("candidates", "recorded")),
+               "oracle_targets": sum(a.get("oracle_targets", 0) for a in rows.values()),
+               "oracle_targets_ok": sum(a.get("oracle_targets_ok", 0) for a in rows.values())}
     audit = {"summary": summary, "tasks": rows}
     atomic_write_json(out / "audit.json", audit)
     atomic_write_text(out / "audit.md", audit_markdown(audit))
@@ -423,12 +455,18 @@ def audit_markdown(audit: dict[str, Any]) -> str:
              f"- phase consistency: {s['phase_ok']}/{s['demos']} demos",
              f"- teachers: {teacher_labels(s['teachers'])}",
              f"- candidates: {s.get('candidates', 'unknown')}; "
-             f"reconstruction: {reconstruction_label(s['reconstruct'])}", "",
-             "| task | phrases | instances | goal objects | match | phase ok |", "|---|---|---|---|---|---|"]
+             f"reconstruction: {reconstruction_label(s['reconstruct'])}"]
+    if s.get("oracle_targets"):
+        lines.append(f"- oracle (the simulator's instance masks, read only here): targets chosen correctly "
+                     f"(IoU >= {oracle_mod.IOU_OK}) {s['oracle_targets_ok']}/{s['oracle_targets']} demo targets")
+    lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU | phase ok |",
+              "|---|---|---|---|---|---|---|"]
     for t, a in audit["tasks"].items():
+        iou = (f"{a['oracle_iou_median']:.2f}, coverage {a['oracle_coverage_median']:.2f} "
+               f"({a['oracle_targets_ok']}/{a['oracle_targets']})") if "oracle_iou_median" in a else "-"
         lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "
                      f"| {', '.join(a.get('goal_objects') or []) or '-'} | "
-                     f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | "
+                     f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | {iou} | "
                      f"{a.get('phase_ok', 0)}/{a.get('demos', 0)} |")
     lines.append("")
     for t, a in audit["tasks"].items():

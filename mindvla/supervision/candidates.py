@@ -5,6 +5,9 @@ Backends:
 * ``recorded`` (default): the instance segmentation the demo recorded (``obs/agentview_seg``) and the
   instance names of its ``env_args`` (``instance_names``: id → name). Every visible instance that is not
   robot, table, arena or background is a candidate, with segmentation confidence 1.
+* ``rgbd``: class-agnostic objects on the table from depth, the camera calibration and the robot's own body
+  mask (``objects3d.py``); reads no simulator instance id, name, pose or mesh (``load_demo_view(...,
+  privileged=False)`` does not even load them).
 * ``sam3``: SAM 3 (``teachers.sam3.segment``) on key frames with a low threshold (0.1), prompted with the
   phrase and its generic category prompt; masks are linked across key frames by IoU. Official LIBERO files
   (no depth, no segmentation) need this backend.
@@ -54,6 +57,7 @@ class DemoView:
     T_world: np.ndarray | None  # [4, 4] world -> camera (OpenCV)
     instance_names: dict[int, str]
     rgb_all: Any = None  # full-rate frames [T, H, W, 3] (upright) for tracking
+    robot: np.ndarray | None = None  # [F, H, W] bool the robot's own body (obs/agentview_robot_mask)
 
     @property
     def hw(self) -> tuple[int, int]:
@@ -109,8 +113,12 @@ def key_frame_indices(T: int, n: int = KEY_FRAMES) -> np.ndarray:
     return np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))
 
 
-def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: int = KEY_FRAMES) -> DemoView:
-    """Read one demo's key frames and signals; a missing key raises one line naming file and key."""
+def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: int = KEY_FRAMES,
+                   privileged: bool = True) -> DemoView:
+    """Read one demo's key frames and signals; a missing key raises one line naming file and key.
+
+    ``privileged=False``: leave out what only the simulator knows (instance segmentation, object poses,
+    instance names)."""
     g = f.data[name]
     T = f.length(name)
     if "obs" not in g:
@@ -124,19 +132,21 @@ def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: in
     idx = key_frame_indices(T, key_frames)
     rgb = f.frames(name, "agentview_rgb", idx)
     depth = f.frames(name, "agentview_depth", idx).astype(np.float32) if "agentview_depth" in obs else None
-    seg = f.frames(name, "agentview_seg", idx).astype(np.int32) if "agentview_seg" in obs else None
+    seg = f.frames(name, "agentview_seg", idx).astype(np.int32) if privileged and "agentview_seg" in obs else None
+    robot = f.frames(name, "agentview_robot_mask", idx) > 0 if "agentview_robot_mask" in obs else None
     ee = np.asarray(obs["ee_states"], np.float64)[:, :3] if "ee_states" in obs else None
     actions = np.asarray(f.require(name, "actions"))
     closed = actions[:, -1] > CLOSED_ABOVE
-    poses = {k: np.asarray(v) for k, v in g["object_poses"].items()} if "object_poses" in g else {}
+    poses = ({k: np.asarray(v) for k, v in g["object_poses"].items()} if privileged and "object_poses" in g
+             else {})
     env_args = f.env_args
     K, Tw = camera_from_env_args(env_args)
     if K is None and "camera_K" in obs:
         K = np.asarray(obs["camera_K"][0], float)
     if Tw is None and "camera_T_world" in obs:
         Tw = np.asarray(obs["camera_T_world"][0], float)
-    names = instance_names_from_env_args(env_args)
-    if not names and "instance_names" in f.data.attrs:
+    names = instance_names_from_env_args(env_args) if privileged else {}
+    if privileged and not names and "instance_names" in f.data.attrs:
         try:
             names = {int(k): v for k, v in json.loads(f.attrs["instance_names"]).items()}
         except (json.JSONDecodeError, TypeError, ValueError):
@@ -144,7 +154,7 @@ def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: in
     if seg is not None and not names and need_seg:
         raise DemoFileError(f"{f.path}: data.env_args has no 'instance_names' (needed to name segmentation ids)")
     return DemoView(f.path, name, T, idx, rgb, depth, seg, ee, closed, poses, K, Tw, names,
-                    rgb_all=f.frames(name, "agentview_rgb"))
+                    rgb_all=f.frames(name, "agentview_rgb"), robot=robot)
 
 
 # ---------------------------------------------------------------------------- candidates
@@ -190,6 +200,33 @@ def recorded_candidates(view: DemoView) -> list[Candidate]:
     parts = pose_owners(view, {c.instance: c.name for c in out})
     for c in out:
         locate(view, c, parts.get(c.instance, []))
+    return out
+
+
+def rgbd_candidates(view: DemoView) -> list[Candidate]:
+    """Class-agnostic objects on the table (``objects3d.track_objects``), located by depth."""
+    from mindvla.supervision import objects3d
+
+    where = f"{view.path}: data/{view.name}"
+    if view.depth is None:
+        raise DemoFileError(f"{where}/obs has no 'agentview_depth' (record demos with --with-depth-seg)")
+    if view.K is None or view.T_world is None:
+        raise DemoFileError(f"{where}: no camera calibration (env_args camera_K / camera_T_world)")
+    if view.robot is None:
+        raise DemoFileError(f"{where}/obs has no 'agentview_robot_mask' (record demos with --with-depth-seg)")
+    try:
+        tracks, _ = objects3d.track_objects(view.depth, view.robot, view.K, view.T_world)
+    except ValueError as e:
+        raise DemoFileError(f"{where}: {e}") from None
+    out = []
+    for j, masks in enumerate(tracks):
+        seen = masks.reshape(len(masks), -1).sum(1) >= MIN_PIXELS
+        if not seen.any():
+            continue
+        c = Candidate(j, f"object#{j}", masks, float(seen.mean()), "rgbd")
+        locate(view, c)  # the end effector's distance to the nearest point, per key frame
+        c.position, c.valid = objects3d.track_positions(view.depth, masks, view.K, view.T_world)
+        out.append(c)
     return out
 
 

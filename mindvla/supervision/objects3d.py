@@ -1,0 +1,189 @@
+"""Class-agnostic objects from RGB-D: what stands on the table, found without the simulator's labels.
+
+Inputs are what a robot has: the agentview's depth per key frame, the camera's calibration (K, world ->
+camera) and the robot's own body mask (its kinematic model at its joint state, ``obs/agentview_robot_mask``).
+No instance id, object name, pose or mesh of the simulator is read. Per demo:
+
+1. **Table plane**: RANSAC (scikit-learn) of height z on (x, y) over the first key frame's world points, robot
+   excluded; the plane with the most inliers within ``PLANE_TOL`` is the table.
+2. **Objects**: per key frame, the points between ``MIN_HEIGHT`` and ``MAX_HEIGHT`` above the plane, over the
+   table's extent, robot excluded, clustered by DBSCAN in 3-D (``EPS`` metres); clusters of fewer than
+   ``MIN_POINTS`` pixels are dropped.
+3. **Tracks**: clusters of consecutive key frames are linked by the Hungarian assignment (SciPy) on
+   ``1 - IoU`` of their masks plus their centroid distance in units of ``LINK_M``; a cluster no track takes
+   starts a new one. A track is a candidate: its masks per key frame (empty where it was not seen), named
+   ``object#<j>``; its segmentation score is the share of key frames it was seen in.
+
+4. **Positions that occlusion does not move**: a track's position in key frame k is its reference centroid
+   (the frame where it shows most pixels, among the first quarter) plus the mean offset of the 20% of its
+   points farthest from their nearest reference points. The arm hiding half a plate takes points away and
+   leaves the position where it was; a bowl lifted 10 cm moves every point away from the reference cloud;
+   an opened drawer moves the points of its front, not those of its cabinet.
+
+Interaction cues (the object that moves with the closed gripper) are ranked by ``rank.motion_scores`` from
+these positions, as for every other candidate source.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PLANE_TOL = 0.01  # m: RANSAC inlier distance to the table plane
+MIN_HEIGHT = 0.008  # m above the plane: lower points are the table itself
+MAX_HEIGHT = 0.45  # m above the plane: higher points are not on the table (walls, the robot's base)
+EPS = 0.03  # m: DBSCAN neighbourhood (about two 64² agentview pixels at a metre)
+MIN_POINTS = 4  # pixels a cluster needs in a key frame
+LINK_M = 0.05  # m: centroid distance that costs as much as no mask overlap when linking tracks
+MAX_LINK_COST = 1.5  # links costing more start a new track
+MOVING_SHARE = 0.2  # a track's motion is the mean offset of its points that moved most (this share)
+
+
+@dataclass
+class Plane:
+    """z = a x + b y + c in world coordinates (metres) and the table's (x, y) extent."""
+
+    a: float
+    b: float
+    c: float
+    lo: np.ndarray  # [2] min (x, y) of the inliers
+    hi: np.ndarray  # [2] max (x, y)
+    inliers: int
+
+    def height(self, pts: np.ndarray) -> np.ndarray:
+        """Height of points [N, 3] above the plane (m, along z)."""
+        return pts[:, 2] - (self.a * pts[:, 0] + self.b * pts[:, 1] + self.c)
+
+    def over_table(self, pts: np.ndarray, margin: float = 0.02) -> np.ndarray:
+        return np.all((pts[:, :2] >= self.lo - margin) & (pts[:, :2] <= self.hi + margin), axis=1)
+
+
+def back_project(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray) -> np.ndarray:
+    """[H, W] z-depth -> [H, W, 3] world points (NaN where depth is 0)."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W]
+    z = depth.astype(np.float64)
+    cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
+    R, t = T_world[:3, :3], T_world[:3, 3]
+    pts = (cam - t) @ R  # R^T (p - t)
+    pts[z <= 0] = np.nan
+    return pts
+
+
+def fit_table(points: np.ndarray, seed: int = 0) -> Plane:
+    """RANSAC plane z = f(x, y) over world points [N, 3] (finite)."""
+    from sklearn.linear_model import LinearRegression, RANSACRegressor
+
+    pts = points[np.isfinite(points).all(1)]
+    if len(pts) < 10:
+        raise ValueError("too few depth points to fit the table plane")
+    r = RANSACRegressor(LinearRegression(), residual_threshold=PLANE_TOL, random_state=seed, max_trials=200)
+    r.fit(pts[:, :2], pts[:, 2])
+    inl = r.inlier_mask_
+    (a, b), c = r.estimator_.coef_, float(r.estimator_.intercept_)
+    return Plane(float(a), float(b), c, pts[inl, :2].min(0), pts[inl, :2].max(0), int(inl.sum()))
+
+
+def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane) -> list[np.ndarray]:
+    """Pixel masks [H, W] bool of the objects standing on the table in one frame."""
+    from sklearn.cluster import DBSCAN
+
+    H, W = robot.shape
+    flat = points.reshape(-1, 3)
+    ok = np.isfinite(flat).all(1) & ~robot.reshape(-1)
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return []
+    p = flat[idx]
+    h = plane.height(p)
+    keep = (h > MIN_HEIGHT) & (h < MAX_HEIGHT) & plane.over_table(p)
+    idx, p = idx[keep], p[keep]
+    if len(idx) < MIN_POINTS:
+        return []
+    labels = DBSCAN(eps=EPS, min_samples=2).fit_predict(p)
+    out = []
+    for lab in np.unique(labels[labels >= 0]):
+        sel = idx[labels == lab]
+        if len(sel) >= MIN_POINTS:
+            m = np.zeros(H * W, bool)
+            m[sel] = True
+            out.append(m.reshape(H, W))
+    return out
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    u = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / u) if u else 0.0
+
+
+def _centroid(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    return np.nanmedian(points[mask], axis=0)
+
+
+def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: np.ndarray
+                  ) -> tuple[list[np.ndarray], Plane]:
+    """Object tracks over key frames: a list of [F, H, W] bool masks (see the module docstring)."""
+    from scipy.optimize import linear_sum_assignment
+
+    F, H, W = depth.shape
+    points = [back_project(depth[k], K, T_world) for k in range(F)]
+    first = points[0].reshape(-1, 3)[~robot[0].reshape(-1)]
+    plane = fit_table(first)
+    tracks: list[dict] = []  # {"masks": {k: mask}, "last": mask, "centroid": xyz}
+    for k in range(F):
+        clusters = frame_clusters(points[k], robot[k], plane)
+        cents = [_centroid(points[k], m) for m in clusters]
+        alive = [t for t in tracks if k - t["seen"] <= 3]
+        taken = set()
+        if alive and clusters:
+            cost = np.array([[1.0 - _iou(t["last"], m) + np.linalg.norm(t["centroid"] - c) / LINK_M
+                              for m, c in zip(clusters, cents)] for t in alive])
+            rows, cols = linear_sum_assignment(cost)
+            for r, c in zip(rows, cols):
+                if cost[r, c] <= MAX_LINK_COST:
+                    t = alive[r]
+                    t["masks"][k], t["last"], t["centroid"], t["seen"] = clusters[c], clusters[c], cents[c], k
+                    taken.add(c)
+        for c, (m, cen) in enumerate(zip(clusters, cents)):
+            if c not in taken:
+                tracks.append({"masks": {k: m}, "last": m, "centroid": cen, "seen": k})
+    out = []
+    for t in tracks:
+        masks = np.zeros((F, H, W), bool)
+        for k, m in t["masks"].items():
+            masks[k] = m
+        out.append(masks)
+    return out, plane
+
+
+def track_positions(depth: np.ndarray, masks: np.ndarray, K: np.ndarray, T_world: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """([F, 3] position, [F] valid) of one track (see the module docstring, step 4)."""
+    from scipy.spatial import cKDTree
+
+    F = len(masks)
+    area = masks.reshape(F, -1).sum(1)
+    early = max(1, F // 4)
+    seen = np.flatnonzero(area >= MIN_POINTS)
+    pos, valid = np.zeros((F, 3)), np.zeros(F, bool)
+    if len(seen) == 0:
+        return pos, valid
+    first = seen[seen < seen[0] + early]
+    ref_k = int(first[np.argmax(area[first])])
+    ref = back_project(depth[ref_k], K, T_world)[masks[ref_k]]
+    ref = ref[np.isfinite(ref).all(1)]
+    if len(ref) == 0:
+        return pos, valid
+    tree, centre = cKDTree(ref), np.median(ref, 0)
+    for k in seen:
+        p = back_project(depth[k], K, T_world)[masks[k]]
+        p = p[np.isfinite(p).all(1)]
+        if len(p) == 0:
+            continue
+        _, nn = tree.query(p)
+        off = p - ref[nn]
+        mag = np.linalg.norm(off, axis=1)
+        moving = mag >= np.quantile(mag, 1.0 - MOVING_SHARE)  # a drawer front moves, its cabinet does not
+        pos[k], valid[k] = centre + off[moving].mean(0), True
+    return pos, valid

@@ -1,0 +1,72 @@
+"""Class-agnostic RGB-D objects: table plane, clusters above it, tracks, occlusion-robust positions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sklearn")
+
+from mindvla.supervision import objects3d as O  # noqa: E402
+
+H = W = 64
+K = np.array([[64.0, 0, 32], [0, 64.0, 32], [0, 0, 1]])
+T_WORLD = np.eye(4)  # world -> camera: a camera 1 m above the table looking straight down (OpenCV axes)
+T_WORLD[:3, :3] = np.diag([1.0, -1.0, -1.0])
+T_WORLD[:3, 3] = -T_WORLD[:3, :3] @ np.array([0.0, 0.0, 1.0])
+
+
+def _pix(x: float, y: float) -> tuple[int, int]:
+    """Pixel (row, col) of world (x, y) on the table."""
+    return int(round(-y * 64 + 32 - 0.5)), int(round(x * 64 + 32 - 0.5))
+
+
+def _scene(F: int = 6, shift: float = 0.12) -> tuple[np.ndarray, np.ndarray]:
+    """Depth [F, H, W] of a table (z = 0) with a static box and a box that slides by ``shift`` m in x, and the
+    robot's mask [F, H, W]: an arm above the table that covers half the static box from frame 3 on."""
+    depth = np.ones((F, H, W), np.float32)
+    robot = np.zeros((F, H, W), bool)
+    for k in range(F):
+        r, c = _pix(-0.2, 0.1)  # static box, 8 x 8 px, 6 cm tall
+        depth[k, r:r + 8, c:c + 8] = 0.94
+        x = 0.1 + shift * k / (F - 1)  # moving box, 6 x 6 px, 5 cm tall
+        r, c = _pix(x, -0.15)
+        depth[k, r:r + 6, c:c + 6] = 0.95
+        if k >= 3:  # the arm hides the static box's left half
+            r, c = _pix(-0.2, 0.1)
+            robot[k, r - 2:r + 10, c - 2:c + 4] = True
+            depth[k, r - 2:r + 10, c - 2:c + 4] = 0.6
+    return depth, robot
+
+
+def test_back_projection_and_table_plane():
+    depth, robot = _scene()
+    pts = O.back_project(depth[0], K, T_WORLD)
+    assert np.isfinite(pts).all()
+    assert abs(np.median(pts[..., 2])) < 1e-6  # the table at z = 0
+    plane = O.fit_table(pts.reshape(-1, 3))
+    assert abs(plane.c) < 1e-3 and abs(plane.a) < 1e-3 and abs(plane.b) < 1e-3
+    assert plane.inliers > 0.9 * H * W
+
+
+def test_tracks_find_the_two_boxes_and_not_the_robot():
+    depth, robot = _scene()
+    tracks, _ = O.track_objects(depth, robot, K, T_WORLD)
+    seen = [t for t in tracks if t.reshape(len(t), -1).sum(1).min() >= O.MIN_POINTS]
+    assert len(seen) == 2  # each box followed through every frame; the arm is no object
+    for t in tracks:
+        assert not (t & robot).any()
+
+
+def test_positions_follow_motion_not_occlusion():
+    depth, robot = _scene(shift=0.12)
+    tracks, _ = O.track_objects(depth, robot, K, T_WORLD)
+    travel = []
+    for masks in tracks:
+        pos, ok = O.track_positions(depth, masks, K, T_WORLD)
+        if ok.all():
+            travel.append(float(np.linalg.norm(pos[ok] - pos[ok][0], axis=1).max()))
+    assert len(travel) == 2
+    slow, fast = sorted(travel)
+    assert slow < 0.01  # half hidden by the arm, it did not move
+    assert 0.08 < fast < 0.16  # slid 12 cm
