@@ -189,6 +189,11 @@ def test_missing_key_and_sim_mesh_errors_are_one_line(tmp_path: Path) -> None:
     render_fixture(demos2 / "nosuite.hdf5", size=32)
     with pytest.raises(UserError, match="nosuite.hdf5.*suite"):
         build_supervision(demos2, tmp_path / "sup2", reconstruct="sim-mesh", progress=False, rrd=False)
+    r = subprocess.run([sys.executable, "-m", "mindvla_cli", "supervise", "build", "--demos", str(demos2),
+                        "--out", str(tmp_path / "sup3"), "--no-rrd", "--candidates", "rgbd",
+                        "--reconstruct", "rgbd-fusion"], capture_output=True, text=True)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1  # demonstration-only: the robot's body mask is needed
+    assert "nosuite.hdf5" in r.stderr and "agentview_robot_mask" in r.stderr
 
 
 @pytest.mark.sim
