@@ -36,6 +36,7 @@ ROBOT_ROOTS = ("base",)
 MIN_PIXELS = 3  # an instance must cover this many pixels in some key frame
 KEY_FRAMES = 32  # frames analysed per demo
 CLOSED_ABOVE = 0.5  # commanded gripper action above this = closed (LIBERO: +1 close; metaworld: effort, noisy)
+CONTACT_M = 0.05  # end effector this close (m) to a candidate's nearest point counts as contact
 
 
 # ---------------------------------------------------------------------------- demo view
@@ -349,8 +350,26 @@ def locate(view: DemoView, c: Candidate, parts: list[str] | None = None) -> None
         c.ee_dist = d
 
 
+def contact_scores(view: DemoView, cands: list[Candidate]) -> np.ndarray:
+    """Share of the closed-gripper key frames in which the end effector is within ``CONTACT_M`` of the
+    candidate's nearest visible point: what the gripper held, also when it moved little (a drawer front
+    on its cabinet) while something it bumped moved more."""
+    closed = view.closed[view.frames]
+    if view.ee is None or not closed.any():
+        return np.zeros(len(cands))
+    return np.array([float(((c.ee_dist < CONTACT_M) & closed).sum() / closed.sum()) if c.ee_dist is not None
+                     else 0.0 for c in cands])
+
+
 def candidate_motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
-    """Motion cue per candidate in [0, 1] (``rank.motion_scores`` on the key frames)."""
+    """Interaction cue per candidate in [0, 1]: ``rank.motion_scores`` on the key frames; for RGB-D objects
+    (no name to match) the mean of that and ``contact_scores``."""
+    if cands and all(c.source == "rgbd" for c in cands):
+        return 0.5 * _motion(view, cands) + 0.5 * contact_scores(view, cands)
+    return _motion(view, cands)
+
+
+def _motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
 
     if not cands:
         return np.zeros(0)
