@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 
 from mindvla.formats.hdf5 import DemoFile, DemoFileError
+from mindvla.supervision import objects3d
+from mindvla.supervision.objects3d import back_project, mask_iou
 from mindvla.supervision.rank import motion_scores
 
 NON_OBJECT = ("panda", "gripper", "robot", "mount", "arena", "background", "table", "floor", "wall", "world",
@@ -68,16 +70,8 @@ class DemoView:
         """World points [N, 3] of mask pixels in key frame k (None without depth/camera)."""
         if self.depth is None or self.K is None or self.T_world is None:
             return None
-        ys, xs = np.nonzero(mask)
-        z = self.depth[k][ys, xs]
-        ok = z > 0
-        xs, ys, z = xs[ok], ys[ok], z[ok]
-        if len(z) == 0:
-            return np.zeros((0, 3))
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        cam = np.stack([(xs + 0.5 - cx) / fx * z, (ys + 0.5 - cy) / fy * z, z], -1)
-        R, t = self.T_world[:3, :3], self.T_world[:3, 3]
-        return (cam - t) @ R  # R^T (p - t)
+        pts = back_project(self.depth[k], self.K, self.T_world)[mask]
+        return pts[np.isfinite(pts).all(1)]
 
 
 def _find(d: dict, *keys: str) -> Any:
@@ -206,8 +200,6 @@ def recorded_candidates(view: DemoView) -> list[Candidate]:
 
 def rgbd_candidates(view: DemoView) -> list[Candidate]:
     """Class-agnostic objects on the table (``objects3d.track_objects``), located by depth."""
-    from mindvla.supervision import objects3d
-
     where = f"{view.path}: data/{view.name}"
     if view.depth is None:
         raise DemoFileError(f"{where}/obs has no 'agentview_depth' (record demos with --with-depth-seg)")
@@ -267,11 +259,6 @@ def pose_owners(view: DemoView, names: dict[int, str]) -> dict[int, list[str]]:
     return owners
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    u = (a | b).sum()
-    return float((a & b).sum() / u) if u else 0.0
-
-
 def sam3_candidates(view: DemoView, sam3: Any, phrase: str, threshold: float = 0.1,
                     n_key: int = 8, start_id: int = 1000) -> list[Candidate]:
     """SAM 3 masks for ``phrase`` (the segmenter adds its generic category prompt) on ``n_key`` key frames,
@@ -284,8 +271,8 @@ def sam3_candidates(view: DemoView, sam3: Any, phrase: str, threshold: float = 0
         dets = sam3.segment(view.rgb[k], prompts, threshold)
         for mask, score, prompt in dets:
             mask = np.asarray(mask, bool)
-            best = max(tracks, key=lambda t: _iou(t["last"], mask), default=None)
-            if best is not None and _iou(best["last"], mask) > 0.3 and k not in best["masks"]:
+            best = max(tracks, key=lambda t: mask_iou(t["last"], mask), default=None)
+            if best is not None and mask_iou(best["last"], mask) > 0.3 and k not in best["masks"]:
                 best["masks"][k], best["last"] = mask, mask
                 best["scores"].append(float(score))
             else:

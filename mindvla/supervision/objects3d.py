@@ -112,7 +112,8 @@ def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane) -> list[
     return out
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks (0 when both are empty)."""
     u = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / u) if u else 0.0
 
@@ -137,7 +138,7 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
         alive = [t for t in tracks if k - t["seen"] <= 3]
         taken = set()
         if alive and clusters:
-            cost = np.array([[1.0 - _iou(t["last"], m) + np.linalg.norm(t["centroid"] - c) / LINK_M
+            cost = np.array([[1.0 - mask_iou(t["last"], m) + np.linalg.norm(t["centroid"] - c) / LINK_M
                               for m, c in zip(clusters, cents)] for t in alive])
             rows, cols = linear_sum_assignment(cost)
             for r, c in zip(rows, cols):

@@ -13,6 +13,7 @@ import numpy as np
 
 from mindvla.formats.hdf5 import DemoFile
 from mindvla.supervision.candidates import MIN_PIXELS, instance_names_from_env_args
+from mindvla.supervision.objects3d import mask_iou
 
 IOU_OK = 0.5
 
@@ -34,6 +35,6 @@ def target_iou(f: DemoFile, demo: str, frames: np.ndarray, masks: np.ndarray | N
         shown = [k for k in range(len(frames)) if gt[k].sum() >= MIN_PIXELS]
         both = [k for k in shown if masks[k].sum() >= MIN_PIXELS]
         if both:
-            iou = float(np.median([(masks[k] & gt[k]).sum() / max((masks[k] | gt[k]).sum(), 1) for k in both]))
+            iou = float(np.median([mask_iou(masks[k], gt[k]) for k in both]))
             best = max(best, (iou, len(both) / len(shown)))
     return best
