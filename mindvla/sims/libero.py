@@ -239,10 +239,13 @@ class LiberoEnv(SimEnv):
 
     def _setup_render(self) -> None:
         """Instance lookup tables and the camera renderer for the current compiled model."""
-        self.__dict__.pop("_robot_geoms", None)
         import mujoco
 
         mj_model = self.sim.model._model
+        body_names = [mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_BODY, int(b)) or ""
+                      for b in mj_model.geom_bodyid]
+        self._robot_geoms = np.array([g for g, n in enumerate(body_names)
+                                      if n.startswith(("robot0_", "gripper0_", "mount0_"))], int)
         geom_inst = dict(self.env.model.geom_ids_to_instances)
         for g in range(mj_model.ngeom):  # arena geoms: the table by its body, floor and walls as "arena"
             if g not in geom_inst:
@@ -270,8 +273,6 @@ class LiberoEnv(SimEnv):
             from mindvla.sims import occlusion as occ
 
             self._occluder = occ.Occluder.find(mj_model)
-            body_names = [mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_BODY, int(b)) or ""
-                          for b in mj_model.geom_bodyid]
             self._arm_geoms = np.array([g for g, n in enumerate(body_names)
                                         if n.startswith(("robot0_", "gripper0_"))], int)
             root = int(mj_model.body_rootid[self.env.obj_body_id[self.occlusion_target]])
@@ -388,8 +389,9 @@ class LiberoEnv(SimEnv):
             obs["eye_in_hand_rgb"] = self._renderer.rgb(data, "robot0_eye_in_hand")
         if self.depth_seg:
             obs["agentview_depth"] = self._renderer.depth(data, "agentview")
-            obs["agentview_seg"] = self.segmentation("agentview")
-            obs["agentview_robot_mask"] = self.robot_mask("agentview").astype(np.uint8)
+            geoms = self._renderer.geom_ids(data, "agentview")  # one segmentation pass for both masks
+            obs["agentview_seg"] = self._instances(geoms)
+            obs["agentview_robot_mask"] = np.isin(geoms, self._robot_geoms).astype(np.uint8)
             obs["object_poses"] = self.object_poses()
             obs["camera_K"] = self._renderer.K("agentview")
             obs["camera_T_world"] = self._renderer.T_world(data, "agentview")
@@ -400,21 +402,17 @@ class LiberoEnv(SimEnv):
         from its kinematic model and calibration; the one mask the demonstration-only supervision may read."""
         if self._renderer is None:
             raise SimError("robot_mask needs LiberoEnv(..., depth_seg=True) or cameras=True")
-        if not hasattr(self, "_robot_geoms"):
-            import mujoco
-
-            m = self.sim.model._model
-            bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(b)) or "" for b in m.geom_bodyid]
-            self._robot_geoms = np.array([g for g, n in enumerate(bodies)
-                                          if n.startswith(("robot0_", "gripper0_", "mount0_"))], int)
         return np.isin(self._renderer.geom_ids(self.sim.data._data, camera), self._robot_geoms)
 
     def segmentation(self, camera: str = "agentview") -> np.ndarray:
         """[H, W] int32 instance ids (see ``instance_names``) of ``camera``, upright."""
         if self._renderer is None:
             raise SimError("segmentation needs LiberoEnv(..., depth_seg=True) or cameras=True")
-        g = self._renderer.geom_ids(self.sim.data._data, camera)
-        return self._geom_lut[np.where(g >= 0, g, len(self._geom_lut) - 1)]
+        return self._instances(self._renderer.geom_ids(self.sim.data._data, camera))
+
+    def _instances(self, geoms: np.ndarray) -> np.ndarray:
+        """Geom ids per pixel (-1: none) -> instance ids."""
+        return self._geom_lut[np.where(geoms >= 0, geoms, len(self._geom_lut) - 1)]
 
     def close(self) -> None:
         if self._renderer is not None:
