@@ -139,6 +139,7 @@ def analyse_task(path: str, reconstruct: str = "sim-mesh", teachers: Any = None,
 def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, key_frames: int,
              max_demos: int | None, scenes: SceneModels, candidates: str = "recorded") -> dict[str, Any]:
     named = sam3 is None and candidates == "recorded"  # candidates carry the simulator's stable names
+    goal = bddl_goal_objects(f.bddl) if f.bddl else None
     language = f.language
     phrases, entities, verbs, destinations = _parse_task(language, parser)
     demos = f.demo_names()[:max_demos] if max_demos else f.demo_names()
@@ -215,8 +216,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         gk = np.unique(np.linspace(0, len(view.frames) - 1, min(GEO_FRAMES, len(view.frames))).round().astype(int))
         steps = view.frames[gk]
         crops, crop_masks, crop_ok = _target_crops(view, gk, a.m[steps], chosen)
-        oracle = None if named else [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None,
-                                                             bddl_goal_objects(f.bddl) if f.bddl else None)
+        oracle = None if named else [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None, goal)
                                      for c in chosen]
         demos_out[name] = {
             "m": a.m, "dyn": dyn, "summary": dict(a.summary(), chosen=[c.name if c else None for c in chosen],
@@ -228,8 +228,6 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     first = per_demo[demos[0]]
     rrd = {"frames": first["view"].rgb, "seg": first["view"].seg,
            "instance_names": first["view"].instance_names}
-    bddl = f.bddl
-    goal = bddl_goal_objects(bddl) if bddl else None
     return {"path": str(f.path), "task": f.path.stem, "language": language, "phrases": phrases,
             "destinations": destinations, "entities": entities, "verbs": verbs, "ranking": first_ranking,
             "votes": [dict(v) for v in votes], "instances": task_names, "meshes": meshes, "demos": demos_out,
