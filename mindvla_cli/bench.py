@@ -25,16 +25,23 @@ BENCHMARKS = {
 }
 
 
+# the names of mindvla.experiments.bench.SCALES (kept here so that --help does not import torch; a test compares)
+SCALE_NAMES = ["quick", "libero-goal", "paper"]
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("benchmark", nargs="?", choices=sorted(BENCHMARKS), help="a performance benchmark to run "
                    "(its own --help lists its options); omit it to run --scale")
     p.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-    p.add_argument("--scale", choices=["quick", "paper"], help="run the whole chain at this scale")
+    p.add_argument("--scale", choices=SCALE_NAMES, help="run the whole chain at this scale")
     p.add_argument("--out", default=None, help="results folder (default results/<scale>)")
     p.add_argument("--work", default=None, help="folder for demos, supervision and runs (default <out>/work)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seeds", help="quick scale: comma-separated seeds (default: --seed), each into "
-                   "<out>/seed<k>, then <out>/seeds.md over every seed there (rates, mean, pooled paired test)")
+    p.add_argument("--seeds", help="comma-separated seeds: quick, each into <out>/seed<k>, then <out>/seeds.md "
+                   "over every seed there (rates, mean, pooled paired test); libero-goal, the training seeds "
+                   "--only main runs (default: the first of the scale's)")
+    p.add_argument("--only", help="libero-goal: comma-separated stages to run (demos, supervision, main, grid, "
+                   "occlusion, probe; default demos,supervision,main); the tables are rewritten after any")
     p.add_argument("--demos-root", default=None, help="paper scale: folder with <suite>/*.hdf5 demos")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override applied to every training run")
@@ -47,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         mod = importlib.import_module(BENCHMARKS[args.benchmark])
         return int(mod.main(args.args) or 0)
     if not args.scale:
-        raise UsageError("give --scale quick|paper or a benchmark name (" + ", ".join(sorted(BENCHMARKS)) + ")")
+        raise UsageError(f"give --scale {'|'.join(SCALE_NAMES)} or a benchmark name ({', '.join(sorted(BENCHMARKS))})")
     from mindvla.experiments.bench import run_bench
 
     out = args.out or f"results/{args.scale}"
@@ -58,6 +65,6 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             raise UsageError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     res = run_bench(args.scale, out, work=args.work, seed=args.seed, demos_root=args.demos_root,
-                    overrides=args.overrides, seeds=seeds)
+                    overrides=args.overrides, seeds=seeds, only=args.only)
     print(f"wrote {res['out']}/" + ("seeds.md" if args.scale == "quick" else "README.md"))
     return 0

@@ -25,7 +25,7 @@ def test_committed_tables_rebuild_from_their_episodes(folder: Path) -> None:
         if p.get("trained_at_git_sha"):  # a trained policy: its held-out check shipped, no overlap
             held = json.loads((folder / p["heldout"]).read_text())
             assert held["overlaps"] == 0 and not held["allowed"] and held["demos_checked"] > 0, key
-    for name, text in bench.quick_tables(folder).items():
+    for name, text in bench.results_tables(folder).items():
         assert (folder / name).read_text() == text, f"{folder / name} differs from its episodes"
 
 

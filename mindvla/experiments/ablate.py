@@ -446,21 +446,33 @@ def cell_stats(recs: Sequence[dict[str, Any]], suite: str) -> Cell | None:
 
 def ablation_rows(out: Path, spec: GridSpec) -> list[dict[str, Any]]:
     """One dict per variant: id, configuration, l_tri, vggt_target, per-suite cells, avg cell."""
+    return _rows({v: {s: list(load_cell_episodes(out, spec, s, v).values()) for s in spec.suites}
+                  for v in spec.variants}, spec.preset, spec.overrides)
+
+
+def _rows(recs: dict[str, dict[str, list[dict[str, Any]]]], preset: str,
+          overrides: Sequence[str]) -> list[dict[str, Any]]:
+    """``ablation_rows`` from variant -> suite -> episode records."""
     rows = []
-    for v in spec.variants:
-        cfg = variant_config(v, spec.preset, spec.overrides)
+    for v, by_suite in recs.items():
+        cfg = variant_config(v, preset, overrides)
         row: dict[str, Any] = {"id": v, "configuration": C.VARIANT_DESCRIPTIONS.get(v, v),
                                "l_tri": cfg.objective.use_tri, "vggt_target": vggt_target_label(cfg),
                                "suites": {}}
         pooled: list[dict[str, Any]] = []
-        for s in spec.suites:
-            recs = list(load_cell_episodes(out, spec, s, v).values())
-            row["suites"][s] = cell_stats(recs, s)
+        for s, rs in by_suite.items():
+            row["suites"][s] = cell_stats(rs, s)
             if not _chained(s):
-                pooled.extend(recs)
+                pooled.extend(rs)
         row["avg"] = cell_stats(pooled, "pooled")
         rows.append(row)
     return rows
+
+
+def grid_table_from_records(recs: dict[str, list[dict[str, Any]]], suite: str, preset: str,
+                            overrides: Sequence[str] = ()) -> Table:
+    """The ablation table (Table III layout) of one suite from variant -> its episode records."""
+    return _grid_table(_rows({v: {suite: rs} for v, rs in recs.items()}, preset, overrides), [suite])
 
 
 def paired_tests(out: Path, spec: GridSpec, pairs: Sequence[tuple[str, str]] | None = None) -> list[dict[str, Any]]:

@@ -31,7 +31,7 @@ from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
 from mindvla.evaluation.tables import compare, mcnemar_exact, render, summarize, wilson
-from mindvla.experiments.ablate import evaluate_cell, grid_pairs, run_ablation, train_cell, variant_config
+from mindvla.experiments.ablate import grid_pairs, run_ablation, train_cell, variant_config
 from mindvla.policies import ReplayPolicy
 from mindvla.runs import atomic_write_bytes, atomic_write_json, atomic_write_text, git_sha, package_versions
 from mindvla.supervision.build import build_supervision, candidates_label, reconstruction_label
@@ -65,6 +65,13 @@ class Scale:
     jobs: int = 2  # variants trained in parallel processes
     workers: int = 2  # simulator worker processes in evaluation
     record_workers: int = 0  # processes recording demos and building supervision, one task each (0 = workers)
+    runner: str = "quick"  # which chain runs it: "quick" (metaworld), "libero" (experiments/libero.py), "paper"
+    candidates: str = "recorded"  # supervision candidates: "recorded" (simulator masks, privileged) or "rgbd"
+    reconstruct: str = "sim-mesh"  # supervision reconstruction method (supervision/build.py METHODS)
+    seeds: list[int] = field(default_factory=lambda: [0])  # training seeds of the main variants (first: the grid's)
+    grid_variants: list[str] = field(default_factory=list)  # the rest of the ablation grid, at the first seed
+    occlusion: float | None = None  # occluded fraction of the target in the occlusion stage (None: no stage)
+    probe_variants: list[str] = field(default_factory=list)  # runs of the first seed the layer-wise probe reads
 
 
 SCALES: dict[str, Scale] = {
@@ -85,8 +92,18 @@ SCALES: dict[str, Scale] = {
         record_workers=5,  # one process per task (measured: demos 245 s vs 247 s with 4, supervision 65 vs 75 s)
         overrides=[],  # the quick preset (config.py) holds the model and training settings and why
     ),
+    # The seed's experiment on LIBERO-Goal on two cores (experiments/libero.py); sizes fitted to the machine
+    # (results/libero_goal/README.md has the stage times), the protocol's step cap and rollouts kept
+    "libero-goal": Scale(
+        name="libero-goal", preset="quick", runner="libero", metaworld_tasks=[], demos_per_task=0,
+        image_size=64, train_steps=0, batch_size=16, variants=["A0", "A6"], rollouts=0, max_steps=None,
+        libero_suite="libero_goal", libero_tasks=[], libero_demos=40, libero_train_steps=8000,
+        libero_rollouts=20, libero_max_steps=None, chains=100, chain_max_steps=None, jobs=2, workers=2,
+        record_workers=2, candidates="rgbd", reconstruct="rgbd-fusion", seeds=[0, 1, 2],
+        grid_variants=["A1", "A2", "A3", "A4", "A5", "TC"], occlusion=0.25, probe_variants=["A0", "A5", "A6"],
+    ),
     "paper": Scale(
-        name="paper", preset="paper", metaworld_tasks=[], demos_per_task=50, image_size=128,
+        name="paper", runner="paper", preset="paper", metaworld_tasks=[], demos_per_task=50, image_size=128,
         train_steps=100_000, batch_size=8, variants=["A0", "A1", "A2", "A3", "A4", "A5", "A6"], rollouts=20,
         max_steps=None, libero_suite=None, libero_tasks=[], libero_demos=50, libero_train_steps=30_000,
         libero_rollouts=20, libero_max_steps=None, chains=1000, chain_max_steps=None, jobs=1, workers=8,
@@ -155,21 +172,7 @@ def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, work
     return out
 
 
-def _train_and_eval(scale: Scale, demos: Path, sup: Path, run_dir: Path, suite: str, plan: list[dict[str, Any]],
-                    steps: int, seed: int) -> Path:
-
-    overrides = scale.overrides + [f"train.steps={steps}", f"train.batch_size={scale.batch_size}",
-                                   f"train.seed={seed}", f"train.checkpoint_every={steps}"]
-    cfg = variant_config("A6", scale.preset, overrides)
-    train_cell(cfg, demos, sup, run_dir)
-    return evaluate_cell(run_dir, suite, plan, workers=scale.workers, image_size=scale.image_size)
-
-
 # ---------------------------------------------------------------- tables
-
-
-def _summary(eval_dir: Path) -> dict[str, Any]:
-    return json.loads((eval_dir / "summary.json").read_text())
 
 
 def learning_table(rows: list[tuple[str, dict[str, Any]]]) -> tuple[str, str]:
@@ -261,10 +264,10 @@ def _command(scale: Scale, out: Path, work: Path, seed: int) -> str:
 
 
 def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sha: str,
-                  labels: dict[str, str]) -> Path:
+                  labels: dict[str, str], scale: Scale | None = None) -> Path:
     """Copy each policy's ``episodes.jsonl`` to ``out/episodes/<key>.jsonl.gz`` (reproducible gzip) and its
     ``heldout.json`` to ``out/heldout/<key>.json``, and write ``out/manifest.json``: the command, git SHAs,
-    each policy's label, checkpoint hash and training SHA."""
+    each policy's label, checkpoint hash and training SHA (and ``scale``, the scale that wrote it, when given)."""
 
 
     policies = {}
@@ -286,7 +289,8 @@ def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sh
                          "trained_at_git_sha": json.loads(run_meta.read_text()).get("git_sha")
                          if run_meta.exists() else None}
     path = out / MANIFEST
-    atomic_write_json(path, {"command": command, "bench_git_sha": bench_sha, "policies": policies})
+    recorded = {"scale": asdict(scale)} if scale else {}
+    atomic_write_json(path, {"command": command, "bench_git_sha": bench_sha, **recorded, "policies": policies})
     return path
 
 
@@ -331,6 +335,17 @@ def quick_tables(out: Path) -> dict[str, str]:
     return {"metaworld.csv": csv_text, "metaworld.md": md, "paired.csv": p_csv, "paired.md": p_md}
 
 
+def results_tables(out: Path) -> dict[str, str]:
+    """Every table of a shipped results folder, by the scale its manifest names (folders without: quick)."""
+    recorded = json.loads((out / MANIFEST).read_text()).get("scale")
+    scale = Scale(**recorded) if recorded else SCALES["quick"]
+    if scale.runner == "libero":
+        from mindvla.experiments.libero import libero_tables
+
+        return libero_tables(out, scale)
+    return quick_tables(out)
+
+
 def write_quick_tables(out: Path) -> dict[str, str]:
     tables = quick_tables(out)
     for name, text in tables.items():
@@ -343,12 +358,17 @@ def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base
     against ``base``: the exact McNemar test on the discordant pairs summed over seeds (under the null each
     discordant pair is equally likely either way in every seed, so the pooled count is Binomial(b + c, 1/2))."""
 
-    shipped = [read_shipped(d) for d in dirs]
+    return seeds_table_from([read_shipped(d)[1] for d in dirs], [d.name for d in dirs], policies, base)
+
+
+def seeds_table_from(shipped: list[dict[str, list[dict[str, Any]]]], names: list[str],
+                     policies: tuple[str, ...] = ("A0", "A6"), base: str = "A0") -> tuple[str, str]:
+    """``seeds_table`` from one policy -> episode records dict per seed (``names``: the seeds' column names)."""
     csv_rows, md = [], []
     for key in policies:
         rates, cells = [], []
         b_sum = c_sum = 0
-        for _, recs in shipped:
+        for recs in shipped:
             rs = recs.get(key, [])
             k, n = sum(bool(r["success"]) for r in rs), len(rs)
             rates.append(k / n if n else float("nan"))
@@ -365,7 +385,6 @@ def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base
                          "pooled_p_mcnemar_exact": f"{p:.4g}" if p is not None else ""})
         md.append([key, *cells, f"{100 * mean:.1f}%",
                    f"{b_sum} vs {c_sum}, p = {p:.3g}" if p is not None else "(reference)"])
-    names = [d.name for d in dirs]
     return render((csv_rows, md, ["policy", *names, "mean", f"pooled vs {base}: only policy vs only {base}, exact p"]))
 
 
@@ -411,36 +430,6 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
         sections.append(("Paired tests (identical episodes, exact McNemar)", tables["paired.md"]))
         atomic_write_text(out / "supervision.md", supervision_table(sup))
         sections.append(("Target supervision per task (from the supervision audit)", supervision_table(sup)))
-
-    if scale.libero_suite:
-        ls = scale.libero_suite
-        ldemos = work / "demos" / ls
-        lsup = work / "supervision" / ls
-        clock.run(f"demos ({ls})", _demos, ls, scale.libero_tasks, scale.libero_demos, ldemos, scale.image_size,
-                  seed, 1)
-        clock.run(f"supervision ({ls})", _supervise, ldemos, lsup, 1)
-        teachers = teachers or _teachers(lsup)
-        from mindvla.sims import resolve_tasks
-
-        lt = resolve_tasks(ls, scale.libero_tasks)
-        lplan = protocols.build_plan(ls, tasks=lt, rollouts_per_task=scale.libero_rollouts,
-                                     max_steps=scale.libero_max_steps, seed=seed)
-        run_dir = work / "libero_run"
-        ldir = clock.run(f"train + eval A6 ({ls})", _train_and_eval, scale, ldemos, lsup, run_dir, ls, lplan,
-                         scale.libero_train_steps, seed)
-        rows = [(f"A6 (tiny, {scale.libero_train_steps} steps)", _summary(ldir))]
-        csv_text, md = learning_table(rows)
-        atomic_write_text(out / f"{ls}.md", md)
-        sections.append((f"{ls}: {scale.libero_rollouts} rollouts per task (path check, not a result)", md))
-        if scale.chains:
-            from mindvla.experiments.ablate import evaluate_cell
-
-            cplan = protocols.build_plan("chains", chains=scale.chains, max_steps=scale.chain_max_steps, seed=seed)
-            cdir = clock.run("eval chains", evaluate_cell, run_dir, "chains", cplan, workers=min(scale.chains, 2),
-                             image_size=scale.image_size)
-            table = (cdir / "table.md").read_text() if (cdir / "table.md").exists() else ""
-            atomic_write_text(out / "chains.md", table)
-            sections.append((f"CALVIN-style chains: first {scale.chains} of the fixed 1000 (path check)", table))
 
     wall = sum(clock.stages.values())
     readme = _readme(scale, out, clock.stages, teachers, seed, sections, wall, sha,
@@ -525,7 +514,7 @@ def write_seeds_table(out: Path, dirs: list[Path]) -> str:
 
 def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, seed: int = 0,
               demos_root: str | Path | None = None, overrides: list[str] | None = None,
-              seeds: list[int] | None = None) -> dict[str, Any]:
+              seeds: list[int] | None = None, only: str | None = None) -> dict[str, Any]:
     if scale_name not in SCALES:
         raise UsageError(f"unknown scale {scale_name!r}; valid: {', '.join(SCALES)}")
     scale = SCALES[scale_name]
@@ -533,6 +522,12 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
         scale = Scale(**{**asdict(scale), "overrides": scale.overrides + list(overrides)})
     out = Path(out)
     work = Path(work) if work else out / "work"
-    if scale_name == "quick":
+    if scale.runner == "libero":
+        from mindvla.experiments.libero import parse_stages, run_libero
+
+        return run_libero(scale, out, work, seeds, parse_stages(only))
+    if only:
+        raise UsageError(f"--only applies to the libero scales, not --scale {scale_name}")
+    if scale.runner == "quick":
         return run_seeds(scale, out, work, seeds or [seed])
     return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed)

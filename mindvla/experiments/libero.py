@@ -1,0 +1,335 @@
+"""The seed's experiment on one LIBERO suite at CPU scale (``mindvla bench --scale libero-goal``).
+
+    mindvla bench --scale libero-goal --out results/libero_goal                    # demos, supervision, seed 0
+    mindvla bench --scale libero-goal --out results/libero_goal --only main --seeds 1,2
+    mindvla bench --scale libero-goal --out results/libero_goal --only grid        # A1-A5, TC at seed 0
+    mindvla bench --scale libero-goal --out results/libero_goal --only occlusion,probe
+
+Stages (``--only``; each resumable, each meant as one uninterrupted invocation on two cores):
+
+- ``demos``: scripted demos of every task from the demo stream of fresh placements (never an official init
+  state, which stay the evaluation set), with depth, segmentation and the robot's body mask;
+- ``supervision``: built from the demonstration alone (``Scale.candidates`` / ``Scale.reconstruct``);
+- ``main``: per seed, A0 and A6 at equal budget, each on the protocol's 20 rollouts per task (official init
+  states 0-19, 5 no-op steps, the protocol's step cap; one plan for every variant and seed); at the first seed
+  also the scripted expert (ceiling), blind replay (floor) and the first ``Scale.chains`` CALVIN-style chains;
+- ``grid``: the other variants at the first seed, on the same plan;
+- ``occlusion``: A0 and A6 (first seed) on the same episodes with the occluder;
+- ``probe``: ``probe layerwise`` on A0, A5 and A6 (first seed).
+
+Every stage ends by re-tabulating ``<out>`` from the episodes shipped there (``libero_tables``).
+Heavy artefacts (demos, supervision, run dirs) go to ``--work`` (default ``<out>/work``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from mindvla.errors import UsageError
+from mindvla.evaluation import protocols
+from mindvla.evaluation.runner import evaluate
+from mindvla.evaluation.tables import layout_chains, layout_occlusion, render, summarize
+from mindvla.experiments import bench as B
+from mindvla.experiments.ablate import (
+    evaluate_cell,
+    grid_table_from_records,
+    run_ablation,
+    run_dir_for,
+    run_parallel,
+)
+from mindvla.policies import ExpertPolicy, ReplayPolicy
+from mindvla.runs import atomic_write_text, git_sha
+from mindvla.supervision.build import build_supervision
+
+STAGES = ("demos", "supervision", "main", "grid", "occlusion", "probe")
+DEFAULT_STAGES = ("demos", "supervision", "main")
+
+
+def parse_stages(text: str | None) -> list[str]:
+    """``"main,grid"`` -> the stages in run order; None -> the default (demos, supervision, main)."""
+    if not text:
+        return list(DEFAULT_STAGES)
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    bad = [s for s in names if s not in STAGES]
+    if bad or not names:
+        raise UsageError(f"--only {text!r}: unknown stage(s) {', '.join(bad) or '(none)'}; valid: {', '.join(STAGES)}")
+    return [s for s in STAGES if s in names]
+
+
+class Layout:
+    """Where one LIBERO scale keeps its work: shared demos and supervision, one grid per training seed."""
+
+    def __init__(self, scale: B.Scale, work: Path):
+        self.scale, self.work = scale, work
+        self.suite = scale.libero_suite or ""
+        self.demos = work / "demos" / self.suite
+        self.supervision = work / "supervision" / self.suite
+
+    def grid(self, seed: int) -> Path:
+        return self.work / f"seed{seed}" / "grid"
+
+    def run(self, seed: int, variant: str) -> Path:
+        return run_dir_for(self.grid(seed), self.suite, variant, 1)
+
+    def baseline(self, name: str) -> Path:
+        return self.work / "baselines" / name / "eval" / self.suite
+
+
+def plan(scale: B.Scale, occlusion: float | None = None) -> list[dict[str, Any]]:
+    """The one evaluation plan of every variant and seed (plan seed 0: identical episodes across training seeds)."""
+    return protocols.build_plan(scale.libero_suite or "", tasks=_tasks(scale), rollouts_per_task=scale.libero_rollouts,
+                                max_steps=scale.libero_max_steps, occlusion=occlusion, seed=0)
+
+
+def chain_plan(scale: B.Scale) -> list[dict[str, Any]]:
+    return protocols.build_plan("chains", chains=scale.chains, max_steps=scale.chain_max_steps, seed=0)
+
+
+def _tasks(scale: B.Scale) -> list[str] | None:
+    if not scale.libero_tasks:
+        return None
+    from mindvla.sims import resolve_tasks
+
+    return resolve_tasks(scale.libero_suite or "", scale.libero_tasks)
+
+
+def _overrides(scale: B.Scale, seed: int) -> list[str]:
+    return scale.overrides + [f"train.steps={scale.libero_train_steps}", f"train.batch_size={scale.batch_size}",
+                              f"train.seed={seed}"]
+
+
+# ---------------------------------------------------------------- stages
+
+
+def _demos(scale: B.Scale, lay: Layout) -> None:
+    from mindvla.demos import record_demos
+
+    record_demos(lay.suite, _tasks(scale) or "all", scale.libero_demos, lay.demos, seed=0,
+                 workers=scale.record_workers or scale.workers, with_depth_seg=True, image_size=scale.image_size,
+                 command=f"mindvla bench --scale {scale.name} (demos)")
+
+
+def _supervision(scale: B.Scale, lay: Layout) -> None:
+    build_supervision(lay.demos, lay.supervision, workers=scale.record_workers or scale.workers, rrd=False,
+                      candidates=scale.candidates, reconstruct=scale.reconstruct)
+
+
+def _grid(scale: B.Scale, lay: Layout, seed: int, variants: list[str]) -> None:
+    run_ablation([lay.suite], variants, lay.demos, lay.grid(seed), supervision=lay.supervision, preset=scale.preset,
+                 overrides=_overrides(scale, seed), tasks=_tasks(scale), rollouts_per_task=scale.libero_rollouts,
+                 max_steps=scale.libero_max_steps, seed=0, image_size=scale.image_size, jobs=scale.jobs,
+                 workers=max(1, scale.workers // scale.jobs))
+
+
+def _eval_one(policy_kind: str, arg: str, suite: str, plan_: list[dict[str, Any]], out: str, workers: int,
+              image_size: int) -> str:
+    """One evaluation in its own process: a trained run (``run``), the expert or blind replay of ``arg``'s demos."""
+    if policy_kind == "run":
+        evaluate_cell(Path(arg), suite, plan_, workers=workers, image_size=image_size)
+        return out
+    policy = ExpertPolicy() if policy_kind == "expert" else ReplayPolicy(arg)
+    evaluate(policy, suite, plan_, out, label=policy_kind, workers=workers, image_size=image_size)
+    return out
+
+
+def _occluded_eval(run_dir: str, suite: str, plan_: list[dict[str, Any]], workers: int, image_size: int) -> str:
+    from mindvla.policies import make_policy
+
+    out = Path(run_dir) / "eval" / f"{suite}-occluded"
+    evaluate(make_policy(run=run_dir), suite, plan_, out, workers=workers, image_size=image_size)
+    return str(out)
+
+
+def _main(scale: B.Scale, lay: Layout, seed: int, clock: B.Stopwatch) -> None:
+    clock.run(f"train + eval A0, A6 (seed {seed})", _grid, scale, lay, seed, list(scale.variants))
+    if seed != scale.seeds[0]:
+        return
+    p = plan(scale)
+    calls = [("expert", "", lay.suite, p, str(lay.baseline("expert")), 1, scale.image_size),
+             ("replay", str(lay.demos), lay.suite, p, str(lay.baseline("replay")), 1, scale.image_size)]
+    clock.run("expert (ceiling) and blind replay (floor)", run_parallel, _eval_one, calls, ["expert", "replay"], 2)
+    if scale.chains:
+        cp = chain_plan(scale)
+        calls = [("run", str(lay.run(seed, v)), "chains", cp, "", 1, scale.image_size) for v in scale.variants]
+        clock.run(f"chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls, list(scale.variants),
+                  min(scale.jobs, len(calls)))
+
+
+def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
+    seed = scale.seeds[0]
+    p = plan(scale, occlusion=scale.occlusion)
+    calls = [(str(lay.run(seed, v)), lay.suite, p, 1, scale.image_size) for v in scale.variants]
+    clock.run(f"occlusion {scale.occlusion} A0, A6", run_parallel, _occluded_eval, calls, list(scale.variants),
+              min(scale.jobs, len(calls)))
+
+
+def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
+    from mindvla.experiments.probe import probe_layerwise
+
+    runs = [lay.run(scale.seeds[0], v) for v in scale.probe_variants]
+    missing = [str(r) for r in runs if not (r / "last").exists()]
+    if missing:
+        raise UsageError(f"--only probe needs trained runs first (--only main,grid): missing {', '.join(missing)}")
+    probe_layerwise(runs, lay.suite, lay.demos, lay.supervision, out / "probe")
+
+
+def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = None,
+               stages: list[str] | None = None) -> dict[str, Any]:
+    """The stages asked for (default: demos, supervision, main at the scale's first seed), then the tables."""
+    stages = stages or list(DEFAULT_STAGES)
+    lay = Layout(scale, work)
+    out.mkdir(parents=True, exist_ok=True)
+    clock = B.Stopwatch(work / "timings.json", out / "timings.json")
+    sha = git_sha()
+    if "demos" in stages:
+        clock.run(f"demos ({lay.suite}, {scale.libero_demos} per task)", _demos, scale, lay)
+    if "supervision" in stages:
+        clock.run(f"supervision ({scale.candidates} candidates, {scale.reconstruct})", _supervision, scale, lay)
+    trains = any(s in stages for s in ("main", "grid", "occlusion", "probe"))
+    if trains and not (lay.supervision / "audit.json").exists():
+        raise UsageError(f"{lay.supervision}: no supervision yet; run --only demos,supervision first")
+    if "main" in stages:
+        for k in seeds or scale.seeds[:1]:
+            _main(scale, lay, k, clock)
+    if "grid" in stages:
+        clock.run("grid (first seed)", _grid, scale, lay, scale.seeds[0], list(scale.variants) + scale.grid_variants)
+    if "occlusion" in stages:
+        _occlusion(scale, lay, clock)
+    if "probe" in stages:
+        clock.run("probe layerwise", _probe, scale, lay, out)
+    ship(scale, lay, out, sha)
+    return {"out": str(out), "stages": clock.stages}
+
+
+# ---------------------------------------------------------------- shipped episodes and tables
+
+
+def _sources(scale: B.Scale, lay: Layout) -> dict[str, tuple[Path, str]]:
+    """Shipped key -> (eval dir, label) of every finished evaluation."""
+    src: dict[str, tuple[Path, str]] = {}
+    s0 = scale.seeds[0]
+    for name, label in (("expert", "scripted expert (ceiling)"), ("replay", "open-loop replay (blind, floor)")):
+        src[name] = (lay.baseline(name), label)
+    for seed in scale.seeds:
+        for v in [*scale.variants, *scale.grid_variants]:
+            run = lay.run(seed, v)
+            tag = f"{v} (seed {seed}, {scale.preset}, {scale.libero_train_steps} steps)"
+            src[f"{v}_seed{seed}"] = (run / "eval" / lay.suite, tag)
+            if seed == s0:
+                src[f"{v}_seed{seed}_chains"] = (run / "eval" / "chains", tag)
+                src[f"{v}_seed{seed}_occluded"] = (run / "eval" / f"{lay.suite}-occluded", tag + ", occluded")
+    return src
+
+
+def ship(scale: B.Scale, lay: Layout, out: Path, sha: str) -> dict[str, str]:
+    """Copy every finished evaluation's episodes into ``out`` (manifest.json) and rewrite every table."""
+    done = {k: v for k, v in _sources(scale, lay).items() if (v[0] / "episodes.jsonl").exists()}
+    if done:
+        command = f"mindvla bench --scale {scale.name} --out {out} --work {lay.work}"
+        B.ship_episodes(out, {k: d for k, (d, _) in done.items()}, command=command, bench_sha=sha,
+                        labels={k: lab for k, (_, lab) in done.items()}, scale=scale)
+    probe_md = _probe_table(out / "probe")
+    tables = libero_tables(out, scale) if (out / B.MANIFEST).exists() else {}
+    for name, text in tables.items():
+        atomic_write_text(out / name, text)
+    stages = json.loads((out / "timings.json").read_text()) if (out / "timings.json").exists() else {}
+    atomic_write_text(out / "README.md", _readme(scale, out, tables, probe_md, stages, sha))
+    return tables
+
+
+def _split(recs: dict[str, list[dict[str, Any]]], suite: str) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """Shipped records by kind: "plan" (the suite, normal), "chains", "occluded"."""
+    kinds: dict[str, dict[str, list[dict[str, Any]]]] = {"plan": {}, "chains": {}, "occluded": {}}
+    for key, rs in recs.items():
+        kind = "chains" if key.endswith("_chains") else "occluded" if key.endswith("_occluded") else "plan"
+        kinds[kind][key] = rs
+    return kinds
+
+
+def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
+    """Every table of a LIBERO results folder, computed from its shipped episodes alone."""
+    manifest, recs = B.read_shipped(out)
+    labels = {k: p["label"] for k, p in manifest["policies"].items()}
+    kinds = _split(recs, scale.libero_suite or "")
+    s0 = scale.seeds[0]
+    tables: dict[str, str] = {}
+    plan_recs = kinds["plan"]
+    first = [k for k in [*(f"{v}_seed{s0}" for v in [*scale.variants, *scale.grid_variants]), "expert", "replay"]
+             if k in plan_recs]
+    if first:
+        csv_text, md = B.learning_table([(labels[k], summarize(plan_recs[k])) for k in first])
+        tables["table1.csv"], tables["table1.md"] = csv_text, md
+        paired = {k.removesuffix(f"_seed{s0}"): plan_recs[k] for k in first if k.endswith(f"_seed{s0}")}
+        tables["paired.csv"], tables["paired.md"] = B.paired_table(paired, {k: k for k in paired})
+        tables["table3.csv"], tables["table3.md"] = render(grid_table_from_records(
+            paired, scale.libero_suite or "", scale.preset, _overrides(scale, s0)))
+    seeds = [k for k in scale.seeds if all(f"{v}_seed{k}" in plan_recs for v in scale.variants)]
+    if seeds:
+        per_seed = [{v: plan_recs[f"{v}_seed{k}"] for v in scale.variants} for k in seeds]
+        tables["seeds.csv"], tables["seeds.md"] = B.seeds_table_from(per_seed, [f"seed{k}" for k in seeds],
+                                                                     tuple(scale.variants))
+    if kinds["chains"]:
+        tables["table2.csv"], tables["table2.md"] = render(layout_chains(
+            [(labels[k], summarize(rs)) for k, rs in kinds["chains"].items()]))
+    if kinds["occluded"]:
+        rows = []
+        for k, rs in kinds["occluded"].items():
+            base = k.removesuffix("_occluded")
+            rows.append((labels[base], summarize(plan_recs.get(base, []) + rs)))
+        tables["table4.csv"], tables["table4.md"] = render(layout_occlusion(rows))
+    return tables
+
+
+def _probe_table(d: Path) -> str:
+    """The probe's per-layer table (Markdown) from ``layerwise.csv``, or "" before the probe ran."""
+    path = d / "layerwise.csv"
+    if not path.exists():
+        return ""
+    import csv
+
+    rows = list(csv.DictReader(path.open()))
+    if not rows:
+        return ""
+    cols = list(rows[0])
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(r[c] for c in cols) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, stages: dict[str, float],
+            sha: str) -> str:
+    hw = B.hardware()
+    n_tasks = len(_tasks(scale) or protocols.task_names(scale.libero_suite or ""))
+    p0 = plan(scale)[0]
+    lines = [f"# mindvla bench — scale `{scale.name}` ({scale.libero_suite})", "",
+             f"Produced by `mindvla bench --scale {scale.name} --out {out}` and its `--only` stages (module "
+             "docstring of `mindvla/experiments/libero.py`). Every figure below is computed from the episodes in "
+             "`episodes/` (listed in `manifest.json` with checkpoint hashes and training SHAs).", "",
+             f"- git SHA of the last tabulation: `{sha}`", *B._trained_at(out),
+             f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
+             f"- scale: {scale.libero_demos} scripted demos per task from fresh placements, {scale.image_size}² "
+             f"images, preset `{scale.preset}`, {scale.libero_train_steps} training steps × batch {scale.batch_size} "
+             "per variant; "
+             f"supervision from the demonstration alone (candidates `{scale.candidates}`, reconstruction "
+             f"`{scale.reconstruct}`); evaluation {scale.libero_rollouts or 20} rollouts per task × {n_tasks} "
+             f"tasks on the official init states, {p0['wait_steps']} no-op steps, {p0['max_steps']}-step cap",
+             "- stage times: " + (", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items()) or "none yet"), ""]
+    sections = [("Table I row: success per task (n per cell, Wilson 95% over all tasks)", "table1.md"),
+                ("Paired tests against A0 and the seed's pairs (identical episodes, exact McNemar)", "paired.md"),
+                ("Table II: CALVIN-style chains (first N of the fixed 1000; SR of 1..5 consecutive subtasks)",
+                 "table2.md"),
+                ("Table III: ablation (first seed)", "table3.md"),
+                ("Table IV: normal vs occluded (the same episodes with the occluder)", "table4.md"),
+                ("A0 vs A6 over training seeds (rates, mean, pooled exact McNemar on the summed discordant pairs)",
+                 "seeds.md")]
+    for title, name in sections:
+        if name in tables:
+            lines += [f"## {title}", "", tables[name], ""]
+    if probe_md:
+        lines += ["## Layer-wise linear probe (A0, A5, A6; `probe/layerwise.png`)", "", probe_md, ""]
+    missing = [t for t, n in sections if n not in tables]
+    if missing:
+        lines += ["## Not run yet", "", *(f"- {t}" for t in missing), ""]
+    return "\n".join(lines)
