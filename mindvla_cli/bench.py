@@ -43,6 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", help="libero-goal: comma-separated stages to run (demos, supervision, main, grid, "
                    "occlusion, probe; default demos,supervision,main); the tables are rewritten after any")
     p.add_argument("--demos-root", default=None, help="paper scale: folder with <suite>/*.hdf5 demos")
+    for name, what in (("vggt", "VGGT checkpoint"), ("vae", "VAE (diffusers AutoencoderKL) directory"),
+                       ("sam3", "SAM 3 directory (candidates)"), ("clip", "CLIP directory (ranking, text encoder)"),
+                       ("qwen", "Qwen directory (instruction parser)")):
+        p.add_argument(f"--{name}", help=f"paper scale: local {what}, recorded in every run (default: embedded "
+                       "stand-ins, labelled as such)")
+    p.add_argument("--dry-run", action="store_true", help="paper scale: print the plan and its cost estimated "
+                   "from training and simulator step times measured on this machine; run nothing")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override applied to every training run")
 
@@ -65,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             raise UsageError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     res = run_bench(args.scale, out, work=args.work, seed=args.seed, demos_root=args.demos_root,
-                    overrides=args.overrides, seeds=seeds, only=args.only)
+                    overrides=args.overrides, seeds=seeds, only=args.only,
+                    teachers={k: getattr(args, k) for k in ("vggt", "vae", "sam3", "clip", "qwen")},
+                    dry_run=args.dry_run)
+    if args.dry_run:
+        return 0
     print(f"wrote {res['out']}/" + ("seeds.md" if args.scale == "quick" else "README.md"))
     return 0

@@ -278,6 +278,15 @@ def test_init_checkpoint_is_where_every_variant_starts(demo_dir, sup_dir, tmp_pa
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_init_with_a_variant_placeholder_is_each_variants_own_checkpoint(tmp_path):
+    assert ablate.init_for("/p/{variant}/last", "A0") == "/p/A0/last"
+    (tmp_path / "pre" / "A0").mkdir(parents=True)
+    with pytest.raises(ablate.AblateError, match="pre/A6: no such checkpoint"):  # checked before anything runs
+        ablate.run_ablation(["metaworld_mt10"], ["A0", "A6"], tmp_path, tmp_path / "out",
+                            init=str(tmp_path / "pre" / "{variant}"))
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_validation_grid_plans_and_files_apart_from_the_benchmark(tmp_path):
     spec = ablate.GridSpec(suites=["metaworld_mt10"], variants=["A0"], tasks=["reach-v3"], rollouts_per_task=3,
                            init_stream="validation")

@@ -147,3 +147,35 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     assert last.stat().st_mtime_ns == stamp
     with pytest.raises(UsageError, match="unknown stage"):
         libero.parse_stages("main,bogus")
+
+
+def test_paper_plan_pretrains_each_variant_itself_and_estimates_from_step_times(tmp_path):
+    from pathlib import Path
+
+    scale = bench.SCALES["paper"]
+    plan = bench.paper_plan(scale, Path("/d"), {"vggt": "/v", "clip": None})
+    pre = [st for st in plan if st["stage"].startswith("pretrain")]
+    assert [st["variant"] for st in pre] == scale.variants  # A0 never starts from an A6 run
+    assert sum(st["stage"].startswith("finetune") for st in plan) == 4 * len(scale.variants)
+    chains = [st for st in plan if st.get("suite") == "chains"]
+    assert [st["variant"] for st in chains] == ["A0", "A6"] and chains[0]["episodes"] == 1000
+    assert plan[0]["teachers"] == {"vggt": "/v"}
+    rows = bench.estimate(plan, {"train_step_s": 0.5, "base_train_step_s": 0.4, "env_step_s": 0.01})
+    by = {r["stage"]: r for r in rows}
+    assert by["pretrain A0 (libero_90)"]["estimated_s"] == pytest.approx(100_000 * 0.4)
+    assert by["pretrain A6 (libero_90)"]["estimated_s"] == pytest.approx(100_000 * 0.5)
+    assert by["eval A6 (libero_goal)"]["estimated_s"] == pytest.approx(200 * 600 * 0.01)
+    assert by["supervision (libero_90)"]["estimated_s"] is None
+    with pytest.raises(UsageError, match="libero_90: no such folder"):
+        bench.run_paper(scale, tmp_path / "o", tmp_path / "w", tmp_path)
+    assert bench._paper_overrides(scale, {"clip": "/c"}, 3) == ["model.text_path=/c", "train.seed=3"]
+
+
+@pytest.mark.sim
+def test_paper_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
+    pytest.importorskip("libero.libero")
+    scale = replace(bench.SCALES["paper"], preset="test", batch_size=2, image_size=32)
+    res = bench.run_paper(scale, tmp_path / "o", tmp_path / "w", None, dry_run=True, device="cpu")
+    text = capsys.readouterr().out
+    assert "pretrain A0 (libero_90)" in text and "total (training + evaluation upper bound" in text
+    assert res["estimated_s"] > 0 and not (tmp_path / "o").exists() and not (tmp_path / "w").exists()

@@ -82,7 +82,9 @@ class GridSpec:
     variants: list[str]
     preset: str = "tiny"
     overrides: list[str] = field(default_factory=list)  # --set key=value, applied to every variant
-    init: str | None = None  # checkpoint every variant starts from (None: identical seeded init)
+    # checkpoint every variant starts from (None: identical seeded init); "{variant}" in it is replaced by
+    # the variant's name, so that each variant starts from its own pretraining
+    init: str | None = None
     tasks: list[str] | None = None  # evaluate only these tasks (None: the suite's tasks)
     protocol: str = "dreamvla"
     rollouts_per_task: int | None = None
@@ -179,6 +181,11 @@ def _load_or_write_grid(out: Path, spec: GridSpec) -> GridSpec:
 # ---------------------------------------------------------------- one cell: train + evaluate
 
 
+def init_for(init: str, variant: str) -> str:
+    """The checkpoint ``variant`` starts from: ``init`` with "{variant}" replaced by its name."""
+    return init.replace("{variant}", variant)
+
+
 def _trained(run_dir: Path, steps: int) -> bool:
     ckpt = latest_checkpoint(run_dir) if (run_dir / "last").exists() else None
     if ckpt is None:
@@ -232,7 +239,8 @@ def run_cell(spec_d: dict[str, Any], suite: str, variant: str, demos: str, super
     spec = GridSpec(**spec_d)
     cfg = variant_config(variant, spec.preset, spec.overrides)
     run_dir = run_dir_for(out, suite, variant, len(spec.suites))
-    train_cell(cfg, Path(demos), Path(supervision) if supervision else None, run_dir, spec.init)
+    train_cell(cfg, Path(demos), Path(supervision) if supervision else None, run_dir,
+               None if spec.init is None else init_for(spec.init, variant))
     plan = plan_for(spec, suite)
     eval_dir = evaluate_cell(run_dir, suite, plan, workers=workers, image_size=spec.image_size,
                              protocol=spec.protocol)
@@ -305,8 +313,9 @@ def run_ablation(suites: Sequence[str], variants: Sequence[str], demos: str | Pa
         raise UsageError("--suite is empty")
     for s in suites:
         check_suite(s)
-    if init is not None and not Path(init).exists():
-        raise AblateError(f"{init}: no such checkpoint (--init)")
+    for v in variants if init is not None else ():
+        if not Path(init_for(str(init), v)).exists():
+            raise AblateError(f"{init_for(str(init), v)}: no such checkpoint (--init)")
     spec = GridSpec(suites=suites, variants=list(variants), preset=preset, overrides=list(overrides),
                     init=None if init is None else str(Path(init).resolve()),
                     tasks=list(tasks) if tasks else None, protocol=protocol,

@@ -107,6 +107,9 @@ SCALES: dict[str, Scale] = {
         train_steps=100_000, batch_size=8, variants=["A0", "A1", "A2", "A3", "A4", "A5", "A6"], rollouts=20,
         max_steps=None, libero_suite=None, libero_tasks=[], libero_demos=50, libero_train_steps=30_000,
         libero_rollouts=20, libero_max_steps=None, chains=1000, chain_max_steps=None, jobs=1, workers=8,
+        # supervision from the demonstration alone: SAM 3 candidates when --sam3 is given, else depth (needs
+        # demos recorded with depth, `mindvla demos --with-depth-seg`; the official files have none)
+        candidates="rgbd", reconstruct="rgbd-fusion",
     ),
 }
 
@@ -438,32 +441,130 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
     return {"out": str(out), "stages": clock.stages, "wall_s": round(time.perf_counter() - t0, 1)}
 
 
-def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed: int = 0) -> dict[str, Any]:
-    """The seed's protocol: LIBERO-90 pretraining, per-suite finetuning, 20 rollouts per task on the four
-    suites, 1000 chains, the A0–A6 grid. Meant for a multi-GPU machine: launch the same command under
-    ``torchrun --nproc-per-node N -m mindvla_cli bench --scale paper ...``; every stage resumes."""
+TEACHER_FLAGS = ("vggt", "vae", "sam3", "clip", "qwen")  # --vggt ... --qwen: local teacher paths of the paper scale
 
+
+def _paper_overrides(scale: Scale, teachers: dict[str, str | None], seed: int) -> list[str]:
+    """Training overrides of every paper run: the scale's, the seed, CLIP as the text encoder when given."""
+    extra = [f"model.text_path={teachers['clip']}"] if teachers.get("clip") else []
+    return scale.overrides + extra + [f"train.seed={seed}"]
+
+
+def paper_plan(scale: Scale, demos_root: Path | None, teachers: dict[str, str | None]) -> list[dict[str, Any]]:
+    """The paper scale's stages in run order: what each trains or evaluates and how many steps or episodes."""
+    stages: list[dict[str, Any]] = [{"stage": f"supervision ({s})", "kind": "supervision", "suite": s,
+                                     "demos": str(demos_root / s) if demos_root else None}
+                                    for s in ("libero_90", *PAPER_SUITES)]
+    for v in scale.variants:  # each variant its own pretraining: A0 never starts from an A6 run
+        stages.append({"stage": f"pretrain {v} (libero_90)", "kind": "train", "variant": v,
+                       "steps": scale.train_steps})
+    for s in PAPER_SUITES:
+        n = scale.rollouts * len(protocols.task_names(s))
+        for v in scale.variants:
+            stages.append({"stage": f"finetune {v} ({s})", "kind": "train", "variant": v, "suite": s,
+                           "steps": scale.libero_train_steps})
+            stages.append({"stage": f"eval {v} ({s})", "kind": "eval", "variant": v, "suite": s, "episodes": n,
+                           "max_steps": protocols.protocol_for(s).max_steps})
+    for v in [x for x in ("A0", "A6") if x in scale.variants] if scale.chains else []:
+        stages.append({"stage": f"chains {v} ({scale.chains})", "kind": "eval", "variant": v, "suite": "chains",
+                       "episodes": scale.chains, "max_steps": 5 * protocols.protocol_for("chains").max_steps})
+    for st in stages:
+        st["teachers"] = {k: v for k, v in teachers.items() if v}
+    return stages
+
+
+def measure_costs(scale: Scale, device: str) -> dict[str, float]:
+    """Seconds per training step (paper preset, random weights of the official sizes, this device and batch) and
+    per LIBERO control step (physics + rendering at the scale's image size, this machine)."""
+    from benchmarks.train_overhead import measure
+    from mindvla.sims import make_env
+
+    train = measure(scale.preset, batch=scale.batch_size, device=device, online=False, warmup=1, repeats=2)
+    env = make_env("libero_goal", 0, image_size=scale.image_size)
+    env.reset(init_state=0)
+    t = time.perf_counter()
+    n = 20
+    for _ in range(n):
+        env.step([0.0] * 7)
+    env_s = (time.perf_counter() - t) / n
+    env.close()
+    return {"train_step_s": train["mindvla_ms"] / 1000, "base_train_step_s": train["base_ms"] / 1000,
+            "env_step_s": env_s, "device": device}  # type: ignore[dict-item]
+
+
+def estimate(plan: list[dict[str, Any]], costs: dict[str, Any], policy_step_s: float = 0.0) -> list[dict[str, Any]]:
+    """Each stage's estimated seconds: training steps x step time; episodes x step cap x (env + policy step),
+    an upper bound (an episode that succeeds stops early); supervision is not estimated (None)."""
+    out = []
+    for st in plan:
+        sec = None
+        if st["kind"] == "train":
+            sec = st["steps"] * (costs["base_train_step_s"] if st["variant"] == "A0" else costs["train_step_s"])
+        elif st["kind"] == "eval":
+            sec = st["episodes"] * st["max_steps"] * (costs["env_step_s"] + policy_step_s)
+        out.append({**st, "estimated_s": sec})
+    return out
+
+
+def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed: int = 0,
+              teachers: dict[str, str | None] | None = None, dry_run: bool = False,
+              device: str | None = None) -> dict[str, Any]:
+    """The seed's protocol: per variant, LIBERO-90 pretraining and per-suite finetuning from that variant's own
+    pretraining; 20 rollouts per task on the four suites; the first ``scale.chains`` chains for A0 and A6 (their
+    LIBERO-Goal runs). Meant for GPUs: ``torchrun --nproc-per-node N -m mindvla_cli bench --scale paper ...``;
+    every stage resumes. ``teachers``: local paths (vggt, vae, sam3, clip, qwen), recorded in every run;
+    ``dry_run``: print the plan and its cost estimated from step times measured here, run nothing."""
+
+    teachers = {k: (teachers or {}).get(k) for k in TEACHER_FLAGS}
+    plan = paper_plan(scale, demos_root, teachers)
+    if dry_run:
+        dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        rows = estimate(plan, measure_costs(scale, dev))
+        total = sum(r["estimated_s"] or 0 for r in rows)
+        for r in rows:
+            est = "not estimated" if r["estimated_s"] is None else f"{r['estimated_s'] / 3600:.1f} h"
+            what = f"{r['steps']} steps" if r["kind"] == "train" else (
+                f"{r['episodes']} episodes x <= {r['max_steps']} steps" if r["kind"] == "eval" else
+                r["demos"] or "--demos-root/" + r["suite"])
+            print(f"{r['stage']:<34} {what:<32} {est}")
+        print(f"total (training + evaluation upper bound, one {dev} process): {total / 3600:.1f} h; teachers: "
+              + (", ".join(f"{k}={v}" for k, v in teachers.items() if v) or "embedded stand-ins"))
+        return {"out": str(out), "plan": rows, "estimated_s": total}
     if demos_root is None:
         raise UsageError("--scale paper needs --demos-root DIR holding <suite>/*.hdf5 "
                          "(official LIBERO files or `mindvla demos` output) for libero_90 and the four suites")
+    for s in ("libero_90", *PAPER_SUITES):
+        if not (demos_root / s).is_dir():
+            raise UsageError(f"{demos_root / s}: no such folder (--demos-root needs <suite>/*.hdf5 for libero_90 "
+                             "and the four suites)")
     sha = git_sha()
     clock = Stopwatch(work / "timings.json", out / "timings.json")
-    overrides = scale.overrides + [f"train.seed={seed}"]
-    pre_sup = work / "supervision" / "libero_90"
-    clock.run("supervision (libero_90)", _supervise, demos_root / "libero_90", pre_sup, scale.workers)
-    pre_run = work / "pretrain_libero_90"
-    cfg = variant_config("A6", scale.preset, overrides + [f"train.steps={scale.train_steps}"])
-    clock.run("pretrain (libero_90)", train_cell, cfg, demos_root / "libero_90", pre_sup, pre_run)
-    sections = []
-    for suite in PAPER_SUITES:
-        sup = work / "supervision" / suite
-        clock.run(f"supervision ({suite})", _supervise, demos_root / suite, sup, scale.workers)
+    overrides = _paper_overrides(scale, teachers, seed)
+    paths = {"vggt": teachers["vggt"], "vae": teachers["vae"], "clip": teachers["clip"], "sam3": teachers["sam3"],
+             "parser": teachers["qwen"], "device": device or ("cuda" if torch.cuda.is_available() else "cpu")}
+    for s in ("libero_90", *PAPER_SUITES):
+        clock.run(f"supervision ({s})", build_supervision, demos_root / s, work / "supervision" / s,
+                  workers=scale.workers, rrd=False, teacher_paths=paths, candidates=scale.candidates,
+                  reconstruct=scale.reconstruct)
+    for v in scale.variants:
+        cfg = variant_config(v, scale.preset, overrides + [f"train.steps={scale.train_steps}"])
+        clock.run(f"pretrain {v} (libero_90)", train_cell, cfg, demos_root / "libero_90",
+                  work / "supervision" / "libero_90", work / "pretrain" / v)
     grid = work / "grid"
     clock.run("A0-A6 grid (finetune + eval, four suites)", run_ablation, list(PAPER_SUITES), scale.variants,
               demos_root, grid, supervision=work / "supervision", preset=scale.preset,
-              overrides=overrides + [f"train.steps={scale.libero_train_steps}"], init=str(pre_run),
+              overrides=overrides + [f"train.steps={scale.libero_train_steps}"],
+              init=str(work / "pretrain" / "{variant}"),
               rollouts_per_task=scale.rollouts, seed=seed, image_size=scale.image_size, jobs=scale.jobs,
               workers=scale.workers)
+    sections = []
+    if scale.chains:
+        from mindvla.experiments.ablate import evaluate_cell, run_dir_for
+
+        cplan = protocols.build_plan("chains", chains=scale.chains, seed=seed)
+        for v in [x for x in ("A0", "A6") if x in scale.variants]:
+            clock.run(f"chains {v}", evaluate_cell, run_dir_for(grid, "libero_goal", v, len(PAPER_SUITES)), "chains",
+                      cplan, workers=scale.workers, image_size=scale.image_size)
     if (grid / "ablation.md").exists():
         sections.append(("Ablation (Table III layout)", (grid / "ablation.md").read_text()))
     wall = sum(clock.stages.values())
@@ -514,7 +615,8 @@ def write_seeds_table(out: Path, dirs: list[Path]) -> str:
 
 def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, seed: int = 0,
               demos_root: str | Path | None = None, overrides: list[str] | None = None,
-              seeds: list[int] | None = None, only: str | None = None) -> dict[str, Any]:
+              seeds: list[int] | None = None, only: str | None = None,
+              teachers: dict[str, str | None] | None = None, dry_run: bool = False) -> dict[str, Any]:
     if scale_name not in SCALES:
         raise UsageError(f"unknown scale {scale_name!r}; valid: {', '.join(SCALES)}")
     scale = SCALES[scale_name]
@@ -530,4 +632,5 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
         raise UsageError(f"--only applies to the libero scales, not --scale {scale_name}")
     if scale.runner == "quick":
         return run_seeds(scale, out, work, seeds or [seed])
-    return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed)
+    return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed, teachers=teachers,
+                     dry_run=dry_run)
