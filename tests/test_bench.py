@@ -136,6 +136,7 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     assert "| A6 |" in (out / "table3.md").read_text() and "seed0" in (out / "seeds.md").read_text()
     readme = (out / "README.md").read_text()
     assert "candidates `rgbd`" in readme and "8-step cap" in readme and "Table II" in readme
+    assert "Supervision audit" in (out / "supervision.md").read_text() and (out / "demos.md").exists()
     for name, text in bench.results_tables(out).items():  # re-derivable from the shipped episodes alone
         assert (out / name).read_text() == text, name
     recs = [json.loads(x) for x in open(work / "seed0" / "grid" / "runs" / "A6" / "eval" / "libero_goal-occluded"

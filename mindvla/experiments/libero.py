@@ -230,6 +230,9 @@ def ship(scale: B.Scale, lay: Layout, out: Path, sha: str) -> dict[str, str]:
         command = f"mindvla bench --scale {scale.name} --out {out} --work {lay.work}"
         B.ship_episodes(out, {k: d for k, (d, _) in done.items()}, command=command, bench_sha=sha,
                         labels={k: lab for k, (_, lab) in done.items()}, scale=scale)
+    for src, name in ((lay.demos / "experts.md", "demos.md"), (lay.supervision / "audit.md", "supervision.md")):
+        if src.exists():  # what the policies trained on: the expert's demo table, the supervision audit
+            atomic_write_text(out / name, src.read_text())
     probe_md = _probe_table(out / "probe")
     tables = libero_tables(out, scale) if (out / B.MANIFEST).exists() else {}
     for name, text in tables.items():
@@ -327,6 +330,8 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
     for title, name in sections:
         if name in tables:
             lines += [f"## {title}", "", tables[name], ""]
+    lines += ["What the policies trained on: `demos.md` (the scripted expert's attempts and successes per task) and "
+              "`supervision.md` (the supervision audit: targets chosen per task, the oracle IoU check).", ""]
     if probe_md:
         lines += ["## Layer-wise linear probe (A0, A5, A6; `probe/layerwise.png`)", "", probe_md, ""]
     missing = [t for t, n in sections if n not in tables]
