@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--workers", type=int, default=1, help="processes (one task per worker)")
     b.add_argument("--device", default="cpu", help="torch device for the teachers")
     b.add_argument("--no-rrd", action="store_true", help="do not write supervision.rrd")
+    c = sub.add_parser("compare", help="per task, how often two builds of the same demos agree on the active "
+                       "target m_t (e.g. demonstration-only vs the privileged build)")
+    c.add_argument("built", help="supervision directory to check")
+    c.add_argument("reference", help="supervision directory of the same demos to compare with")
 
 
 def _parser_path(spec: str) -> str | None:
@@ -50,7 +54,7 @@ def _parser_path(spec: str) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     if args.action is None:
-        raise UsageError("supervise: choose an action: parse or build")
+        raise UsageError("supervise: choose an action: parse, build or compare")
     if args.action == "parse":
         path = _parser_path(args.parser)
         if path is None:
@@ -67,6 +71,19 @@ def run(args: argparse.Namespace) -> int:
                 print(json.dumps({"targets": roles.targets, "destinations": roles.destinations}), flush=True)
             else:
                 print(json.dumps(parser.parse(text)), flush=True)
+        return 0
+    if args.action == "compare":
+        from mindvla.supervision.oracle import assignment_agreement
+        from mindvla.supervision.store import SupervisionStore
+
+        rows = assignment_agreement(SupervisionStore(args.built), SupervisionStore(args.reference))
+        print("| task | demos | steps | m_t agreement | targets (reference) |\n|---|---|---|---|---|")
+        for task, r in rows.items():
+            agree = "—" if r["agreement"] is None else f"{r['agreement']:.3f}"
+            print(f"| {task} | {r['demos']} | {r['steps']} | {agree} | {r['targets']} ({r['reference_targets']}) |")
+        steps = sum(r["steps"] for r in rows.values())
+        same = sum((r["agreement"] or 0) * r["steps"] for r in rows.values())
+        print(f"\nall tasks: {same / steps:.3f} of {steps} steps" if steps else "\nno demo supervised by both")
         return 0
     from mindvla.supervision.build import build_supervision
 

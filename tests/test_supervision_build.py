@@ -165,6 +165,29 @@ def test_build_two_target_fixture(fixture_dir: Path, tmp_path: Path) -> None:
         build_supervision(fixture_dir, out, reconstruct="sim-mesh", progress=False)
 
 
+def test_assignment_agreement_counts_equal_active_targets(fixture_dir: Path, tmp_path: Path) -> None:
+    from mindvla.supervision.oracle import assignment_agreement
+
+    out = tmp_path / "sup"
+    build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False, rrd=False)
+    store = SupervisionStore(out)
+    same = assignment_agreement(store, store)["two_bowls_task"]
+    assert same == {"demos": 1, "steps": 60, "agreement": 1.0, "targets": 2, "reference_targets": 2}
+
+    class Late:  # the reference switches to the second target 10 steps later
+        def __getattr__(self, name):
+            return getattr(store, name)
+
+        def assignment(self, task, demo):
+            m = store.assignment(task, demo).copy()
+            first = int(np.argmax(m == 1))
+            m[first:first + 10] = 0
+            return m
+
+    late = assignment_agreement(store, Late())["two_bowls_task"]
+    assert late["agreement"] == pytest.approx(50 / 60)
+
+
 def test_same_geometry_is_encoded_once(fixture_dir: Path, tmp_path: Path) -> None:
     """Two task files with the same scene share the target records (cache by geometry hash)."""
     demos = tmp_path / "demos"

@@ -9,6 +9,8 @@ correctly at IoU >= ``IOU_OK``. Files without a recorded segmentation have no or
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from mindvla.formats.hdf5 import DemoFile
@@ -38,3 +40,25 @@ def target_iou(f: DemoFile, demo: str, frames: np.ndarray, masks: np.ndarray | N
             iou = float(np.median([mask_iou(masks[k], gt[k]) for k in both]))
             best = max(best, (iou, len(both) / len(shown)))
     return best
+
+
+def assignment_agreement(built: Any, reference: Any) -> dict[str, dict[str, Any]]:
+    """Per task, how often the active target m_t of ``built`` (a ``SupervisionStore``) equals ``reference``'s
+    (e.g. the privileged build of the same demos): the step-weighted share of equal m_t over the demos both
+    supervise (phase check passed in both), and whether the two chose the same number of targets.
+    Target indices follow the instruction's phrase order in both builds, so equal indices name the same phrase."""
+    out: dict[str, dict[str, Any]] = {}
+    for task in built.tasks():
+        if not reference.has(task):
+            continue
+        demos = [d for d in built.task(task).get("demos", {})
+                 if built.phase_ok(task, d) and reference.phase_ok(task, d)]
+        same = steps = 0
+        for d in demos:
+            a, b = built.assignment(task, d), reference.assignment(task, d)
+            n = min(len(a), len(b))
+            same += int((a[:n] == b[:n]).sum())
+            steps += n
+        out[task] = {"demos": len(demos), "steps": steps, "agreement": same / steps if steps else None,
+                     "targets": len(built.targets(task)), "reference_targets": len(reference.targets(task))}
+    return out
