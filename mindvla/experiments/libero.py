@@ -30,7 +30,7 @@ from typing import Any
 from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
-from mindvla.evaluation.tables import layout_chains, layout_occlusion, render, summarize
+from mindvla.evaluation.tables import layout_chains, layout_occlusion, mcnemar_exact, render, summarize, wilson
 from mindvla.experiments import bench as B
 from mindvla.experiments.ablate import (
     evaluate_cell,
@@ -281,8 +281,43 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
         for k, rs in kinds["occluded"].items():
             base = k.removesuffix("_occluded")
             rows.append((labels[base], summarize(plan_recs.get(base, []) + rs)))
-        tables["table4.csv"], tables["table4.md"] = render(layout_occlusion(rows))
+        tables["table4_tasks.csv"], tables["table4_tasks.md"] = render(layout_occlusion(rows))
+        tables["table4.csv"], tables["table4.md"] = occlusion_table(
+            [(k.removesuffix("_occluded"), plan_recs.get(k.removesuffix("_occluded"), []), rs)
+             for k, rs in kinds["occluded"].items()])
     return tables
+
+
+def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, Any]]]]) -> tuple[str, str]:
+    """Table IV: per policy, success on the normal and the occluded episodes (the same plan entries but for the
+    occluder, paired by task and episode), the drop, the measured occluded fraction and the exact McNemar test."""
+    csv_rows, md = [], []
+    for label, normal, occluded in rows:
+        by = {(r["task"], r["episode"]): r for r in normal}
+        pairs = [(by[(r["task"], r["episode"])], r) for r in occluded if (r["task"], r["episode"]) in by]
+        n = len(pairs)
+        kn = sum(bool(a["success"]) for a, _ in pairs)
+        ko = sum(bool(b["success"]) for _, b in pairs)
+        only_n = sum(bool(a["success"]) and not bool(b["success"]) for a, b in pairs)
+        only_o = sum(bool(b["success"]) and not bool(a["success"]) for a, b in pairs)
+        fr = [r["occluded_fraction"] for r in occluded if r.get("occluded_fraction") is not None]
+        frac = sum(fr) / len(fr) if fr else None
+        p = mcnemar_exact(only_n, only_o) if n else float("nan")
+        (nlo, nhi), (olo, ohi) = wilson(kn, n), wilson(ko, n)
+        level = occluded[0].get("occlusion") if occluded else None
+        csv_rows.append({"policy": label, "n": n, "occlusion": level, "normal_k": kn, "normal_lo": f"{nlo:.4f}",
+                         "normal_hi": f"{nhi:.4f}", "occluded_k": ko, "occluded_lo": f"{olo:.4f}",
+                         "occluded_hi": f"{ohi:.4f}", "measured_occluded_fraction": "" if frac is None else
+                         f"{frac:.4f}", "only_normal": only_n, "only_occluded": only_o, "p_mcnemar_exact": f"{p:.4g}"})
+        md.append([label, str(n), _cell(kn, n, nlo, nhi), _cell(ko, n, olo, ohi), f"{100 * (kn - ko) / max(n, 1):.1f}",
+                   f"{level} (measured {frac:.3f})" if frac is not None else str(level),
+                   f"{only_n} vs {only_o}, p = {p:.3g}"])
+    return render((csv_rows, md, ["policy", "n", "normal (Wilson 95%)", "occluded (Wilson 95%)", "drop (pts)",
+                                  "occluder: asked (measured fraction)", "only normal vs only occluded, exact p"]))
+
+
+def _cell(k: int, n: int, lo: float, hi: float) -> str:
+    return f"{k}/{n} ({100 * k / max(n, 1):.1f}%, {100 * lo:.0f}–{100 * hi:.0f})"
 
 
 def _probe_table(d: Path) -> str:

@@ -1,0 +1,70 @@
+"""`mindvla bench --scale libero-goal` (experiments/libero.py): its stages at a micro scale, Table IV's pairing."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from mindvla.errors import UsageError
+from mindvla.experiments import bench, libero
+
+
+def test_occlusion_table_pairs_normal_and_occluded_episodes_of_the_same_plan_entries():
+    normal = [{"task": "t", "episode": i, "success": i < 8} for i in range(10)]
+    occluded = [{"task": "t", "episode": i, "success": i < 5 or i == 9, "occlusion": 0.25,
+                 "occluded_fraction": 0.2 + 0.01 * i} for i in range(10)]
+    csv_text, md = libero.occlusion_table([("A6", normal, occluded[:9])])  # episode 9 unpaired: left out
+    row = dict(zip(csv_text.splitlines()[0].split(","), csv_text.splitlines()[1].split(",")))
+    assert (row["n"], row["normal_k"], row["occluded_k"], row["only_normal"], row["only_occluded"]) == \
+        ("9", "8", "5", "3", "0")
+    assert row["measured_occluded_fraction"] == "0.2400"
+    assert "| A6 | 9 | 8/9 (88.9%" in md and "0.25 (measured 0.240)" in md and "3 vs 0, p = 0.25" in md
+
+
+def test_stages_parse_in_run_order():
+    assert libero.parse_stages(None) == ["demos", "supervision", "main"]
+    assert libero.parse_stages("probe,main") == ["main", "probe"]
+    with pytest.raises(UsageError, match="unknown stage"):
+        libero.parse_stages("main,bogus")
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path):
+    """One LIBERO-Goal task, 1 demo, 2 training steps, 1 rollout of 8 steps, 1 chain: main and occlusion run,
+    every table rebuilds from the shipped episodes, a rerun retrains nothing."""
+    pytest.importorskip("libero.libero")
+    scale = replace(bench.SCALES["libero-goal"], name="micro-libero", libero_tasks=["put_the_bowl_on_the_plate"],
+                    libero_demos=1, image_size=32, libero_train_steps=2, batch_size=4, libero_rollouts=1,
+                    libero_max_steps=8, chains=1, chain_max_steps=4, seeds=[0], grid_variants=[], jobs=1,
+                    workers=1, record_workers=1, preset="test",
+                    overrides=["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3",
+                               "model.teacher_layers=4,11,17,23", "model.teacher_dim=2048", "model.n_layer=4"])
+    out, work = tmp_path / "out", tmp_path / "work"
+    with pytest.raises(UsageError, match="no supervision yet"):
+        libero.run_libero(scale, out, work, stages=["main"])
+    libero.run_libero(scale, out, work, stages=["demos", "supervision", "main", "occlusion"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert set(manifest["policies"]) == {"expert", "replay", "A0_seed0", "A6_seed0", "A0_seed0_chains",
+                                         "A6_seed0_chains", "A0_seed0_occluded", "A6_seed0_occluded"}
+    assert manifest["scale"]["name"] == "micro-libero"
+    table1 = (out / "table1.md").read_text()
+    assert "scripted expert (ceiling)" in table1 and "A6 (seed 0, test, 2 steps)" in table1
+    assert "| A6 vs A0 |" in (out / "paired.md").read_text()
+    assert "Avg. Len." in (out / "table2.md").read_text()
+    assert "Occluded 0.25" in (out / "table4.md").read_text()
+    assert "| A6 |" in (out / "table3.md").read_text() and "seed0" in (out / "seeds.md").read_text()
+    readme = (out / "README.md").read_text()
+    assert "candidates `rgbd`" in readme and "8-step cap" in readme and "Table II" in readme
+    assert "Supervision audit" in (out / "supervision.md").read_text() and (out / "demos.md").exists()
+    for name, text in bench.results_tables(out).items():  # re-derivable from the shipped episodes alone
+        assert (out / name).read_text() == text, name
+    recs = [json.loads(x) for x in open(work / "seed0" / "grid" / "runs" / "A6" / "eval" / "libero_goal-occluded"
+                                        / "episodes.jsonl")]
+    assert recs and all(r["occlusion"] == 0.25 for r in recs)
+    last = work / "seed0" / "grid" / "runs" / "A6" / "last"
+    stamp = last.stat().st_mtime_ns
+    libero.run_libero(scale, out, work, stages=["main"])
+    assert last.stat().st_mtime_ns == stamp
