@@ -97,7 +97,7 @@ SCALES: dict[str, Scale] = {
     "libero-goal": Scale(
         name="libero-goal", preset="quick", runner="libero", metaworld_tasks=[], demos_per_task=0,
         image_size=64, train_steps=0, batch_size=16, variants=["A0", "A6"], rollouts=0, max_steps=None,
-        libero_suite="libero_goal", libero_tasks=[], libero_demos=40, libero_train_steps=10000,
+        libero_suite="libero_goal", libero_tasks=[], libero_demos=40, libero_train_steps=20000,
         libero_rollouts=20, libero_max_steps=None, chains=100, chain_max_steps=None, jobs=2, workers=2,
         record_workers=2, candidates="rgbd", reconstruct="rgbd-fusion", seeds=[0, 1, 2],
         grid_variants=["A1", "A2", "A3", "A4", "A5", "TC"], occlusion=0.25, probe_variants=["A0", "A5", "A6"],
