@@ -70,3 +70,18 @@ def test_positions_follow_motion_not_occlusion():
     slow, fast = sorted(travel)
     assert slow < 0.01  # half hidden by the arm, it did not move
     assert 0.08 < fast < 0.16  # slid 12 cm
+
+
+def test_colour_aware_clustering_separates_touching_boxes_of_different_colours():
+    depth = np.ones((H, W), np.float32)
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    r, c = _pix(-0.1, 0.1)
+    depth[r:r + 8, c:c + 16] = 0.94  # two 8 x 8 px boxes side by side, touching: one blob in depth
+    rgb[r:r + 8, c:c + 8] = (200, 160, 100)  # light wood
+    rgb[r:r + 8, c + 8:c + 16] = (20, 40, 20)  # dark green bottle
+    pts = O.back_project(depth, K, T_WORLD)
+    plane = O.fit_table(pts.reshape(-1, 3))
+    robot = np.zeros((H, W), bool)
+    assert len(O.frame_clusters(pts, robot, plane)) == 1
+    assert len(O.frame_clusters(pts, robot, plane, rgb, colour_m=0.1)) == 2
+    assert sorted(m.sum() for m in O.frame_clusters(pts, robot, plane, rgb, colour_m=0.1)) == [64, 64]

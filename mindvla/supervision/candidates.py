@@ -208,7 +208,8 @@ def rgbd_candidates(view: DemoView) -> list[Candidate]:
     if view.robot is None:
         raise DemoFileError(f"{where}/obs has no 'agentview_robot_mask' (record demos with --with-depth-seg)")
     try:
-        tracks, _ = objects3d.track_objects(view.depth, view.robot, view.K, view.T_world)
+        tracks, _ = objects3d.track_objects(view.depth, view.robot, view.K, view.T_world, view.rgb,
+                                            objects3d.COLOUR_M)
     except ValueError as e:
         raise DemoFileError(f"{where}: {e}") from None
     out = []

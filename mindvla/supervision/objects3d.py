@@ -37,6 +37,7 @@ EPS = 0.03  # m: DBSCAN neighbourhood (about two 64² agentview pixels at a metr
 MIN_POINTS = 4  # pixels a cluster needs in a key frame
 LINK_M = 0.05  # m: centroid distance that costs as much as no mask overlap when linking tracks
 MAX_LINK_COST = 1.5  # links costing more start a new track
+COLOUR_M = 0.0  # m per unit RGB distance in the clustering (0: depth alone)
 MOVING_SHARE = 0.2  # a track's motion is the mean offset of its points that moved most (this share)
 
 
@@ -85,8 +86,11 @@ def fit_table(points: np.ndarray, seed: int = 0) -> Plane:
     return Plane(float(a), float(b), c, pts[inl, :2].min(0), pts[inl, :2].max(0), int(inl.sum()))
 
 
-def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane) -> list[np.ndarray]:
-    """Pixel masks [H, W] bool of the objects standing on the table in one frame."""
+def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane, rgb: np.ndarray | None = None,
+                   colour_m: float = 0.0) -> list[np.ndarray]:
+    """Pixel masks [H, W] bool of the objects standing on the table in one frame; with ``rgb`` [H, W, 3] (uint8)
+    and ``colour_m`` > 0 the clustering also reads colour: an RGB distance of 1 (of [0, 1]^3) counts as
+    ``colour_m`` metres, so that touching objects of different colours come apart."""
     from sklearn.cluster import DBSCAN
 
     H, W = robot.shape
@@ -101,6 +105,8 @@ def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane) -> list[
     idx, p = idx[keep], p[keep]
     if len(idx) < MIN_POINTS:
         return []
+    if rgb is not None and colour_m > 0:
+        p = np.concatenate([p, colour_m * rgb.reshape(-1, 3)[idx].astype(np.float64) / 255.0], 1)
     labels = DBSCAN(eps=EPS, min_samples=2).fit_predict(p)
     out = []
     for lab in np.unique(labels[labels >= 0]):
@@ -122,9 +128,10 @@ def _centroid(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.nanmedian(points[mask], axis=0)
 
 
-def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: np.ndarray
-                  ) -> tuple[list[np.ndarray], Plane]:
-    """Object tracks over key frames: a list of [F, H, W] bool masks (see the module docstring)."""
+def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: np.ndarray,
+                  rgb: np.ndarray | None = None, colour_m: float = 0.0) -> tuple[list[np.ndarray], Plane]:
+    """Object tracks over key frames: a list of [F, H, W] bool masks (see the module docstring); ``rgb``
+    [F, H, W, 3] and ``colour_m``: colour-aware clustering (``frame_clusters``)."""
     from scipy.optimize import linear_sum_assignment
 
     F, H, W = depth.shape
@@ -133,7 +140,7 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
     plane = fit_table(first)
     tracks: list[dict] = []  # {"masks": {k: mask}, "last": mask, "centroid": xyz}
     for k in range(F):
-        clusters = frame_clusters(points[k], robot[k], plane)
+        clusters = frame_clusters(points[k], robot[k], plane, None if rgb is None else rgb[k], colour_m)
         cents = [_centroid(points[k], m) for m in clusters]
         alive = [t for t in tracks if k - t["seen"] <= 3]
         taken = set()
