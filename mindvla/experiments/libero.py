@@ -157,7 +157,17 @@ def _main(scale: B.Scale, lay: Layout, seed: int, clock: B.Stopwatch) -> None:
                   min(scale.jobs, len(calls)))
 
 
+def _trained_runs(scale: B.Scale, lay: Layout, variants: list[str], stage: str) -> list[Path]:
+    runs = [lay.run(scale.seeds[0], v) for v in variants]
+    missing = [str(r) for r in runs if not (r / "last").exists()]
+    if missing:
+        raise UsageError(f"--only {stage} needs the first seed's trained runs (--only main,grid): missing "
+                         f"{', '.join(missing)}")
+    return runs
+
+
 def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
+    _trained_runs(scale, lay, list(scale.variants), "occlusion")
     seed = scale.seeds[0]
     p = plan(scale, occlusion=scale.occlusion)
     calls = [(str(lay.run(seed, v)), lay.suite, p, 1, scale.image_size) for v in scale.variants]
@@ -168,10 +178,7 @@ def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
 def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
     from mindvla.experiments.probe import probe_layerwise
 
-    runs = [lay.run(scale.seeds[0], v) for v in scale.probe_variants]
-    missing = [str(r) for r in runs if not (r / "last").exists()]
-    if missing:
-        raise UsageError(f"--only probe needs trained runs first (--only main,grid): missing {', '.join(missing)}")
+    runs = _trained_runs(scale, lay, list(scale.probe_variants), "probe")
     probe_layerwise(runs, lay.suite, lay.demos, lay.supervision, out / "probe")
 
 
@@ -212,7 +219,8 @@ def _sources(scale: B.Scale, lay: Layout) -> dict[str, tuple[Path, str]]:
     s0 = scale.seeds[0]
     for name, label in (("expert", "scripted expert (ceiling)"), ("replay", "open-loop replay (blind, floor)")):
         src[name] = (lay.baseline(name), label)
-    for seed in scale.seeds:
+    trained = {int(d.name[4:]) for d in lay.work.glob("seed*") if d.name[4:].isdigit()}
+    for seed in sorted(set(scale.seeds) | trained):
         for v in [*scale.variants, *scale.grid_variants]:
             run = lay.run(seed, v)
             tag = f"{v} (seed {seed}, {scale.preset}, {scale.libero_train_steps} steps)"
@@ -268,7 +276,8 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
         tables["paired.csv"], tables["paired.md"] = B.paired_table(paired, {k: k for k in paired})
         tables["table3.csv"], tables["table3.md"] = render(grid_table_from_records(
             paired, scale.libero_suite or "", scale.preset, _overrides(scale, s0)))
-    seeds = [k for k in scale.seeds if all(f"{v}_seed{k}" in plan_recs for v in scale.variants)]
+    shipped = {int(k.rsplit("_seed", 1)[1]) for k in plan_recs if "_seed" in k}
+    seeds = [k for k in sorted(shipped) if all(f"{v}_seed{k}" in plan_recs for v in scale.variants)]
     if seeds:
         per_seed = [{v: plan_recs[f"{v}_seed{k}"] for v in scale.variants} for k in seeds]
         tables["seeds.csv"], tables["seeds.md"] = B.seeds_table_from(per_seed, [f"seed{k}" for k in seeds],
