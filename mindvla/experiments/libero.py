@@ -233,7 +233,7 @@ def _sources(scale: B.Scale, lay: Layout) -> dict[str, tuple[Path, str]]:
 
 def ship(scale: B.Scale, lay: Layout, out: Path, sha: str) -> dict[str, str]:
     """Copy every finished evaluation's episodes into ``out`` (manifest.json) and rewrite every table."""
-    done = {k: v for k, v in _sources(scale, lay).items() if (v[0] / "episodes.jsonl").exists()}
+    done = {k: v for k, v in _sources(scale, lay).items() if _finished(v[0])}
     if done:
         command = f"mindvla bench --scale {scale.name} --out {out} --work {lay.work}"
         B.ship_episodes(out, {k: d for k, (d, _) in done.items()}, command=command, bench_sha=sha,
@@ -248,6 +248,15 @@ def ship(scale: B.Scale, lay: Layout, out: Path, sha: str) -> dict[str, str]:
     stages = json.loads((out / "timings.json").read_text()) if (out / "timings.json").exists() else {}
     atomic_write_text(out / "README.md", _readme(scale, out, tables, probe_md, stages, sha))
     return tables
+
+
+def _finished(eval_dir: Path) -> bool:
+    """Whether an evaluation ran its whole plan (an evaluation still running is not shipped)."""
+    episodes, summary = eval_dir / "episodes.jsonl", eval_dir / "summary.json"
+    if not episodes.exists() or not summary.exists():
+        return False
+    n = sum(1 for line in episodes.open() if line.strip())
+    return json.loads(summary.read_text()).get("episodes") == n
 
 
 def _split(recs: dict[str, list[dict[str, Any]]], suite: str) -> dict[str, dict[str, list[dict[str, Any]]]]:
