@@ -31,6 +31,8 @@ def test_committed_tables_rebuild_from_their_episodes(folder: Path) -> None:
 
 def test_committed_seed_tables_rebuild() -> None:
     for table in RESULTS.rglob("seeds.md"):
+        if (table.parent / bench.MANIFEST).exists():  # a folder's own seeds table: rebuilt with its other tables
+            continue
         csv_text, md = bench.seeds_table(bench.seed_dirs(table.parent))
         assert table.read_text() == md and (table.parent / "seeds.csv").read_text() == csv_text
 
