@@ -117,9 +117,9 @@ def test_paper_plan_pretrains_each_variant_itself_and_estimates_from_step_times(
     chains = [st for st in plan if st.get("suite") == "chains"]
     assert [st["variant"] for st in chains] == ["A0", "A6"] and chains[0]["episodes"] == 1000
     assert plan[0]["teachers"] == {"vggt": "/v"}
-    rows = bench.estimate(plan, {"train_step_s": 0.5, "base_train_step_s": 0.4, "env_step_s": 0.01})
+    rows = bench.estimate(plan, {"train_step_s": 0.5, "env_step_s": 0.01})
     by = {r["stage"]: r for r in rows}
-    assert by["pretrain A0 (libero_90)"]["estimated_s"] == pytest.approx(100_000 * 0.4)
+    assert by["pretrain A0 (libero_90)"]["estimated_s"] == pytest.approx(100_000 * 0.5)
     assert by["pretrain A6 (libero_90)"]["estimated_s"] == pytest.approx(100_000 * 0.5)
     assert by["eval A6 (libero_goal)"]["estimated_s"] == pytest.approx(200 * 600 * 0.01)
     assert by["supervision (libero_90)"]["estimated_s"] is None
@@ -134,5 +134,5 @@ def test_paper_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
     scale = replace(bench.SCALES["paper"], preset="test", batch_size=2, image_size=32)
     res = bench.run_paper(scale, tmp_path / "o", tmp_path / "w", None, dry_run=True, device="cpu")
     text = capsys.readouterr().out
-    assert "pretrain A0 (libero_90)" in text and "total (training + evaluation upper bound" in text
+    assert "pretrain A0 (libero_90)" in text and "total (training, and simulation" in text
     assert res["estimated_s"] > 0 and not (tmp_path / "o").exists() and not (tmp_path / "w").exists()

@@ -473,9 +473,10 @@ def paper_plan(scale: Scale, demos_root: Path | None, teachers: dict[str, str | 
     return stages
 
 
-def measure_costs(scale: Scale, device: str) -> dict[str, float]:
-    """Seconds per training step (paper preset, random weights of the official sizes, this device and batch) and
-    per LIBERO control step (physics + rendering at the scale's image size, this machine)."""
+def measure_costs(scale: Scale, device: str) -> dict[str, Any]:
+    """Seconds per training step of Mind-VLA (the scale's preset, random weights of the official sizes, this device
+    and batch; every variant is costed at it, an upper bound for those with fewer losses) and per LIBERO control
+    step (physics + rendering at the scale's image size, this machine; the policy's time is not included)."""
     from benchmarks.train_overhead import measure
     from mindvla.sims import make_env
 
@@ -488,20 +489,19 @@ def measure_costs(scale: Scale, device: str) -> dict[str, float]:
         env.step([0.0] * 7)
     env_s = (time.perf_counter() - t) / n
     env.close()
-    return {"train_step_s": train["mindvla_ms"] / 1000, "base_train_step_s": train["base_ms"] / 1000,
-            "env_step_s": env_s, "device": device}  # type: ignore[dict-item]
+    return {"train_step_s": train["mindvla_ms"] / 1000, "env_step_s": env_s, "device": device}
 
 
-def estimate(plan: list[dict[str, Any]], costs: dict[str, Any], policy_step_s: float = 0.0) -> list[dict[str, Any]]:
-    """Each stage's estimated seconds: training steps x step time; episodes x step cap x (env + policy step),
-    an upper bound (an episode that succeeds stops early); supervision is not estimated (None)."""
+def estimate(plan: list[dict[str, Any]], costs: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each stage's estimated seconds: training steps x step time; episodes x step cap x simulator step (every
+    episode to its cap, the policy's time left out); supervision is not estimated (None)."""
     out = []
     for st in plan:
         sec = None
         if st["kind"] == "train":
-            sec = st["steps"] * (costs["base_train_step_s"] if st["variant"] == "A0" else costs["train_step_s"])
+            sec = st["steps"] * costs["train_step_s"]
         elif st["kind"] == "eval":
-            sec = st["episodes"] * st["max_steps"] * (costs["env_step_s"] + policy_step_s)
+            sec = st["episodes"] * st["max_steps"] * costs["env_step_s"]
         out.append({**st, "estimated_s": sec})
     return out
 
@@ -527,7 +527,8 @@ def run_paper(scale: Scale, out: Path, work: Path, demos_root: Path | None, seed
                 f"{r['episodes']} episodes x <= {r['max_steps']} steps" if r["kind"] == "eval" else
                 r["demos"] or "--demos-root/" + r["suite"])
             print(f"{r['stage']:<34} {what:<32} {est}")
-        print(f"total (training + evaluation upper bound, one {dev} process): {total / 3600:.1f} h; teachers: "
+        print(f"total (training, and simulation with every episode to its cap; policy inference not included; one "
+              f"{dev} process): {total / 3600:.1f} h; teachers: "
               + (", ".join(f"{k}={v}" for k, v in teachers.items() if v) or "embedded stand-ins"))
         return {"out": str(out), "plan": rows, "estimated_s": total}
     if demos_root is None:
