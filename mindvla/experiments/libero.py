@@ -259,7 +259,7 @@ def _finished(eval_dir: Path) -> bool:
     return json.loads(summary.read_text()).get("episodes") == n
 
 
-def _split(recs: dict[str, list[dict[str, Any]]], suite: str) -> dict[str, dict[str, list[dict[str, Any]]]]:
+def _split(recs: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, list[dict[str, Any]]]]:
     """Shipped records by kind: "plan" (the suite, normal), "chains", "occluded"."""
     kinds: dict[str, dict[str, list[dict[str, Any]]]] = {"plan": {}, "chains": {}, "occluded": {}}
     for key, rs in recs.items():
@@ -272,7 +272,7 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
     """Every table of a LIBERO results folder, computed from its shipped episodes alone."""
     manifest, recs = B.read_shipped(out)
     labels = {k: p["label"] for k, p in manifest["policies"].items()}
-    kinds = _split(recs, scale.libero_suite or "")
+    kinds = _split(recs)
     s0 = scale.seeds[0]
     tables: dict[str, str] = {}
     plan_recs = kinds["plan"]
