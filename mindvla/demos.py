@@ -24,7 +24,8 @@ eye_in_hand_rgb, ee_states, gripper_states, joint_states}}``; with ``with_depth_
 state, ``SimEnv.fingerprint``), ``seed`` (and ``occluded_fraction``); data attrs ``problem_info``
 (language), ``env_args`` (JSON: suite, task, image_size, cameras, ``render`` = the env's render settings,
 instance names, camera_K / camera_T_world, occlusion), ``bddl_file_content``
-(LIBERO), ``mindvla_attempts`` / ``mindvla_successes`` / ``mindvla_seed``.
+(LIBERO), ``mindvla_attempts`` / ``mindvla_successes`` / ``mindvla_seed`` / ``mindvla_seconds`` (the
+recording's wall time, kept in the report when a finished file is skipped).
 """
 
 from __future__ import annotations
@@ -188,7 +189,8 @@ def _finished(path: Path, per_task: int, settings: dict[str, Any]) -> TaskReport
     return TaskReport(suite=env_args.get("suite", ""), task=env_args.get("task", path.stem), attempts=attempts,
                       successes=int(attrs.get("mindvla_successes", n)), kept=n,
                       mean_length=float(np.mean(lengths)) if lengths else float("nan"),
-                      contacts=int(attrs.get("mindvla_contacts", 0)), skipped=True, file=str(path))
+                      contacts=int(attrs.get("mindvla_contacts", 0)), skipped=True, file=str(path),
+                      seconds=float(attrs.get("mindvla_seconds", 0.0)))  # the recording's own time
 
 
 def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None, seed: int = 0,
@@ -264,7 +266,8 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
         if writer is not None:
             for k, v in {"mindvla_attempts": row.attempts, "mindvla_successes": row.successes,
                          "mindvla_contacts": row.contacts, "mindvla_seed": seed,
-                         "mindvla_max_attempts": cap, "mindvla_per_task": per_task}.items():
+                         "mindvla_max_attempts": cap, "mindvla_per_task": per_task,
+                         "mindvla_seconds": round(time.perf_counter() - t0, 1)}.items():
                 writer.data.attrs[k] = v
             row.file = str(writer.close())
     except BaseException:

@@ -78,6 +78,7 @@ def test_second_run_skips_finished_task(recorded):
     report = record_demos("metaworld_mt10", TASK, per_task=2, out_dir=out, image_size=48, with_depth_seg=True,
                           progress=False)
     assert report.rows[0].skipped and report.rows[0].kept == 2
+    assert report.rows[0].seconds > 0  # the recording's own time, read back from the file
     assert path.stat().st_mtime_ns == mtime
     with pytest.raises(UsageError, match="image_size=48"):  # same dir, other settings: refused
         record_demos("metaworld_mt10", TASK, per_task=2, out_dir=out, image_size=64, with_depth_seg=True,
