@@ -295,3 +295,4 @@ def test_a_validation_grid_plans_and_files_apart_from_the_benchmark(tmp_path):
     run = tmp_path / "runs" / "A0"
     assert ablate.eval_dir_for(run, "metaworld_mt10", "validation") == run / "eval" / "metaworld_mt10-validation"
     assert ablate.eval_dir_for(run, "metaworld_mt10") == run / "eval" / "metaworld_mt10"
+    assert ablate.eval_dir_for(run, "libero_goal", occluded=True) == run / "eval" / "libero_goal-occluded"

@@ -139,8 +139,10 @@ def run_dir_for(out: str | Path, suite: str, variant: str, n_suites: int) -> Pat
     return base / variant if n_suites == 1 else base / suite / variant
 
 
-def eval_dir_for(run_dir: Path, suite: str, init_stream: str = "benchmark") -> Path:
-    return run_dir / "eval" / (suite + ("-validation" if init_stream == "validation" else ""))
+def eval_dir_for(run_dir: Path, suite: str, init_stream: str = "benchmark", occluded: bool = False) -> Path:
+    """``RUN/eval/<suite>``, ``-validation`` for the validation stream, ``-occluded`` for episodes with the occluder."""
+    return run_dir / "eval" / (suite + ("-validation" if init_stream == "validation" else "")
+                               + ("-occluded" if occluded else ""))
 
 
 def _suite_dir(root: str | Path, suite: str, n_suites: int, what: str) -> Path:
@@ -219,7 +221,8 @@ def evaluate_cell(run_dir: Path, suite: str, plan: list[dict[str, Any]], workers
                   device: str | None = None, image_size: int | None = None, protocol: str = "dreamvla") -> Path:
     """Run ``plan`` for the run's last checkpoint into ``run_dir/eval/<suite>`` (finished episodes kept)."""
 
-    out_dir = eval_dir_for(run_dir, suite, plan[0].get("init_stream", "benchmark") if plan else "benchmark")
+    first = plan[0] if plan else {}
+    out_dir = eval_dir_for(run_dir, suite, first.get("init_stream", "benchmark"), first.get("occlusion") is not None)
     policy = make_policy(run=str(run_dir), device=device or ("cuda" if _cuda() else "cpu"))
     evaluate(policy, suite, plan, out_dir, protocol=protocol, workers=workers, image_size=image_size)
     return out_dir

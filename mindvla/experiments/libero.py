@@ -134,14 +134,6 @@ def _eval_one(policy_kind: str, arg: str, suite: str, plan_: list[dict[str, Any]
     return out
 
 
-def _occluded_eval(run_dir: str, suite: str, plan_: list[dict[str, Any]], workers: int, image_size: int) -> str:
-    from mindvla.policies import make_policy
-
-    out = Path(run_dir) / "eval" / f"{suite}-occluded"
-    evaluate(make_policy(run=run_dir), suite, plan_, out, workers=workers, image_size=image_size)
-    return str(out)
-
-
 def _main(scale: B.Scale, lay: Layout, seed: int, clock: B.Stopwatch) -> None:
     clock.run(f"train + eval A0, A6 (seed {seed})", _grid, scale, lay, seed, list(scale.variants))
     if seed != scale.seeds[0]:
@@ -170,8 +162,8 @@ def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     _trained_runs(scale, lay, list(scale.variants), "occlusion")
     seed = scale.seeds[0]
     p = plan(scale, occlusion=scale.occlusion)
-    calls = [(str(lay.run(seed, v)), lay.suite, p, 1, scale.image_size) for v in scale.variants]
-    clock.run(f"occlusion {scale.occlusion} A0, A6", run_parallel, _occluded_eval, calls, list(scale.variants),
+    calls = [("run", str(lay.run(seed, v)), lay.suite, p, "", 1, scale.image_size) for v in scale.variants]
+    clock.run(f"occlusion {scale.occlusion} A0, A6", run_parallel, _eval_one, calls, list(scale.variants),
               min(scale.jobs, len(calls)))
 
 
