@@ -54,7 +54,8 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     assert "scripted expert (ceiling)" in table1 and "A6 (seed 0, test, 2 steps)" in table1
     assert "| A6 vs A0 |" in (out / "paired.md").read_text()
     assert "Avg. Len." in (out / "table2.md").read_text()
-    assert "Occluded 0.25" in (out / "table4.md").read_text()
+    assert "Occluded 0.25" in (out / "table4_tasks.md").read_text()
+    assert "0.25 (measured" in (out / "table4.md").read_text()
     assert "| A6 |" in (out / "table3.md").read_text() and "seed0" in (out / "seeds.md").read_text()
     readme = (out / "README.md").read_text()
     assert "candidates `rgbd`" in readme and "8-step cap" in readme and "Table II" in readme

@@ -271,9 +271,19 @@ class PolicyServer:
         return t
 
     def stop(self) -> None:
+        """Ask the server to stop (from any thread). Both events are set in one callback: once ``_stop`` is set
+        the loop may finish and close before a second callback could be scheduled."""
         if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-            self._loop.call_soon_threadsafe(self._wake.set)
+            stop, wake = self._stop, self._wake
+
+            def _set() -> None:
+                stop.set()
+                wake.set()
+
+            try:
+                self._loop.call_soon_threadsafe(_set)
+            except RuntimeError:  # the loop has already closed: the server has stopped
+                pass
 
 
 def serve(run_dir: str | Path, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu",
