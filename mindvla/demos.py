@@ -9,7 +9,9 @@ Per task: the env is built once; attempt ``a`` starts from fresh placement ``a``
 reproduces them); only successful episodes are kept (with ``occlusion``: successful and without
 arm-occluder contact), until ``per_task`` are kept or ``max_attempts`` are spent. Each task's file
 ``DIR/<task>.hdf5`` is written under a temporary name and renamed when complete, so a rerun skips
-finished tasks (their report row is read back from the file's attributes) and never sees a half file.
+finished tasks (their report row is read back from the file's attributes) and never sees a half file; a
+rerun with a larger ``per_task`` goes on along the same stream from the next attempt and appends to a copy
+of the file (the result equals one recording of the larger count).
 ``actions`` holds what the expert meant at each recorded state: its noise-free ``label`` where it has
 one (metaworld: the noisy action is executed, the clean one recorded), else the executed action.
 
@@ -162,17 +164,19 @@ def task_path(out_dir: str | Path, task: str) -> Path:
     return Path(out_dir) / f"{task}.hdf5"
 
 
-def _finished(path: Path, per_task: int, settings: dict[str, Any]) -> TaskReport | None:
-    """The report row of a finished task file, or None when it must be (re)recorded.
+def _previous(path: Path, settings: dict[str, Any]) -> dict[str, Any] | None:
+    """What an earlier complete file of this task holds (None: no readable file).
 
     A file recorded with other ``settings`` (image size, depth/segmentation, occlusion) is an error."""
     if not path.exists():
         return None
     try:
         with DemoFile(path) as f:
-            attrs, n = f.attrs, len(f.demo_names())
+            attrs, names = f.attrs, f.demo_names()
             env_args = f.env_args
-            lengths = [f.length(d) for d in f.demo_names()]
+            lengths = [f.length(d) for d in names]
+            fractions = [float(f.data[d].attrs["occluded_fraction"]) for d in names
+                         if "occluded_fraction" in f.data[d].attrs]
     except DemoFileError:
         return None
     for key, want in settings.items():
@@ -182,15 +186,33 @@ def _finished(path: Path, per_task: int, settings: dict[str, Any]) -> TaskReport
         if have != want:
             raise UsageError(f"{path}: recorded with {key}={have}, this run asks for {key}={want}; "
                              f"use another --out directory or remove the file")
-    attempts = int(attrs.get("mindvla_attempts", n))
-    done = n >= per_task or attempts >= int(attrs.get("mindvla_max_attempts", attempts + 1))
-    if not done:
+    n = len(names)
+    return {"attrs": attrs, "n": n, "lengths": lengths, "fractions": fractions, "env_args": env_args,
+            "attempts": int(attrs.get("mindvla_attempts", n)), "seed": attrs.get("mindvla_seed")}
+
+
+def _previous_row(prev: dict[str, Any], path: Path) -> TaskReport:
+    a, lengths = prev["attrs"], prev["lengths"]
+    return TaskReport(suite=prev["env_args"].get("suite", ""), task=prev["env_args"].get("task", path.stem),
+                      attempts=prev["attempts"], successes=int(a.get("mindvla_successes", prev["n"])),
+                      kept=prev["n"], mean_length=float(np.mean(lengths)) if lengths else float("nan"),
+                      contacts=int(a.get("mindvla_contacts", 0)), skipped=True, file=str(path),
+                      seconds=float(a.get("mindvla_seconds", 0.0)))  # the recording's own time
+
+
+def _finished(path: Path, per_task: int, settings: dict[str, Any], cap: int | None = None) -> TaskReport | None:
+    """The report row of a task file that needs nothing more, or None when it must be recorded or extended.
+
+    Finished: it holds ``per_task`` demos, or its attempts reached ``cap`` (the request's attempt budget; by
+    default the one it was recorded with)."""
+    prev = _previous(path, settings)
+    if prev is None:
         return None
-    return TaskReport(suite=env_args.get("suite", ""), task=env_args.get("task", path.stem), attempts=attempts,
-                      successes=int(attrs.get("mindvla_successes", n)), kept=n,
-                      mean_length=float(np.mean(lengths)) if lengths else float("nan"),
-                      contacts=int(attrs.get("mindvla_contacts", 0)), skipped=True, file=str(path),
-                      seconds=float(attrs.get("mindvla_seconds", 0.0)))  # the recording's own time
+    if cap is None:
+        cap = int(prev["attrs"].get("mindvla_max_attempts", prev["attempts"] + 1))
+    if prev["n"] >= per_task or prev["attempts"] >= cap:
+        return _previous_row(prev, path)
+    return None
 
 
 def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None, seed: int = 0,
@@ -210,26 +232,39 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
         parse_meshes(settings["meshes"])
     elif meshes not in (None, "full"):
         raise UsageError(f"--meshes {meshes}: {suite} renders its full meshes (decimated meshes are LIBERO-only)")
-    if path is not None:
-        row = _finished(path, per_task, settings)
+    cap = per_task if table_mode else (max_attempts or 3 * per_task + 5)
+    prev = _previous(path, settings) if path is not None else None
+    if prev is not None:
+        row = _finished(path, per_task, settings, cap)
         if row is not None:
             if queue is not None:
                 queue.put(("skip", task))
             return row
+        if prev["seed"] is not None and int(prev["seed"]) != seed:
+            raise UsageError(f"{path}: recorded from demo stream --seed {prev['seed']}, this run asks for "
+                             f"--seed {seed}; extend it with the same --seed or use another --out directory")
     if path is not None:  # temporaries of an interrupted earlier run of this task
         for stale in path.parent.glob(f".{path.name}.*.tmp"):
             stale.unlink(missing_ok=True)
-    cap = per_task if table_mode else (max_attempts or 3 * per_task + 5)
     env = make_env(suite, task, image_size=image_size, cameras=cameras, depth_seg=with_depth_seg and cameras,
                    occlusion=occlusion, seed=seed, meshes=settings.get("meshes"))
     expert = make_expert(env, noise=_default_noise(suite, noise), seed=seed)
     row = TaskReport(suite=suite, task=env.task)
-    lengths, fractions = [], []
+    lengths: list[int] = []
+    fractions: list[float] = []
     writer = None
+    start, seconds_before = 0, 0.0
+    if prev is not None:  # a larger --per-task than the file was recorded with: go on along the same stream
+        before = _previous_row(prev, path)
+        row.attempts, row.successes, row.kept, row.contacts = (before.attempts, before.successes, before.kept,
+                                                               before.contacts)
+        lengths, fractions = list(prev["lengths"]), list(prev["fractions"])
+        start, seconds_before = before.attempts, before.seconds
+        writer = DemoWriter.extend(path)
     bar = tqdm(total=cap, desc=env.task, unit="ep", leave=False,
                disable=None if progress is None else not progress) if queue is None else None
     try:
-        for attempt in range(cap):
+        for attempt in range(start, cap):
             ep_seed = _episode_seed(seed, attempt)
             ok, steps, arrays, info = run_episode(env, expert, attempt, ep_seed, record=path is not None,
                                                   max_steps=max_steps, stream_seed=seed)
@@ -267,7 +302,7 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
             for k, v in {"mindvla_attempts": row.attempts, "mindvla_successes": row.successes,
                          "mindvla_contacts": row.contacts, "mindvla_seed": seed,
                          "mindvla_max_attempts": cap, "mindvla_per_task": per_task,
-                         "mindvla_seconds": round(time.perf_counter() - t0, 1)}.items():
+                         "mindvla_seconds": round(seconds_before + time.perf_counter() - t0, 1)}.items():
                 writer.data.attrs[k] = v
             row.file = str(writer.close())
     except BaseException:
@@ -282,7 +317,7 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
     if fractions:
         row.mean_occluded = float(np.mean(fractions))
         row.worst_occluded = max(fractions, key=lambda f: abs(f - occlusion))
-    row.seconds = time.perf_counter() - t0
+    row.seconds = seconds_before + time.perf_counter() - t0
     return row
 
 

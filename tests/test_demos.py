@@ -86,6 +86,31 @@ def test_second_run_skips_finished_task(recorded):
     assert path.stat().st_mtime_ns == mtime
 
 
+def test_larger_per_task_extends_the_file_along_the_same_stream(recorded, tmp_path):
+    out, first = recorded
+    ext = tmp_path / "ext"
+    ext.mkdir()
+    (ext / f"{TASK}.hdf5").write_bytes(task_path(out, TASK).read_bytes())
+    report = record_demos("metaworld_mt10", TASK, per_task=3, out_dir=ext, seed=0, image_size=48,
+                          with_depth_seg=True, progress=False)
+    fresh = record_demos("metaworld_mt10", TASK, per_task=3, out_dir=tmp_path / "fresh", seed=0, image_size=48,
+                         with_depth_seg=True, progress=False)
+    row, want = report.rows[0], fresh.rows[0]
+    assert not row.skipped and row.kept == 3
+    assert (row.attempts, row.successes) == (want.attempts, want.successes)
+    assert row.attempts > first.rows[0].attempts
+    with DemoFile(task_path(ext, TASK)) as a, DemoFile(task_path(tmp_path / "fresh", TASK)) as b:
+        assert a.demo_names() == b.demo_names() == ["demo_0", "demo_1", "demo_2"]
+        for d, e in zip(a, b, strict=True):  # the same demos as one recording of three
+            assert d.attrs["init_index"] == e.attrs["init_index"]
+            np.testing.assert_array_equal(d.actions, e.actions)
+        assert a.attrs["mindvla_attempts"] == row.attempts and a.attrs["mindvla_per_task"] == 3
+    assert not [p for p in os.listdir(ext) if p.startswith(".")]
+    with pytest.raises(UsageError, match="--seed 0"):  # another stream cannot extend it
+        record_demos("metaworld_mt10", TASK, per_task=4, out_dir=ext, seed=1, image_size=48, with_depth_seg=True,
+                     progress=False)
+
+
 def test_table_mode_writes_no_files(tmp_path):
     report = record_demos("metaworld_mt10", "reach-v3", per_task=2, out_dir=tmp_path, cameras=False,
                           progress=False)

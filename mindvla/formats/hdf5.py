@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -213,6 +214,25 @@ class DemoWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        self._open_new(language, env_args, bddl, problem_name, attrs)
+
+    @classmethod
+    def extend(cls, path: str | Path) -> DemoWriter:
+        """A writer that appends ``demo_<n>...`` to a copy of the finished file ``path`` (renamed over it on close)."""
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        shutil.copyfile(self.path, self.tmp)
+        self._h5 = h5py.File(self.tmp, "a")
+        self.data = self._h5["data"]
+        names = [k for k in self.data if k.startswith("demo_")]
+        self.count = len(names)
+        self.total = int(self.data.attrs.get("total", sum(int(self.data[k].attrs["num_samples"]) for k in names)))
+        self._closed = False
+        return self
+
+    def _open_new(self, language: str, env_args: dict[str, Any] | None, bddl: str | None, problem_name: str,
+                  attrs: dict[str, Any] | None) -> None:
         self._h5 = h5py.File(self.tmp, "w")
         data = self._h5.create_group("data")
         data.attrs["problem_info"] = json.dumps(
