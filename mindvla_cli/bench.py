@@ -40,8 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", help="comma-separated seeds: quick, each into <out>/seed<k>, then <out>/seeds.md "
                    "over every seed there (rates, mean, pooled paired test); libero-goal, the training seeds "
                    "--only main runs (default: the first of the scale's)")
-    p.add_argument("--only", help="libero-goal: comma-separated stages to run (demos, supervision, main, grid, "
-                   "occlusion, probe; default demos,supervision,main); the tables are rewritten after any")
+    p.add_argument("--only", help="libero-goal: comma-separated stages to run (demos, supervision, main, "
+                   "validation, grid, occlusion, probe; default demos,supervision,main); the tables are rewritten "
+                   "after any")
     p.add_argument("--demos-root", default=None, help="paper scale: folder with <suite>/*.hdf5 demos")
     for name, what in (("vggt", "VGGT checkpoint"), ("vae", "VAE (diffusers AutoencoderKL) directory"),
                        ("sam3", "SAM 3 directory (candidates)"), ("clip", "CLIP directory (ranking, text encoder)"),

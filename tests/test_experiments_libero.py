@@ -25,7 +25,7 @@ def test_occlusion_table_pairs_normal_and_occluded_episodes_of_the_same_plan_ent
 
 def test_stages_parse_in_run_order():
     assert libero.parse_stages(None) == ["demos", "supervision", "main"]
-    assert libero.parse_stages("probe,main") == ["main", "probe"]
+    assert libero.parse_stages("probe,main,validation") == ["main", "validation", "probe"]
     with pytest.raises(UsageError, match="unknown stage"):
         libero.parse_stages("main,bogus")
 
@@ -33,26 +33,33 @@ def test_stages_parse_in_run_order():
 @pytest.mark.sim
 @pytest.mark.slow
 def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path):
-    """One LIBERO-Goal task, 1 demo, 2 training steps, 1 rollout of 8 steps, 1 chain: main and occlusion run,
-    every table rebuilds from the shipped episodes, a rerun retrains nothing."""
+    """One LIBERO-Goal task, 1 demo, 2 training steps, 1 rollout of 8 steps, 1 chain: main, validation and
+    occlusion run, every table rebuilds from the shipped episodes, a rerun retrains nothing."""
     pytest.importorskip("libero.libero")
     scale = replace(bench.SCALES["libero-goal"], name="micro-libero", libero_tasks=["put_the_bowl_on_the_plate"],
                     libero_demos=1, image_size=32, libero_train_steps=2, batch_size=4, libero_rollouts=1,
                     libero_max_steps=8, chains=1, chain_max_steps=4, seeds=[0], grid_variants=[], jobs=1,
+                    validation_rollouts=1,
                     workers=1, record_workers=1, preset="test",
                     overrides=["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3",
                                "model.teacher_layers=4,11,17,23", "model.teacher_dim=2048", "model.n_layer=4"])
     out, work = tmp_path / "out", tmp_path / "work"
     with pytest.raises(UsageError, match="no supervision yet"):
         libero.run_libero(scale, out, work, stages=["main"])
-    libero.run_libero(scale, out, work, stages=["demos", "supervision", "main", "occlusion"])
+    libero.run_libero(scale, out, work, stages=["demos", "supervision", "main", "validation", "occlusion"])
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["policies"]) == {"expert", "replay", "A0_seed0", "A6_seed0", "A0_seed0_chains",
-                                         "A6_seed0_chains", "A0_seed0_occluded", "A6_seed0_occluded"}
+                                         "A6_seed0_chains", "A0_seed0_occluded", "A6_seed0_occluded",
+                                         "A0_seed0_validation", "A6_seed0_validation", "replay_validation"}
     assert manifest["scale"]["name"] == "micro-libero"
     table1 = (out / "table1.md").read_text()
     assert "scripted expert (ceiling)" in table1 and "A6 (seed 0, test, 2 steps)" in table1
-    assert "| A6 vs A0 |" in (out / "paired.md").read_text()
+    assert "| A6 vs A0 |" in (out / "paired.md").read_text() and "| A6 vs replay |" in (out / "paired.md").read_text()
+    val = bench.read_shipped(out)[1]["replay_validation"]
+    assert [r["init_stream"] for r in val] == ["validation"]
+    assert "open-loop replay" in (out / "validation.md").read_text()
+    assert "| A6 vs replay |" in (out / "validation_paired.md").read_text() and "Validation placements" in \
+        (out / "README.md").read_text()
     assert "Avg. Len." in (out / "table2.md").read_text()
     assert "Occluded 0.25" in (out / "table4_tasks.md").read_text()
     assert "0.25 (measured" in (out / "table4.md").read_text()

@@ -65,3 +65,10 @@ def test_paired_table_compares_with_a0_per_task_and_overall(tmp_path: Path) -> N
     _ship(tmp_path, {"replay": [False] * 4, "A0": [True, False, False, True], "A6": [True, True, True, True]})
     _, md = bench.paired_table(bench.read_shipped(tmp_path)[1], {"A0": "A0", "A6": "A6", "replay": "replay"})
     assert "| A6 vs A0 | reach-v3 | 4 | 4 vs 2 | 2 | 0 | 0.5 |" in md and "| replay vs A0 | **all** |" in md
+
+
+def test_paired_table_against_the_blind_floor(tmp_path: Path) -> None:
+    _ship(tmp_path, {"replay": [True, False, False, False], "A0": [True, False, False, True], "A6": [True] * 4})
+    csv_text, md = bench.paired_table(bench.read_shipped(tmp_path)[1], {}, floor="replay")
+    assert "| A6 vs replay | **all** | 4 | 4 vs 1 | 3 | 0 | 0.25 |" in md and "| A0 vs replay |" in md
+    assert "| A6 vs A0 |" in md and "replay vs A0" not in md  # the floor is a reference, never compared to A0

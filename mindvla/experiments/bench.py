@@ -72,6 +72,7 @@ class Scale:
     grid_variants: list[str] = field(default_factory=list)  # the rest of the ablation grid, at the first seed
     occlusion: float | None = None  # occluded fraction of the target in the occlusion stage (None: no stage)
     probe_variants: list[str] = field(default_factory=list)  # runs of the first seed the layer-wise probe reads
+    validation_rollouts: int = 0  # episodes per task on validation placements (validation stage; 0: no stage)
 
 
 SCALES: dict[str, Scale] = {
@@ -101,6 +102,7 @@ SCALES: dict[str, Scale] = {
         libero_rollouts=20, libero_max_steps=None, chains=100, chain_max_steps=None, jobs=2, workers=2,
         record_workers=2, candidates="rgbd", reconstruct="rgbd-fusion", seeds=[0, 1, 2],
         grid_variants=["A1", "A2", "A3", "A4", "A5", "TC"], occlusion=0.25, probe_variants=["A0", "A5", "A6"],
+        validation_rollouts=10,  # 100 fresh placements: where the demo count and steps are chosen
     ),
     "paper": Scale(
         name="paper", runner="paper", preset="paper", metaworld_tasks=[], demos_per_task=50, image_size=128,
@@ -306,12 +308,17 @@ def read_shipped(out: Path) -> tuple[dict[str, Any], dict[str, list[dict[str, An
     return manifest, recs
 
 
-def paired_table(recs: dict[str, list[dict[str, Any]]], labels: dict[str, str], base: str = "A0") -> tuple[str, str]:
+def paired_table(recs: dict[str, list[dict[str, Any]]], labels: dict[str, str], base: str = "A0",
+                 floor: str | None = None) -> tuple[str, str]:
     """Exact McNemar of every policy against ``base`` (and the seed's A3-A2, A5-A4, A6-A5 pairs where both
-    are present), per task and over all tasks: CSV and Markdown."""
+    are present), and of every policy against ``floor`` (blind replay) where given, per task and over all tasks:
+    CSV and Markdown."""
 
-    pairs = [(k, base) for k in recs if k != base] if base in recs else []
-    pairs += [p for p in grid_pairs(list(recs)) if p not in pairs and p[0] in recs and p[1] in recs]
+    pairs = [(k, base) for k in recs if k not in (base, floor)] if base in recs else []
+    learned = [k for k in recs if k != floor]
+    pairs += [p for p in grid_pairs(learned) if p not in pairs and p[0] in recs and p[1] in recs]
+    if floor is not None and floor in recs:
+        pairs += [(k, floor) for k in recs if k != floor]
     csv_rows, md = [], []
     for a, b in pairs:
         tasks = list(dict.fromkeys(r.get("task", "chains") for r in recs[a]))

@@ -13,6 +13,9 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
 - ``main``: per seed, A0 and A6 at equal budget, each on the protocol's 20 rollouts per task (official init
   states 0-19, 5 no-op steps, the protocol's step cap; one plan for every variant and seed); at the first seed
   also the scripted expert (ceiling), blind replay (floor) and the first ``Scale.chains`` CALVIN-style chains;
+- ``validation``: A0, A6 (first seed) and blind replay on ``Scale.validation_rollouts`` fresh validation
+  placements per task (disjoint from the demos and the official init states): where a scale's demo count and
+  steps are chosen, never on the benchmark plan;
 - ``grid``: the other variants at the first seed, on the same plan;
 - ``occlusion``: A0 and A6 (first seed) on the same episodes with the occluder;
 - ``probe``: ``probe layerwise`` on A0, A5 and A6 (first seed).
@@ -43,7 +46,7 @@ from mindvla.policies import ExpertPolicy, ReplayPolicy
 from mindvla.runs import atomic_write_text, git_sha
 from mindvla.supervision.build import build_supervision
 
-STAGES = ("demos", "supervision", "main", "grid", "occlusion", "probe")
+STAGES = ("demos", "supervision", "main", "validation", "grid", "occlusion", "probe")
 DEFAULT_STAGES = ("demos", "supervision", "main")
 
 
@@ -73,14 +76,22 @@ class Layout:
     def run(self, seed: int, variant: str) -> Path:
         return run_dir_for(self.grid(seed), self.suite, variant, 1)
 
-    def baseline(self, name: str) -> Path:
-        return self.work / "baselines" / name / "eval" / self.suite
+    def baseline(self, name: str, init_stream: str = "benchmark") -> Path:
+        return self.work / "baselines" / name / "eval" / (self.suite + ("-validation" if init_stream == "validation"
+                                                                        else ""))
 
 
 def plan(scale: B.Scale, occlusion: float | None = None) -> list[dict[str, Any]]:
     """The one evaluation plan of every variant and seed (plan seed 0: identical episodes across training seeds)."""
     return protocols.build_plan(scale.libero_suite or "", tasks=_tasks(scale), rollouts_per_task=scale.libero_rollouts,
                                 max_steps=scale.libero_max_steps, occlusion=occlusion, seed=0)
+
+
+def validation_plan(scale: B.Scale) -> list[dict[str, Any]]:
+    """``Scale.validation_rollouts`` fresh validation placements per task (plan seed 0)."""
+    return protocols.build_plan(scale.libero_suite or "", tasks=_tasks(scale),
+                                rollouts_per_task=scale.validation_rollouts, max_steps=scale.libero_max_steps, seed=0,
+                                init_stream="validation")
 
 
 def chain_plan(scale: B.Scale) -> list[dict[str, Any]]:
@@ -158,6 +169,18 @@ def _trained_runs(scale: B.Scale, lay: Layout, variants: list[str], stage: str) 
     return runs
 
 
+def _validation(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
+    if not scale.validation_rollouts:
+        raise UsageError(f"scale {scale.name} has no validation stage (validation_rollouts = 0)")
+    _trained_runs(scale, lay, list(scale.variants), "validation")
+    vp = validation_plan(scale)
+    calls = [("run", str(lay.run(scale.seeds[0], v)), lay.suite, vp, "", 1, scale.image_size) for v in scale.variants]
+    calls.append(("replay", str(lay.demos), lay.suite, vp, str(lay.baseline("replay", "validation")), 1,
+                  scale.image_size))
+    clock.run(f"validation ({scale.validation_rollouts} placements per task) A0, A6, replay", run_parallel,
+              _eval_one, calls, [*scale.variants, "replay"], min(scale.jobs, len(calls)))
+
+
 def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     _trained_runs(scale, lay, list(scale.variants), "occlusion")
     seed = scale.seeds[0]
@@ -192,6 +215,8 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
     if "main" in stages:
         for k in seeds or scale.seeds[:1]:
             _main(scale, lay, k, clock)
+    if "validation" in stages:
+        _validation(scale, lay, clock)
     if "grid" in stages:
         clock.run("grid (first seed)", _grid, scale, lay, scale.seeds[0], list(scale.variants) + scale.grid_variants)
     if "occlusion" in stages:
@@ -211,6 +236,7 @@ def _sources(scale: B.Scale, lay: Layout) -> dict[str, tuple[Path, str]]:
     s0 = scale.seeds[0]
     for name, label in (("expert", "scripted expert (ceiling)"), ("replay", "open-loop replay (blind, floor)")):
         src[name] = (lay.baseline(name), label)
+    src["replay_validation"] = (lay.baseline("replay", "validation"), "open-loop replay (blind, floor)")
     trained = {int(d.name[4:]) for d in lay.work.glob("seed*") if d.name[4:].isdigit()}
     for seed in sorted(set(scale.seeds) | trained):
         for v in [*scale.variants, *scale.grid_variants]:
@@ -220,6 +246,7 @@ def _sources(scale: B.Scale, lay: Layout) -> dict[str, tuple[Path, str]]:
             if seed == s0:
                 src[f"{v}_seed{seed}_chains"] = (run / "eval" / "chains", tag)
                 src[f"{v}_seed{seed}_occluded"] = (run / "eval" / f"{lay.suite}-occluded", tag + ", occluded")
+                src[f"{v}_seed{seed}_validation"] = (run / "eval" / f"{lay.suite}-validation", tag)
     return src
 
 
@@ -252,10 +279,10 @@ def _finished(eval_dir: Path) -> bool:
 
 
 def _split(recs: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, list[dict[str, Any]]]]:
-    """Shipped records by kind: "plan" (the suite, normal), "chains", "occluded"."""
-    kinds: dict[str, dict[str, list[dict[str, Any]]]] = {"plan": {}, "chains": {}, "occluded": {}}
+    """Shipped records by kind: "plan" (the suite, normal), "chains", "occluded", "validation"."""
+    kinds: dict[str, dict[str, list[dict[str, Any]]]] = {"plan": {}, "chains": {}, "occluded": {}, "validation": {}}
     for key, rs in recs.items():
-        kind = "chains" if key.endswith("_chains") else "occluded" if key.endswith("_occluded") else "plan"
+        kind = next((k for k in ("chains", "occluded", "validation") if key.endswith(f"_{k}")), "plan")
         kinds[kind][key] = rs
     return kinds
 
@@ -274,7 +301,8 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
         csv_text, md = B.learning_table([(labels[k], summarize(plan_recs[k])) for k in first])
         tables["table1.csv"], tables["table1.md"] = csv_text, md
         paired = {k.removesuffix(f"_seed{s0}"): plan_recs[k] for k in first if k.endswith(f"_seed{s0}")}
-        tables["paired.csv"], tables["paired.md"] = B.paired_table(paired, {k: k for k in paired})
+        against = dict(paired, **({"replay": plan_recs["replay"]} if "replay" in plan_recs else {}))
+        tables["paired.csv"], tables["paired.md"] = B.paired_table(against, {k: k for k in against}, floor="replay")
         tables["table3.csv"], tables["table3.md"] = render(grid_table_from_records(
             paired, scale.libero_suite or "", scale.preset, _overrides(scale, s0)))
     shipped = {int(k.rsplit("_seed", 1)[1]) for k in plan_recs if "_seed" in k}
@@ -283,6 +311,14 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
         per_seed = [{v: plan_recs[f"{v}_seed{k}"] for v in scale.variants} for k in seeds]
         tables["seeds.csv"], tables["seeds.md"] = B.seeds_table_from(per_seed, [f"seed{k}" for k in seeds],
                                                                      tuple(scale.variants))
+    val = kinds["validation"]
+    if val:
+        order = [k for k in [*(f"{v}_seed{s0}_validation" for v in scale.variants), "replay_validation"] if k in val]
+        tables["validation.csv"], tables["validation.md"] = B.learning_table([(labels[k], summarize(val[k]))
+                                                                              for k in order])
+        named = {k.removesuffix("_validation").removesuffix(f"_seed{s0}"): val[k] for k in order}
+        tables["validation_paired.csv"], tables["validation_paired.md"] = B.paired_table(
+            named, {k: k for k in named}, floor="replay")
     if kinds["chains"]:
         tables["table2.csv"], tables["table2.md"] = render(layout_chains(
             [(labels[k], summarize(rs)) for k, rs in kinds["chains"].items()]))
@@ -365,13 +401,17 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
              f"tasks on the official init states, {p0['wait_steps']} no-op steps, {p0['max_steps']}-step cap",
              "- stage times: " + (", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items()) or "none yet"), ""]
     sections = [("Table I row: success per task (n per cell, Wilson 95% over all tasks)", "table1.md"),
-                ("Paired tests against A0 and the seed's pairs (identical episodes, exact McNemar)", "paired.md"),
+                ("Paired tests against A0, the seed's pairs and blind replay (identical episodes, exact McNemar)",
+                 "paired.md"),
                 ("Table II: CALVIN-style chains (first N of the fixed 1000; SR of 1..5 consecutive subtasks)",
                  "table2.md"),
                 ("Table III: ablation (first seed)", "table3.md"),
                 ("Table IV: normal vs occluded (the same episodes with the occluder)", "table4.md"),
                 ("A0 vs A6 over training seeds (rates, mean, pooled exact McNemar on the summed discordant pairs)",
-                 "seeds.md")]
+                 "seeds.md"),
+                (f"Validation placements (not the benchmark: {scale.validation_rollouts} fresh placements per task, "
+                 "disjoint from the demos and the official init states; where the scale is chosen)", "validation.md"),
+                ("Validation placements: paired tests (A6 vs A0, each against blind replay)", "validation_paired.md")]
     for title, name in sections:
         if name in tables:
             lines += [f"## {title}", "", tables[name], ""]
