@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "from training and simulator step times measured on this machine; run nothing")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override applied to every training run")
+    p.add_argument("--scale-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change one field of the scale (e.g. libero_demos=80; recorded in the results' manifest); "
+                        "use another --out and --work for a changed scale")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     res = run_bench(args.scale, out, work=args.work, seed=args.seed, demos_root=args.demos_root,
                     overrides=args.overrides, seeds=seeds, only=args.only,
                     teachers={k: getattr(args, k) for k in ("vggt", "vae", "sam3", "clip", "qwen")},
-                    dry_run=args.dry_run)
+                    dry_run=args.dry_run, scale_set=args.scale_set)
     if args.dry_run:
         return 0
     print(f"wrote {res['out']}/" + ("seeds.md" if args.scale == "quick" else "README.md"))

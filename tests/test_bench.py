@@ -136,3 +136,13 @@ def test_paper_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "pretrain A0 (libero_90)" in text and "total (training, and simulation" in text
     assert res["estimated_s"] > 0 and not (tmp_path / "o").exists() and not (tmp_path / "w").exists()
+
+
+def test_scale_set_changes_fields_by_their_type_and_refuses_unknown_ones():
+    s = bench.scale_with(bench.SCALES["libero-goal"], ["libero_demos=80", "seeds=0,1", "occlusion=none",
+                                                      "candidates=sim"])
+    assert (s.libero_demos, s.seeds, s.occlusion, s.candidates) == (80, [0, 1], None, "sim")
+    assert bench.SCALES["libero-goal"].libero_demos == 40  # the named scale is untouched
+    for bad in ("libero_demos=many", "no_such_field=1", "name=x", "libero_demos"):
+        with pytest.raises(UsageError, match="--scale-set"):
+            bench.scale_with(bench.SCALES["libero-goal"], [bad])

@@ -46,7 +46,12 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     out, work = tmp_path / "out", tmp_path / "work"
     with pytest.raises(UsageError, match="no supervision yet"):
         libero.run_libero(scale, out, work, stages=["main"])
-    libero.run_libero(scale, out, work, stages=["demos", "supervision", "main", "validation", "occlusion"])
+    libero.run_libero(scale, out, work, stages=["demos", "supervision", "validation"])  # trains, no benchmark run
+    runs = work / "seed0" / "grid" / "runs"
+    assert (runs / "A6" / "last").exists() and not (runs / "A6" / "eval" / "libero_goal").exists()
+    trained = (runs / "A6" / "last").stat().st_mtime_ns
+    libero.run_libero(scale, out, work, stages=["main", "occlusion"])
+    assert (runs / "A6" / "last").stat().st_mtime_ns == trained  # the validation stage's runs are the main ones
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["policies"]) == {"expert", "replay", "A0_seed0", "A6_seed0", "A0_seed0_chains",
                                          "A6_seed0_chains", "A0_seed0_occluded", "A6_seed0_occluded",

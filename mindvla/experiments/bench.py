@@ -75,6 +75,39 @@ class Scale:
     validation_rollouts: int = 0  # episodes per task on validation placements (validation stage; 0: no stage)
 
 
+def scale_with(scale: Scale, items: list[str]) -> Scale:
+    """``scale`` with ``FIELD=VALUE`` items applied (``--scale-set``), each parsed as its field's current type:
+    ints, floats, strings, ``none`` for optional fields, comma-separated lists."""
+    fields = asdict(scale)
+    changed: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or key not in fields or key == "name":
+            raise UsageError(f"--scale-set {item!r}: want FIELD=VALUE with FIELD one of "
+                             f"{', '.join(k for k in fields if k != 'name')}")
+        cur = fields[key]
+        try:
+            if isinstance(cur, list):
+                parts = [x.strip() for x in text.split(",") if x.strip()]
+                value: Any = [int(x) for x in parts] if cur and isinstance(cur[0], int) else parts
+            elif text.strip().lower() == "none" and (cur is None or key.endswith(("max_steps", "occlusion"))):
+                value = None
+            elif isinstance(cur, bool):
+                value = {"true": True, "false": False}[text.strip().lower()]
+            elif isinstance(cur, int):
+                value = int(text)
+            elif isinstance(cur, float) or cur is None:
+                value = float(text) if "." in text else int(text)
+            else:
+                value = text
+        except (ValueError, KeyError):
+            raise UsageError(f"--scale-set {item!r}: {text!r} is not a valid {key} "
+                             f"(now {cur!r})") from None
+        changed[key] = value
+    return Scale(**{**fields, **changed})
+
+
 SCALES: dict[str, Scale] = {
     "quick": Scale(
         name="quick", preset="quick",
@@ -624,10 +657,11 @@ def write_seeds_table(out: Path, dirs: list[Path]) -> str:
 def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, seed: int = 0,
               demos_root: str | Path | None = None, overrides: list[str] | None = None,
               seeds: list[int] | None = None, only: str | None = None,
-              teachers: dict[str, str | None] | None = None, dry_run: bool = False) -> dict[str, Any]:
+              teachers: dict[str, str | None] | None = None, dry_run: bool = False,
+              scale_set: list[str] | None = None) -> dict[str, Any]:
     if scale_name not in SCALES:
         raise UsageError(f"unknown scale {scale_name!r}; valid: {', '.join(SCALES)}")
-    scale = SCALES[scale_name]
+    scale = scale_with(SCALES[scale_name], scale_set or [])
     if overrides:
         scale = Scale(**{**asdict(scale), "overrides": scale.overrides + list(overrides)})
     out = Path(out)

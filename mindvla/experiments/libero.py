@@ -27,6 +27,7 @@ Heavy artefacts (demos, supervision, run dirs) go to ``--work`` (default ``<out>
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,8 @@ from mindvla.experiments.ablate import (
     run_ablation,
     run_dir_for,
     run_parallel,
+    train_cell,
+    variant_config,
 )
 from mindvla.policies import ExpertPolicy, ReplayPolicy
 from mindvla.runs import atomic_write_text, git_sha
@@ -169,10 +172,31 @@ def _trained_runs(scale: B.Scale, lay: Layout, variants: list[str], stage: str) 
     return runs
 
 
+def _train_one(variant: str, preset: str, overrides: list[str], demos: str, supervision: str, run_dir: str,
+               threads: int) -> str:
+    """Train one variant (no evaluation) in its own process, with the grid's exact config."""
+    import torch
+
+    torch.set_num_threads(threads)
+    train_cell(variant_config(variant, preset, overrides), Path(demos), Path(supervision), Path(run_dir))
+    return run_dir
+
+
+def _train(scale: B.Scale, lay: Layout, seed: int, variants: list[str]) -> None:
+    n = min(scale.jobs, len(variants))
+    calls = [(v, scale.preset, _overrides(scale, seed), str(lay.demos), str(lay.supervision), str(lay.run(seed, v)),
+              max(1, (os.cpu_count() or 1) // n)) for v in variants]
+    run_parallel(_train_one, calls, variants, n)
+
+
 def _validation(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
+    """A0 and A6 of the first seed (trained here if missing: no benchmark episode is run) and blind replay on
+    the validation placements."""
     if not scale.validation_rollouts:
         raise UsageError(f"scale {scale.name} has no validation stage (validation_rollouts = 0)")
-    _trained_runs(scale, lay, list(scale.variants), "validation")
+    seed = scale.seeds[0]
+    if not all((lay.run(seed, v) / "last").exists() for v in scale.variants):
+        clock.run(f"train A0, A6 (seed {seed})", _train, scale, lay, seed, list(scale.variants))
     vp = validation_plan(scale)
     calls = [("run", str(lay.run(scale.seeds[0], v)), lay.suite, vp, "", 1, scale.image_size) for v in scale.variants]
     calls.append(("replay", str(lay.demos), lay.suite, vp, str(lay.baseline("replay", "validation")), 1,
@@ -209,7 +233,7 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
         clock.run(f"demos ({lay.suite}, {scale.libero_demos} per task)", _demos, scale, lay)
     if "supervision" in stages:
         clock.run(f"supervision ({scale.candidates} candidates, {scale.reconstruct})", _supervision, scale, lay)
-    trains = any(s in stages for s in ("main", "grid", "occlusion", "probe"))
+    trains = any(s in stages for s in ("main", "validation", "grid", "occlusion", "probe"))
     if trains and not (lay.supervision / "audit.json").exists():
         raise UsageError(f"{lay.supervision}: no supervision yet; run --only demos,supervision first")
     if "main" in stages:
