@@ -192,16 +192,17 @@ def hardware() -> dict[str, Any]:
 # ---------------------------------------------------------------- stages
 
 
-def _demos(suite: str, tasks: list[str], per_task: int, out: Path, image_size: int, seed: int, workers: int) -> Path:
-
+def _demos(suite: str, tasks: list[str] | str, per_task: int, out: Path, image_size: int, seed: int, workers: int,
+           command: str = "") -> Path:
+    """Scripted demos with depth, segmentation and the robot mask (what supervision from the demo needs)."""
     record_demos(suite, tasks, per_task, out, seed=seed, workers=workers, with_depth_seg=True,
-                 image_size=image_size, command=f"mindvla bench ({suite})")
+                 image_size=image_size, command=command or f"mindvla bench ({suite})")
     return out
 
 
-def _supervise(demos: Path, out: Path, workers: int) -> dict[str, Any]:
+def _supervise(demos: Path, out: Path, workers: int, candidates: str, reconstruct: str) -> dict[str, Any]:
 
-    return build_supervision(demos, out, workers=workers, rrd=False)
+    return build_supervision(demos, out, workers=workers, rrd=False, candidates=candidates, reconstruct=reconstruct)
 
 
 def _replay(demos: Path, suite: str, plan: list[dict[str, Any]], out: Path, workers: int, image_size: int) -> Path:
@@ -449,7 +450,7 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
     if scale.metaworld_tasks:
         clock.run("demos (metaworld)", _demos, suite, scale.metaworld_tasks, scale.demos_per_task, demos,
                   scale.image_size, seed, rec)
-        clock.run("supervision (metaworld)", _supervise, demos, sup, rec)
+        clock.run("supervision (metaworld)", _supervise, demos, sup, rec, scale.candidates, scale.reconstruct)
         teachers = _teachers(sup)
         overrides = scale.overrides + [f"train.steps={scale.train_steps}", f"train.batch_size={scale.batch_size}",
                                        f"train.seed={seed}"]

@@ -45,9 +45,8 @@ from mindvla.experiments.ablate import (
     train_cell,
     variant_config,
 )
-from mindvla.policies import ExpertPolicy, ReplayPolicy
+from mindvla.policies import ExpertPolicy
 from mindvla.runs import atomic_write_text, git_sha
-from mindvla.supervision.build import build_supervision
 
 STAGES = ("demos", "supervision", "main", "validation", "grid", "occlusion", "probe")
 DEFAULT_STAGES = ("demos", "supervision", "main")
@@ -118,16 +117,13 @@ def _overrides(scale: B.Scale, seed: int) -> list[str]:
 
 
 def _demos(scale: B.Scale, lay: Layout) -> None:
-    from mindvla.demos import record_demos
-
-    record_demos(lay.suite, _tasks(scale) or "all", scale.libero_demos, lay.demos, seed=0,
-                 workers=scale.record_workers or scale.workers, with_depth_seg=True, image_size=scale.image_size,
-                 command=f"mindvla bench --scale {scale.name} (demos)")
+    B._demos(lay.suite, _tasks(scale) or "all", scale.libero_demos, lay.demos, scale.image_size, 0,
+             scale.record_workers or scale.workers, command=f"mindvla bench --scale {scale.name} (demos)")
 
 
 def _supervision(scale: B.Scale, lay: Layout) -> None:
-    build_supervision(lay.demos, lay.supervision, workers=scale.record_workers or scale.workers, rrd=False,
-                      candidates=scale.candidates, reconstruct=scale.reconstruct)
+    B._supervise(lay.demos, lay.supervision, scale.record_workers or scale.workers, scale.candidates,
+                 scale.reconstruct)
 
 
 def _grid(scale: B.Scale, lay: Layout, seed: int, variants: list[str]) -> None:
@@ -142,9 +138,10 @@ def _eval_one(policy_kind: str, arg: str, suite: str, plan_: list[dict[str, Any]
     """One evaluation in its own process: a trained run (``run``), the expert or blind replay of ``arg``'s demos."""
     if policy_kind == "run":
         evaluate_cell(Path(arg), suite, plan_, workers=workers, image_size=image_size)
-        return out
-    policy = ExpertPolicy() if policy_kind == "expert" else ReplayPolicy(arg)
-    evaluate(policy, suite, plan_, out, label=policy_kind, workers=workers, image_size=image_size)
+    elif policy_kind == "replay":
+        B._replay(Path(arg), suite, plan_, Path(out), workers, image_size)
+    else:
+        evaluate(ExpertPolicy(), suite, plan_, out, label="expert", workers=workers, image_size=image_size)
     return out
 
 
