@@ -72,6 +72,18 @@ def test_positions_follow_motion_not_occlusion():
     assert 0.08 < fast < 0.16  # slid 12 cm
 
 
+def test_a_carried_object_stays_one_track_when_it_moves_farther_than_linking_allows():
+    depth, robot = _scene(F=4, shift=0.3)  # 10 cm per key frame: no mask overlap, two LINK_M away
+    ee = np.array([[0.15 + 0.1 * k, -0.2, 0.09] for k in range(4)])  # the hand just above the box's centre
+    closed = np.ones(4, bool)
+    def full(tracks):
+        return [t for t in tracks if t.reshape(len(t), -1).sum(1).min() >= O.MIN_POINTS]
+    assert len(full(O.track_objects(depth, robot, K, T_WORLD)[0])) == 1  # only the static box
+    tracks = full(O.track_objects(depth, robot, K, T_WORLD, ee=ee, closed=closed)[0])
+    assert len(tracks) == 2  # the held box moved with the hand
+    assert len(full(O.track_objects(depth, robot, K, T_WORLD, ee=ee, closed=~closed)[0])) == 1  # open: not held
+
+
 def test_colour_aware_clustering_separates_touching_boxes_of_different_colours():
     depth = np.ones((H, W), np.float32)
     rgb = np.full((H, W, 3), 128, np.uint8)

@@ -72,6 +72,20 @@ def test_repeated_phrase_takes_distinct_instances() -> None:
     assert rs[0].chosen == rs[1].chosen == 2
 
 
+def test_targets_the_phrases_cannot_tell_apart_follow_the_order_of_interaction() -> None:
+    names = ["object#0", "object#1", "object#2"]  # class-agnostic candidates: no name, no CLIP
+    mot = np.array([1.0, 0.0, 0.6])
+    rs = rank(["top drawer", "bowl"], [0, 1], names, [0, 1, 2], np.ones(3), mot)
+    assert [r.chosen for r in rs] == [0, 2]  # distinct entities never share an instance
+    times = np.array([20.0, np.nan, 6.0])  # object#2 was handled first
+    rs = rank(["top drawer", "bowl"], [0, 1], names, [0, 1, 2], np.ones(3), mot, times=times)
+    assert [r.chosen for r in rs] == [2, 0] and "order of interaction" in rs[0].why
+    # where the phrases do tell the candidates apart, the phrases decide
+    rs = rank(["drawer", "bowl"], [0, 1], ["wooden_cabinet_1", "bowl_1", "plate_1"], [0, 1, 2], np.ones(3),
+              np.array([1.0, 0.6, 0.0]), times=np.array([20.0, 6.0, np.nan]))
+    assert [r.chosen for r in rs] == [0, 1]
+
+
 def test_clip_semantic_overrides_lexical() -> None:
     sem = np.array([[0.1, 0.9]])
     r = rank(["thing"], [0], ["a_1", "b_1"], [1, 2], np.ones(2), np.zeros(2), semantic=sem)[0]

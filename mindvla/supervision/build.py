@@ -153,7 +153,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         cands, sem = _candidates(view, phrases, sam3, clip, candidates)
         mot = cand_mod.candidate_motion(view, cands)
         ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
-                      np.array([c.seg_score for c in cands]), mot, sem)
+                      np.array([c.seg_score for c in cands]), mot, sem, cand_mod.interaction_times(view, cands))
         by_id = {c.instance: c for c in cands}
         chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
         for j, c in enumerate(chosen):

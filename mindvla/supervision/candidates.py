@@ -208,8 +208,9 @@ def rgbd_candidates(view: DemoView) -> list[Candidate]:
     if view.robot is None:
         raise DemoFileError(f"{where}/obs has no 'agentview_robot_mask' (record demos with --with-depth-seg)")
     try:
+        ee = view.ee[view.frames] if view.ee is not None else None
         tracks, _ = objects3d.track_objects(view.depth, view.robot, view.K, view.T_world, view.rgb,
-                                            objects3d.COLOUR_M)
+                                            objects3d.COLOUR_M, ee=ee, closed=view.closed[view.frames])
     except ValueError as e:
         raise DemoFileError(f"{where}: {e}") from None
     out = []
@@ -347,6 +348,21 @@ def contact_scores(view: DemoView, cands: list[Candidate]) -> np.ndarray:
         return np.zeros(len(cands))
     return np.array([float(((c.ee_dist < CONTACT_M) & closed).sum() / closed.sum()) if c.ee_dist is not None
                      else 0.0 for c in cands])
+
+
+def interaction_times(view: DemoView, cands: list[Candidate]) -> np.ndarray:
+    """Per candidate, the median key-frame index at which the closed gripper was within ``CONTACT_M`` of it
+    (NaN: never held): the order in which a demonstration handled its objects."""
+    closed = view.closed[view.frames]
+    out = np.full(len(cands), np.nan)
+    if view.ee is None:
+        return out
+    for j, c in enumerate(cands):
+        if c.ee_dist is not None:
+            held = np.nonzero((c.ee_dist < CONTACT_M) & closed)[0]
+            if len(held):
+                out[j] = float(np.median(held))
+    return out
 
 
 def candidate_motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:

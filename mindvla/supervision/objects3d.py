@@ -11,7 +11,10 @@ No instance id, object name, pose or mesh of the simulator is read. Per demo:
    ``MIN_POINTS`` pixels are dropped.
 3. **Tracks**: clusters of consecutive key frames are linked by the Hungarian assignment (SciPy) on
    ``1 - IoU`` of their masks plus their centroid distance in units of ``LINK_M``; a cluster no track takes
-   starts a new one. A track is a candidate: its masks per key frame (empty where it was not seen), named
+   starts a new one. A held object moves with the hand: a track whose centroid was within ``HOLD_M`` of the
+   end effector while the gripper was closed (in its last key frame and in this one) is linked at its
+   centroid moved by the end effector's displacement, so that what the gripper carries between two key
+   frames stays one track. A track is a candidate: its masks per key frame (empty where it was not seen), named
    ``object#<j>``; its segmentation score is the share of key frames it was seen in.
 
 4. **Positions that occlusion does not move**: a track's position in key frame k is its reference centroid
@@ -38,6 +41,7 @@ MIN_POINTS = 4  # pixels a cluster needs in a key frame
 LINK_M = 0.05  # m: centroid distance that costs as much as no mask overlap when linking tracks
 MAX_LINK_COST = 1.5  # links costing more start a new track
 COLOUR_M = 0.0  # m per unit RGB distance in the clustering (0: depth alone)
+HOLD_M = 0.08  # m: a track this close to the closed gripper's end effector moves with it when linking
 MOVING_SHARE = 0.2  # a track's motion is the mean offset of its points that moved most (this share)
 
 
@@ -129,9 +133,11 @@ def _centroid(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: np.ndarray,
-                  rgb: np.ndarray | None = None, colour_m: float = 0.0) -> tuple[list[np.ndarray], Plane]:
+                  rgb: np.ndarray | None = None, colour_m: float = 0.0, ee: np.ndarray | None = None,
+                  closed: np.ndarray | None = None) -> tuple[list[np.ndarray], Plane]:
     """Object tracks over key frames: a list of [F, H, W] bool masks (see the module docstring); ``rgb``
-    [F, H, W, 3] and ``colour_m``: colour-aware clustering (``frame_clusters``)."""
+    [F, H, W, 3] and ``colour_m``: colour-aware clustering (``frame_clusters``); ``ee`` [F, 3] (world) and
+    ``closed`` [F] bool: the end effector and gripper per key frame, which carry held tracks when linking."""
     from scipy.optimize import linear_sum_assignment
 
     F, H, W = depth.shape
@@ -145,8 +151,9 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
         alive = [t for t in tracks if k - t["seen"] <= 3]
         taken = set()
         if alive and clusters:
-            cost = np.array([[1.0 - mask_iou(t["last"], m) + np.linalg.norm(t["centroid"] - c) / LINK_M
-                              for m, c in zip(clusters, cents)] for t in alive])
+            expect = [_carried(t, ee, closed, k) for t in alive]
+            cost = np.array([[1.0 - mask_iou(t["last"], m) + np.linalg.norm(e - c) / LINK_M
+                              for m, c in zip(clusters, cents)] for t, e in zip(alive, expect)])
             rows, cols = linear_sum_assignment(cost)
             for r, c in zip(rows, cols):
                 if cost[r, c] <= MAX_LINK_COST:
@@ -163,6 +170,17 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
             masks[k] = m
         out.append(masks)
     return out, plane
+
+
+def _carried(track: dict, ee: np.ndarray | None, closed: np.ndarray | None, k: int) -> np.ndarray:
+    """Where ``track`` is expected in key frame ``k``: moved with the end effector if the closed gripper held
+    it (within ``HOLD_M`` at its last sighting, closed then and now), else where it was."""
+    c, j = track["centroid"], track["seen"]
+    if ee is None or closed is None or not (closed[j] and closed[k]):
+        return c
+    if not np.isfinite(c).all() or np.linalg.norm(c - ee[j]) > HOLD_M:
+        return c
+    return c + (ee[k] - ee[j])
 
 
 def track_positions(depth: np.ndarray, masks: np.ndarray, K: np.ndarray, T_world: np.ndarray

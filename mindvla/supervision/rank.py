@@ -13,8 +13,12 @@
   among the candidates (``motion_scores``). Among identical distractors (two black bowls) semantic and
   segmentation scores tie, so the manipulated one wins by motion.
 
-A phrase that appears twice (two distinct entities: "both moka pots") takes the best candidate not
-already chosen for an earlier entity of the same phrase.
+Distinct entities never share an instance: each takes the best candidate not already chosen for an
+earlier entity ("both moka pots": the second pot). Where nothing in the phrases tells the targets apart
+(every phrase scores the candidates alike: class-agnostic candidates without CLIP), the order of interaction
+does: the chosen instances go to the targets in the order the demonstration handled them (``times``), as the
+parse lists targets in execution order ("open the top drawer and put the bowl inside": the drawer, then the
+bowl).
 """
 
 from __future__ import annotations
@@ -130,19 +134,56 @@ class Ranked:
 
 
 def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids: list[int],
-         seg_scores: np.ndarray, motion: np.ndarray, semantic: np.ndarray | None = None) -> list[Ranked]:
+         seg_scores: np.ndarray, motion: np.ndarray, semantic: np.ndarray | None = None,
+         times: np.ndarray | None = None) -> list[Ranked]:
     """Choose one candidate instance per target.
 
     names / instance_ids / seg_scores [C] / motion [C] describe the candidates; ``semantic`` [P, C] replaces
-    the lexical match (e.g. CLIP similarities). A repeated entity keeps its first choice; a repeated
-    phrase with a new entity takes the best candidate not yet chosen for that phrase.
+    the lexical match (e.g. CLIP similarities); ``times`` [C]: when the demonstration handled each candidate
+    (NaN: never), which orders the targets when the phrases cannot. A repeated entity keeps its first
+    choice; a new entity takes the best candidate not chosen for an earlier one.
     """
     C = len(names)
     if C == 0:
         return [Ranked(p, why="no candidate instances") for p in phrases]
+    out = _rank_each(phrases, entities, names, instance_ids, seg_scores, motion, semantic)
+    if times is not None:
+        _order_by_interaction(out, entities, instance_ids, np.asarray(times, float))
+    return out
+
+
+def _order_by_interaction(out: list[Ranked], entities: list[int], instance_ids: list[int],
+                          times: np.ndarray) -> None:
+    """Give the chosen instances to the targets in the order they were handled, when every target ranked the
+    candidates alike (then only that order tells them apart)."""
+    firsts = {}
+    for r, ent in zip(out, entities, strict=True):
+        firsts.setdefault(ent, r)
+    rs = list(firsts.values())
+    if len(rs) < 2 or any(r.chosen is None for r in rs):
+        return
+    alike = all([(s["instance"], s["score"]) for s in r.scores] == [(s["instance"], s["score"]) for s in rs[0].scores]
+                for r in rs)
+    when = {int(i): t for i, t in zip(instance_ids, times, strict=True)}
+    chosen = [r.chosen for r in rs]
+    if not alike or any(not np.isfinite(when.get(c, np.nan)) for c in chosen):
+        return
+    ordered = sorted(chosen, key=lambda c: when[c])
+    if ordered == chosen:
+        return
+    for r, c in zip(rs, ordered, strict=True):
+        r.chosen = c
+        parts = next(s for s in r.scores if s["instance"] == c)
+        r.why = (f"{parts['name']}: target {rs.index(r) + 1} of {len(rs)} in the order of interaction "
+                 f"(the phrases rank the candidates alike); score {parts['score']:.3f}")
+
+
+def _rank_each(phrases: list[str], entities: list[int], names: list[str], instance_ids: list[int],
+               seg_scores: np.ndarray, motion: np.ndarray, semantic: np.ndarray | None) -> list[Ranked]:
+    C = len(names)
     out: list[Ranked] = []
     by_entity: dict[int, Ranked] = {}
-    taken: dict[str, set[int]] = {}
+    excl: set[int] = set()  # instances chosen for earlier entities
     for p, (phrase, ent) in enumerate(zip(phrases, entities, strict=True)):
         if ent in by_entity:
             out.append(by_entity[ent])
@@ -159,7 +200,6 @@ def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids
         r = Ranked(phrase, [{"instance": int(instance_ids[c]), "name": names[c], "score": round(float(total[c]), 4),
                              "semantic": round(float(sem[c]), 4), "segmentation": round(float(seg_scores[c]), 4),
                              "motion": round(float(motion[c]), 4)} for c in order])
-        excl = taken.setdefault(phrase, set())
         for c in order:
             if int(instance_ids[c]) not in excl:
                 r.chosen = int(instance_ids[c])
