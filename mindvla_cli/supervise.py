@@ -5,7 +5,7 @@
     mindvla supervise parse --roles "put the potato and then the banana into the basket"  # + destinations
     mindvla supervise build --demos demos/libero_10 --out supervision/libero_10 \\
         [--vggt PATH --vae PATH --clip PATH --sam3 PATH --parser qwen:PATH] \\
-        [--reconstruct sim-mesh|rgbd-fusion] [--candidates recorded|rgbd] [--workers N] [--no-rrd]
+        [--reconstruct rgbd-fusion|sim-mesh] [--candidates rgbd|recorded] [--workers N] [--no-rrd]
 """
 
 from __future__ import annotations
@@ -31,10 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--clip", help="local CLIP directory (semantic ranking)")
     b.add_argument("--sam3", help="local SAM 3 directory (candidate backend instead of recorded segmentation)")
     b.add_argument("--parser", default="rules", help="'rules' (default) or qwen:PATH")
-    b.add_argument("--reconstruct", choices=("sim-mesh", "rgbd-fusion"), default="sim-mesh")
-    b.add_argument("--candidates", choices=("recorded", "rgbd"), default="recorded",
-                   help="'recorded': the simulator's instance segmentation and names (privileged); 'rgbd': "
-                   "class-agnostic objects from depth, calibration and the robot's own body mask")
+    b.add_argument("--reconstruct", choices=("rgbd-fusion", "sim-mesh"), default="rgbd-fusion",
+                   help="'rgbd-fusion' (default): the chosen object's masked depth fused into a mesh; 'sim-mesh': "
+                   "the simulator's own mesh (privileged)")
+    b.add_argument("--candidates", choices=("rgbd", "recorded"), default="rgbd",
+                   help="'rgbd' (default): class-agnostic objects from depth, calibration and the robot's own "
+                   "body mask (demos recorded --with-depth-seg); 'recorded': the simulator's instance "
+                   "segmentation and names (privileged)")
     b.add_argument("--workers", type=int, default=1, help="processes (one task per worker)")
     b.add_argument("--device", default="cpu", help="torch device for the teachers")
     b.add_argument("--no-rrd", action="store_true", help="do not write supervision.rrd")
@@ -96,6 +99,6 @@ def run(args: argparse.Namespace) -> int:
                        "parser": _parser_path(args.parser), "device": args.device},
         rrd=not args.no_rrd)
     s = audit["summary"]
-    print(f"{s['tasks']} tasks, {s['targets']} targets; BDDL goal objects {s['bddl_match']}/{s['bddl_tasks']}; "
+    print(f"{s['tasks']} tasks, {s['targets']} targets; goal objects {s['bddl_match']}/{s['bddl_tasks']}; "
           f"phase consistency {s['phase_ok']}/{s['demos']} demos -> {args.out}")
     return 0

@@ -221,7 +221,8 @@ def mw_data(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("mw")
     record_demos("metaworld_mt10", [TASK], 1, root / "demos", image_size=32, with_depth_seg=True, progress=False)
-    build_supervision(root / "demos", root / "sup", progress=False, rrd=False)
+    build_supervision(root / "demos", root / "sup", progress=False, rrd=False,
+                      candidates="recorded", reconstruct="sim-mesh")
     return root
 
 

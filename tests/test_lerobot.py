@@ -104,5 +104,5 @@ def test_supervision_of_an_imported_set_names_what_is_missing(exported: tuple[Pa
     _, ds = exported
     lerobot.import_lerobot(ds, tmp_path / "imp")
     with pytest.raises(UserError, match="agentview_seg") as e:
-        build_supervision(tmp_path / "imp", tmp_path / "sup", rrd=False)
+        build_supervision(tmp_path / "imp", tmp_path / "sup", rrd=False, candidates="recorded", reconstruct="sim-mesh")
     assert "\n" not in str(e.value)

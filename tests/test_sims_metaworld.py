@@ -42,6 +42,9 @@ def test_constructs_and_steps(env):
     assert obs["joint_states"].shape == (7,)
     assert obs["agentview_depth"].shape == (SIZE, SIZE) and obs["agentview_seg"].dtype == np.int32
     assert obs["agentview_rgb"].std() > 10  # not a blank frame
+    robot = obs["agentview_robot_mask"].astype(bool)  # the arm's own body, and nothing else
+    arm = [i for i, n in env.instance_names.items() if n == "base"]
+    assert robot.sum() > 10 and np.array_equal(robot, np.isin(obs["agentview_seg"], arm))
     ee0 = obs["ee_states"].copy()
     for _ in range(5):
         obs, reward, success, info = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
@@ -134,3 +137,12 @@ def test_bad_task_and_occlusion_requests():
         make_env("metaworld", "no-such-task-v3")
     with pytest.raises(SimError, match="single target"):
         make_env("metaworld_mt10", "reach-v3", occlusion=0.3)
+
+
+def test_goal_objects_name_the_instance_the_instruction_is_about():
+    from mindvla.sims import goal_objects
+
+    assert goal_objects("metaworld_mt10", "pick-place-v3") == ["obj"]
+    assert goal_objects("metaworld_mt10", "button-press-topdown-v3") == ["box"]
+    assert goal_objects("metaworld_mt10", "reach-v3") is None  # a point in space, no object
+    assert goal_objects("libero_goal", "turn_on_the_stove") is None  # LIBERO files carry their BDDL

@@ -132,7 +132,7 @@ def test_bddl_goal_objects() -> None:
 
 def test_build_two_target_fixture(fixture_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "sup"
-    audit = build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False)
+    audit = build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False, candidates="recorded")
     s = audit["summary"]
     assert (s["tasks"], s["bddl_match"], s["bddl_tasks"], s["phase_ok"], s["demos"]) == (1, 1, 1, 1, 1)
     a = audit["tasks"]["two_bowls_task"]
@@ -158,18 +158,18 @@ def test_build_two_target_fixture(fixture_dir: Path, tmp_path: Path) -> None:
     assert (out / "supervision.rrd").stat().st_size > 1000
     # resume: a rerun skips the finished task and rewrites nothing
     before = (out / "assignment" / "two_bowls_task.safetensors").stat().st_mtime_ns
-    build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False, rrd=False)
+    build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False, rrd=False, candidates="recorded")
     assert (out / "assignment" / "two_bowls_task.safetensors").stat().st_mtime_ns == before
     # another reconstruction into the same dir is refused, one line
     with pytest.raises(UserError, match="use another --out"):
-        build_supervision(fixture_dir, out, reconstruct="sim-mesh", progress=False)
+        build_supervision(fixture_dir, out, reconstruct="sim-mesh", progress=False, candidates="recorded")
 
 
 def test_assignment_agreement_counts_equal_active_targets(fixture_dir: Path, tmp_path: Path) -> None:
     from mindvla.supervision.oracle import assignment_agreement
 
     out = tmp_path / "sup"
-    build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False, rrd=False)
+    build_supervision(fixture_dir, out, reconstruct="rgbd-fusion", progress=False, rrd=False, candidates="recorded")
     store = SupervisionStore(out)
     same = assignment_agreement(store, store)["two_bowls_task"]
     assert same == {"demos": 1, "steps": 60, "agreement": 1.0, "targets": 2, "reference_targets": 2}
@@ -194,7 +194,8 @@ def test_same_geometry_is_encoded_once(fixture_dir: Path, tmp_path: Path) -> Non
     demos.mkdir()
     for name in ("task_a", "task_b"):
         os.link(fixture_dir / "two_bowls_task.hdf5", demos / f"{name}.hdf5")
-    build_supervision(demos, tmp_path / "sup", reconstruct="rgbd-fusion", progress=False, rrd=False)
+    build_supervision(demos, tmp_path / "sup", reconstruct="rgbd-fusion", progress=False, rrd=False,
+                      candidates="recorded")
     idx = json.loads((tmp_path / "sup" / "targets.json").read_text())
     assert len(idx["targets"]) == 2
     assert all(t["tasks"] == ["task_a", "task_b"] for t in idx["targets"].values())
@@ -204,14 +205,16 @@ def test_missing_key_and_sim_mesh_errors_are_one_line(tmp_path: Path) -> None:
     demos = tmp_path / "demos"
     render_fixture(demos / "noseg.hdf5", size=32, drop_seg=True)
     r = subprocess.run([sys.executable, "-m", "mindvla_cli", "supervise", "build", "--demos", str(demos),
-                        "--out", str(tmp_path / "sup"), "--no-rrd"], capture_output=True, text=True)
+                        "--out", str(tmp_path / "sup"), "--no-rrd", "--candidates", "recorded", "--reconstruct",
+                        "sim-mesh"], capture_output=True, text=True)
     assert r.returncode == 1 and r.stderr.count("\n") == 1
     assert "noseg.hdf5" in r.stderr and "agentview_seg" in r.stderr
     assert not (tmp_path / "sup" / "assignment").exists()
     demos2 = tmp_path / "demos2"
     render_fixture(demos2 / "nosuite.hdf5", size=32)
     with pytest.raises(UserError, match="nosuite.hdf5.*suite"):
-        build_supervision(demos2, tmp_path / "sup2", reconstruct="sim-mesh", progress=False, rrd=False)
+        build_supervision(demos2, tmp_path / "sup2", reconstruct="sim-mesh", progress=False, rrd=False,
+                          candidates="recorded")
     r = subprocess.run([sys.executable, "-m", "mindvla_cli", "supervise", "build", "--demos", str(demos2),
                         "--out", str(tmp_path / "sup3"), "--no-rrd", "--candidates", "rgbd",
                         "--reconstruct", "rgbd-fusion"], capture_output=True, text=True)
@@ -228,7 +231,8 @@ def test_build_recorded_metaworld_demo(tmp_path: Path) -> None:
                  image_size=64, max_attempts=3, progress=False)
     with DemoFile(demos / "pick-place-v3.hdf5") as f:
         assert "agentview_seg" in f.keys("demo_0")
-    audit = build_supervision(demos, tmp_path / "sup", reconstruct="sim-mesh", progress=False, rrd=False)
+    audit = build_supervision(demos, tmp_path / "sup", reconstruct="sim-mesh", progress=False, rrd=False,
+                              candidates="recorded")
     a = audit["tasks"]["pick-place-v3"]
     assert a["phrases"] == ["puck"] and a["instances"] == ["obj"]
     assert audit["summary"]["phase_ok"] == 1
@@ -244,7 +248,7 @@ def test_build_recorded_metaworld_demo(tmp_path: Path) -> None:
     ts = load_teachers()
     ts.sam3 = _FrameOracle(rgb, seg, instance=33)
     audit = build_supervision(demos, tmp_path / "sup_sam3", teachers=ts, reconstruct="sim-mesh", progress=False,
-                              rrd=False)
+                              rrd=False, candidates="recorded")
     assert ts.sam3.calls > 0 and audit["summary"]["phase_ok"] == 1
     assert SupervisionStore(tmp_path / "sup_sam3").targets("pick-place-v3") == [tid]
 
@@ -278,7 +282,8 @@ def test_build_recorded_libero_demo(tmp_path: Path, suite: str, task: str, n_tar
     else:
         record_demos(suite, [task], per_task=1, out_dir=demos, with_depth_seg=True, image_size=64, max_attempts=2,
                      progress=False)
-    audit = build_supervision(demos, tmp_path / "sup", reconstruct="sim-mesh", progress=False, rrd=False)
+    audit = build_supervision(demos, tmp_path / "sup", reconstruct="sim-mesh", progress=False, rrd=False,
+                              candidates="recorded")
     a = audit["tasks"][task]
     assert len(a["instances"]) == n_targets and a["goal_match"] is True
     assert audit["summary"]["phase_ok"] == 1
@@ -294,12 +299,12 @@ def test_build_from_the_demonstration_alone_on_libero_goal(tmp_path: Path) -> No
     task = "put_the_bowl_on_the_plate"
     record_demos("libero_goal", [task], per_task=1, out_dir=tmp_path / "demos", with_depth_seg=True,
                  image_size=64, max_attempts=2, progress=False)
-    audit = build_supervision(tmp_path / "demos", tmp_path / "sup", reconstruct="rgbd-fusion", progress=False,
-                              rrd=False, candidates="rgbd")
+    audit = build_supervision(tmp_path / "demos", tmp_path / "sup", progress=False, rrd=False)  # the defaults
     a = audit["tasks"][task]
+    assert audit["summary"]["reconstruct"] == "rgbd-fusion"
     assert a["goal_match"] is None  # unnamed candidates are not compared by name
     assert a["oracle_targets"] == 1 and a["oracle_targets_ok"] == 1 and a["oracle_iou_median"] >= 0.5
     assert "no simulator labels" in audit["summary"]["candidates"]
     with pytest.raises(BuildError, match="candidates"):  # a resume must not mix candidate sources
         build_supervision(tmp_path / "demos", tmp_path / "sup", reconstruct="rgbd-fusion", progress=False,
-                          rrd=False)
+                          rrd=False, candidates="recorded")

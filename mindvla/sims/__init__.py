@@ -63,8 +63,8 @@ from mindvla.sims.suites import Suite, get_suite  # noqa: E402
 
 SUITES: dict[str, str] = {name: s.description for name, s in _REGISTRY.items()}  # suite -> one-line description
 
-__all__ = ["SUITES", "Expert", "SimEnv", "SimError", "Suite", "get_suite", "list_suites", "list_tasks", "make_env",
-           "make_expert", "resolve_task", "resolve_tasks"]
+__all__ = ["SUITES", "Expert", "SimEnv", "SimError", "Suite", "get_suite", "goal_objects", "list_suites", "list_tasks",
+           "make_env", "make_expert", "resolve_task", "resolve_tasks"]
 
 
 class Expert(Protocol):
@@ -137,6 +137,16 @@ def make_expert(env: SimEnv, noise: float | None = None, seed: int = 0) -> Exper
     """The suite's scripted expert for ``env``; ``noise``: action noise std (None: the suite's default),
     seeded by ``seed`` (``expert.reset(obs, seed=...)`` reseeds per episode)."""
     return get_suite(env.suite).make_expert(env, noise=noise, seed=seed)
+
+
+def goal_objects(suite: str, task: str) -> list[str] | None:
+    """The instance names a task's instruction is about, where the suite declares them without a BDDL
+    (metaworld); None elsewhere (LIBERO files carry their BDDL goal). Read by audits only."""
+    if suite.startswith("metaworld"):
+        from mindvla.sims.metaworld import GOAL_OBJECTS
+
+        return [GOAL_OBJECTS[task]] if task in GOAL_OBJECTS else None
+    return None
 
 
 def init_fingerprints(suite: str, task: int | str, init_states: list[int],

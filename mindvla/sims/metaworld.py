@@ -16,7 +16,8 @@ Suites: ``metaworld_mt10`` (the ten MT10 tasks) and ``metaworld`` (all 50 v3 tas
   ``joint_states`` = the 7 arm joints [7], ``state`` = concat(ee_states, gripper_states) float32 [4].
 - Actions: 4-D (hand dx, dy, dz, grip effort), clipped to [-1, 1]. Success = ``info["success"]``.
 - ``depth_seg=True`` adds ``agentview_depth`` (metric z-depth), ``agentview_seg`` (instance id = root body
-  id, names in ``instance_names``), ``object_poses`` (name -> [7] pos + wxyz quat), ``camera_K`` [3, 3]
+  id, names in ``instance_names``), ``agentview_robot_mask`` (uint8, 1 on the arm: the bodies under its
+  root), ``object_poses`` (name -> [7] pos + wxyz quat), ``camera_K`` [3, 3]
   and ``camera_T_world`` [4, 4] of the agentview camera (world -> OpenCV camera of the upright image;
   see render.py). ``instance_names``: root body id -> body name ("obj", "drawer", "base" = the arm, ...).
 - ``occlusion=F`` adds a static box between the agentview camera and the instruction's target, placed at
@@ -104,6 +105,10 @@ OCCLUSION_TARGETS: dict[str, str] = {
     "door-close-v3": "door", "window-open-v3": "window", "window-close-v3": "window",
     "basketball-v3": "bsktball", "soccer-v3": "soccer_ball",
 }
+
+# the instance (root body) a task's instruction is about, for the supervision audit's oracle; LIBERO reads its
+# BDDL goal instead. Tasks without one (reach: a point in space) are absent.
+GOAL_OBJECTS: dict[str, str] = {**OCCLUSION_TARGETS, **{t: "box" for t in INSTRUCTIONS if t.startswith("button-press")}}
 
 AGENTVIEW_CAMERA = "corner2"
 AGENTVIEW_FOVY = 30.0  # degrees; metaworld's own 45 shows mostly floor (see the module docstring)
@@ -319,6 +324,8 @@ class MetaworldEnv(SimEnv):
         if self.depth_seg:
             obs["agentview_depth"] = r.depth(self.data, AGENTVIEW_CAMERA)
             obs["agentview_seg"] = r.seg(self.data, AGENTVIEW_CAMERA)
+            # the arm's own body (every body under its root): what a robot knows from its kinematic model
+            obs["agentview_robot_mask"] = (obs["agentview_seg"] == self._robot_root).astype(np.uint8)
             obs["object_poses"] = self.object_poses()
             obs["camera_K"] = r.K(AGENTVIEW_CAMERA)
             obs["camera_T_world"] = r.T_world(self.data, AGENTVIEW_CAMERA)

@@ -39,6 +39,7 @@ from tqdm import tqdm
 from mindvla.errors import UserError
 from mindvla.formats.hdf5 import DemoFile, DemoFileError, list_demo_files
 from mindvla.runs import atomic_write_json, atomic_write_text, spawn_pool
+from mindvla.sims import goal_objects as sim_goal_objects
 from mindvla.supervision import assign as assign_mod
 from mindvla.supervision import candidates as cand_mod
 from mindvla.supervision import oracle as oracle_mod
@@ -139,7 +140,8 @@ def analyse_task(path: str, reconstruct: str = "sim-mesh", teachers: Any = None,
 def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, key_frames: int,
              max_demos: int | None, scenes: SceneModels, candidates: str = "recorded") -> dict[str, Any]:
     named = sam3 is None and candidates == "recorded"  # candidates carry the simulator's stable names
-    goal = bddl_goal_objects(f.bddl) if f.bddl else None
+    env = f.env_args
+    goal = bddl_goal_objects(f.bddl) if f.bddl else sim_goal_objects(env.get("suite", ""), env.get("task", ""))
     language = f.language
     phrases, entities, verbs, destinations = _parse_task(language, parser)
     demos = f.demo_names()[:max_demos] if max_demos else f.demo_names()
@@ -277,13 +279,15 @@ def _worker(args: tuple) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------- main process
 def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any = None, workers: int = 1,
-                      reconstruct: str = "sim-mesh", teacher_paths: dict[str, Any] | None = None,
+                      reconstruct: str = "rgbd-fusion", teacher_paths: dict[str, Any] | None = None,
                       rrd: bool = True, key_frames: int = 32, max_demos: int | None = None,
-                      progress: bool | None = None, candidates: str = "recorded") -> dict[str, Any]:
+                      progress: bool | None = None, candidates: str = "rgbd") -> dict[str, Any]:
     """Build (or resume) ``out_dir`` from every demo file under ``demos_dir``; returns the audit dict.
 
-    ``candidates``: "recorded" (the simulator's instance segmentation and names, privileged) or "rgbd"
-    (class-agnostic objects from depth, calibration and the robot's own body mask: ``objects3d.py``)."""
+    Defaults: from the demonstration alone. ``candidates``: "rgbd" (class-agnostic objects from depth,
+    calibration and the robot's own body mask: ``objects3d.py``) or "recorded" (the simulator's instance
+    segmentation and names, privileged); ``reconstruct``: "rgbd-fusion" (the chosen object's masked depth)
+    or "sim-mesh" (the simulator's mesh, privileged)."""
     if reconstruct not in METHODS:
         raise BuildError(f"--reconstruct {reconstruct!r}: expected one of {', '.join(METHODS)}")
     if candidates not in CANDIDATE_SOURCES:
@@ -449,7 +453,8 @@ def audit_markdown(audit: dict[str, Any]) -> str:
     s = audit["summary"]
     lines = ["# Supervision audit", "",
              f"- tasks: {s['tasks']}, distinct target geometries: {s['targets']}",
-             f"- chosen instances = BDDL goal objects: {s['bddl_match']}/{s['bddl_tasks']} tasks",
+             f"- chosen instances = goal objects (the BDDL goal; metaworld: the task's object): "
+             f"{s['bddl_match']}/{s['bddl_tasks']} tasks",
              f"- phase consistency: {s['phase_ok']}/{s['demos']} demos",
              f"- teachers: {teacher_labels(s['teachers'])}",
              f"- candidates: {s.get('candidates', 'unknown')}; "

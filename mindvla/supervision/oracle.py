@@ -2,9 +2,10 @@
 
 ``target_iou``: for a candidate chosen from the demonstration alone (RGB-D objects, SAM 3), the median over
 the key frames where both show (``MIN_PIXELS``) of its mask's IoU with the simulator's instance mask of the
-task's BDDL goal objects (the best of them), and its coverage: the share of the key frames showing the goal
-object in which the candidate shows too (a track that breaks covers less). A target counts as chosen
-correctly at IoU >= ``IOU_OK``. Files without a recorded segmentation have no oracle (None).
+task's goal objects (BDDL, or the suite's declared object: ``sims.goal_objects``; the best of them), and its
+coverage: the share of the key frames showing the goal object in which the candidate shows too (a track
+that breaks covers less). A target counts as chosen correctly at IoU >= ``IOU_OK``. Files without a recorded
+segmentation have no oracle (None).
 """
 
 from __future__ import annotations
