@@ -53,6 +53,7 @@ from mindvla.sims.suites import get_suite
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
 DEPTH_SEG_KEYS = ("agentview_depth", "agentview_seg", "agentview_robot_mask")
 DEFAULT_NOISE = {"metaworld": 0.1}  # suite prefix -> action noise std; others: the expert's own default
+LEGACY_SETTINGS = {"arm_init_noise": 0.0}  # what a file recorded before a setting existed did
 
 
 @dataclass
@@ -180,7 +181,7 @@ def _previous(path: Path, settings: dict[str, Any]) -> dict[str, Any] | None:
     except DemoFileError:
         return None
     for key, want in settings.items():
-        have = env_args.get(key, want)
+        have = env_args.get(key, LEGACY_SETTINGS.get(key, want))
         if key == "meshes":
             have = with_legacy_render(dict(env_args.get("render") or {}), env_args.get("suite")).get("meshes", want)
         if have != want:
@@ -228,7 +229,10 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
     path = task_path(out_dir, task) if out_dir is not None and not table_mode else None
     settings = {"image_size": image_size, "with_depth_seg": bool(with_depth_seg), "occlusion": occlusion}
     if get_suite(suite).is_libero:
+        from mindvla.sims.libero import ARM_INIT_NOISE
+
         settings["meshes"] = meshes or default_meshes(image_size)
+        settings["arm_init_noise"] = ARM_INIT_NOISE  # files from before it have none: a different demo stream
         parse_meshes(settings["meshes"])
     elif meshes not in (None, "full"):
         raise UsageError(f"--meshes {meshes}: {suite} renders its full meshes (decimated meshes are LIBERO-only)")

@@ -190,3 +190,16 @@ def test_episode_records_the_experts_label_and_executes_its_action():
     ok, steps, arrays, _ = run_episode(env, Noisy(), 0, 0, record=True)
     assert ok and steps == 2 and env.executed == [1.5, 1.5]
     assert arrays["actions"].tolist() == [[1.0], [1.0]]  # the labels, not the executed actions
+
+
+def test_a_file_from_another_demo_stream_version_is_refused(tmp_path):
+    """LIBERO files recorded before fresh placements perturbed the arm hold another stream: never extended."""
+    from mindvla.demos import _previous
+    from mindvla.formats.hdf5 import Demo, DemoWriter
+
+    path = tmp_path / "t.hdf5"
+    with DemoWriter(path, language="x", env_args={"suite": "libero_goal", "task": "t", "image_size": 64}) as w:
+        w.add(Demo(name="", actions=np.zeros((3, 7)), obs={"ee_states": np.zeros((3, 3))}))
+    with pytest.raises(UsageError, match="arm_init_noise=0.0"):
+        _previous(path, {"image_size": 64, "arm_init_noise": 0.02})
+    assert _previous(path, {"image_size": 64})["n"] == 1

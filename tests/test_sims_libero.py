@@ -169,6 +169,17 @@ def test_fresh_placements_are_not_official_init_states(obj_env):
     assert np.abs(obj_env.fingerprint() - official[4]).max() <= 1e-6
 
 
+def test_fresh_placements_perturb_the_arm_as_the_official_init_states_do(obj_env):
+    from mindvla.sims.libero import ARM_INIT_NOISE
+
+    home = np.median([obj_env.reset(i)["joint_states"] for i in range(20)], 0)
+    official = np.stack([obj_env.reset(i)["joint_states"] for i in range(20)]) - home
+    fresh = np.stack([obj_env.reset_fresh(k, stream_seed=0)["joint_states"] for k in range(20)]) - home
+    assert 0.5 * ARM_INIT_NOISE < official.std() < 1.5 * ARM_INIT_NOISE  # what the constant was measured from
+    assert 0.5 * ARM_INIT_NOISE < fresh.std() < 1.5 * ARM_INIT_NOISE  # not one arm pose for every demo
+    assert np.abs(fresh.mean(0)).max() < 0.02 and np.unique(fresh.round(4), axis=0).shape[0] == 20
+
+
 def test_official_file_images_read_in_live_orientation(obj_env, tmp_path):
     """An HDF5 written the way the official LIBERO datasets store images (robosuite's offscreen frames,
     no orientation attribute) reads back in the orientation of a live observation of the same state."""

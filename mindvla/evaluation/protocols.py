@@ -101,7 +101,7 @@ def entry_key(entry: dict[str, Any]) -> str:
 
 # Fields whose values decide an episode; a finished line is reused only when all of them match.
 ENTRY_FIELDS = ("suite", "task", "episode", "chain", "init_state", "init_stream", "seed", "subtasks", "max_steps",
-                "wait_steps", "occlusion")
+                "wait_steps", "occlusion", "arm_init_noise")
 
 
 def entry_signature(entry: dict[str, Any]) -> dict[str, Any]:
@@ -183,6 +183,10 @@ def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "d
                  "max_steps": p.max_steps, "wait_steps": p.wait_steps, "occlusion": occlusion}
             if validation:
                 e["init_stream"] = "validation"
+                if suite_of(suite).is_libero:  # what a fresh LIBERO placement does to the arm (sims/libero.py)
+                    from mindvla.sims.libero import ARM_INIT_NOISE
+
+                    e["arm_init_noise"] = ARM_INIT_NOISE
             entries.append(e)
     return entries
 

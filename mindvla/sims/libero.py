@@ -37,7 +37,8 @@ obs carry ``occluded_fraction``, step infos ``occluder_contact`` (arm or gripper
 
 Demo stream (``reset_fresh(k, s)``): a soft reset with numpy's global RNG (which robosuite's placement
 samplers draw from) seeded by ``stable_seed("libero-demo", suite, task, s, k)``, so objects land where the
-task's BDDL regions allow, never on an official init state. ``fingerprint()`` = the flattened MuJoCo state
+task's BDDL regions allow, never on an official init state; the arm's joints get the official init states'
+Gaussian noise (``ARM_INIT_NOISE``, seeded by the same k and s). ``fingerprint()`` = the flattened MuJoCo state
 without its time entry; for evaluation init states it is the init-state file's row (``init_fingerprints``).
 """
 
@@ -55,6 +56,10 @@ from mindvla.sims.base import SimEnv, SimError
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 MAX_STEPS = 600  # DreamVLA's episode cap for every LIBERO suite
+# rad, std of the Gaussian noise on the arm's seven joints at a fresh placement: the official init states are
+# the home pose plus such noise (measured over 50 states x 4 tasks of three suites: sd 0.019-0.020, mean ~0;
+# robosuite's default initialization_noise is Gaussian 0.02). Without it every demo starts from one arm pose.
+ARM_INIT_NOISE = 0.02
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 CHAIN_SCENE_TASK = "put_the_bowl_on_the_plate"  # libero_goal task whose BDDL builds the chain scene
 
@@ -302,9 +307,16 @@ class LiberoEnv(SimEnv):
         return self.observe()
 
     def reset_fresh(self, index: int, stream_seed: int = 0, seed: int = 0) -> dict[str, Any]:
-        """Soft reset onto a fresh placement from the BDDL placement sampler (demo stream)."""
+        """Soft reset onto a fresh placement from the BDDL placement sampler (demo stream), the arm's joints
+        perturbed as in the official init states (``ARM_INIT_NOISE``)."""
         self.env.seed(stable_seed("libero-demo", self.suite, self.task, int(stream_seed), int(index)))
         self._wrapper.reset()  # samples object placements from the BDDL regions (numpy's global RNG)
+        rng = np.random.default_rng(stable_seed("libero-arm", self.suite, self.task, int(stream_seed), int(index)))
+        d = self.sim.data._data
+        idx = self.env.robots[0]._ref_joint_pos_indexes
+        d.qpos[idx] += rng.normal(0.0, ARM_INIT_NOISE, len(idx))
+        self.sim.forward()
+        self.set_state(self.get_state())  # as an official init state is loaded (the controller follows)
         self.env.seed(seed)
         return self._after_reset()
 
