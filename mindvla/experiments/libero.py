@@ -195,7 +195,7 @@ def _validation(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     if not all((lay.run(seed, v) / "last").exists() for v in scale.variants):
         clock.run(f"train A0, A6 (seed {seed})", _train, scale, lay, seed, list(scale.variants))
     vp = validation_plan(scale)
-    calls = [("run", str(lay.run(scale.seeds[0], v)), lay.suite, vp, "", 1, scale.image_size) for v in scale.variants]
+    calls = [("run", str(lay.run(seed, v)), lay.suite, vp, "", 1, scale.image_size) for v in scale.variants]
     calls.append(("replay", str(lay.demos), lay.suite, vp, str(lay.baseline("replay", "validation")), 1,
                   scale.image_size))
     clock.run(f"validation ({scale.validation_rollouts} placements per task) A0, A6, replay", run_parallel,

@@ -120,9 +120,9 @@ def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: An
     return cands, sem
 
 
-def analyse_task(path: str, reconstruct: str = "sim-mesh", teachers: Any = None, key_frames: int = 32,
+def analyse_task(path: str, reconstruct: str = "rgbd-fusion", teachers: Any = None, key_frames: int = 32,
                  max_demos: int | None = None, scenes: SceneModels | None = None,
-                 candidates: str = "recorded") -> dict[str, Any]:
+                 candidates: str = "rgbd") -> dict[str, Any]:
     """Everything of one task that needs no VGGT/VAE: parse, candidates, rank, meshes, views, m_t, dyn."""
     sam3 = getattr(teachers, "sam3", None)
     clip = getattr(teachers, "clip", None)
