@@ -72,3 +72,22 @@ def test_paired_table_against_the_blind_floor(tmp_path: Path) -> None:
     csv_text, md = bench.paired_table(bench.read_shipped(tmp_path)[1], {}, floor="replay")
     assert "| A6 vs replay | **all** | 4 | 4 vs 1 | 3 | 0 | 0.25 |" in md and "| A0 vs replay |" in md
     assert "| A6 vs A0 |" in md and "replay vs A0" not in md  # the floor is a reference, never compared to A0
+
+
+def test_libero_goal_arm_noise_diagnosis_rederives() -> None:
+    """The paired counts of results/libero_goal/diagnosis/README.md from its two episode files."""
+    d = RESULTS / "libero_goal"
+    noise = {r["key"]: r for r in _jsonl_gz(d / "diagnosis" / "A0_validation_armnoise.jsonl.gz")}
+    plain = {r["key"]: r for r in _jsonl_gz(d / "episodes" / "A0_seed0_validation.jsonl.gz")}
+    pairs = [(plain[k], r) for k, r in noise.items()]
+    assert all(a["seed"] == b["seed"] and a["init_state"] == b["init_state"] for a, b in pairs) and len(pairs) == 50
+    assert all(b["arm_init_noise"] == 0.02 and "arm_init_noise" not in a for a, b in pairs)
+    counts = (sum(a["success"] for a, _ in pairs), sum(b["success"] for _, b in pairs),
+              sum(a["success"] and not b["success"] for a, b in pairs),
+              sum(b["success"] and not a["success"] for a, b in pairs))
+    assert counts == (33, 23, 13, 3)
+    assert "| one arm pose (as the demos) | 33 | 13 |" in (d / "diagnosis" / "README.md").read_text()
+
+
+def _jsonl_gz(path: Path) -> list[dict]:
+    return [json.loads(x) for x in gzip.open(path, "rt") if x.strip()]
