@@ -137,3 +137,16 @@ def test_cli_plan_and_exit_codes(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval", "--suite", "metaworld_mt10", "--run", "/nonexistent/run"]) == 1
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "/nonexistent/run" in err
+
+
+def test_libero_validation_entries_pin_the_arm_noise_of_fresh_placements():
+    """A LIBERO validation start is a fresh placement with the arm perturbed (sims/libero.py); its entries say
+    so, so that episodes of the earlier stream (one arm pose) are refused on resume instead of mixed."""
+    from mindvla.sims.libero import ARM_INIT_NOISE
+
+    val = P.build_plan("libero_goal", rollouts_per_task=2, init_stream="validation")
+    assert {e["arm_init_noise"] for e in val} == {ARM_INIT_NOISE} and "arm_init_noise" in P.ENTRY_FIELDS
+    old = {k: v for k, v in val[0].items() if k != "arm_init_noise"}
+    assert P.entry_signature(old) != P.entry_signature(val[0])
+    assert all("arm_init_noise" not in e for e in P.build_plan("libero_goal"))  # the benchmark's official states
+    assert all("arm_init_noise" not in e for e in P.build_plan("metaworld_mt10", init_stream="validation"))
