@@ -201,16 +201,9 @@ def _previous_row(prev: dict[str, Any], path: Path) -> TaskReport:
                       seconds=float(a.get("mindvla_seconds", 0.0)))  # the recording's own time
 
 
-def _finished(path: Path, per_task: int, settings: dict[str, Any], cap: int | None = None) -> TaskReport | None:
-    """The report row of a task file that needs nothing more, or None when it must be recorded or extended.
-
-    Finished: it holds ``per_task`` demos, or its attempts reached ``cap`` (the request's attempt budget; by
-    default the one it was recorded with)."""
-    prev = _previous(path, settings)
-    if prev is None:
-        return None
-    if cap is None:
-        cap = int(prev["attrs"].get("mindvla_max_attempts", prev["attempts"] + 1))
+def _finished(prev: dict[str, Any], path: Path, per_task: int, cap: int) -> TaskReport | None:
+    """The report row of an earlier file (``_previous``) that needs nothing more, or None when it must be
+    extended: finished when it holds ``per_task`` demos or its attempts reached ``cap`` (the request's budget)."""
     if prev["n"] >= per_task or prev["attempts"] >= cap:
         return _previous_row(prev, path)
     return None
@@ -239,7 +232,7 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
     cap = per_task if table_mode else (max_attempts or 3 * per_task + 5)
     prev = _previous(path, settings) if path is not None else None
     if prev is not None:
-        row = _finished(path, per_task, settings, cap)
+        row = _finished(prev, path, per_task, cap)
         if row is not None:
             if queue is not None:
                 queue.put(("skip", task))
