@@ -97,3 +97,36 @@ def test_colour_aware_clustering_separates_touching_boxes_of_different_colours()
     assert len(O.frame_clusters(pts, robot, plane)) == 1
     assert len(O.frame_clusters(pts, robot, plane, rgb, colour_m=0.1)) == 2
     assert sorted(m.sum() for m in O.frame_clusters(pts, robot, plane, rgb, colour_m=0.1)) == [64, 64]
+
+
+def _full(tracks: list[np.ndarray]) -> list[np.ndarray]:
+    return [t for t in tracks if t.reshape(len(t), -1).sum(1).min() >= O.MIN_POINTS]
+
+
+def test_what_the_closed_gripper_touches_stays_one_track_however_the_hand_moved():
+    # the box slides 10 cm a key frame while the hand, touching it, holds its left or its right edge: the
+    # hand's displacement (1 or 19 cm) does not predict the box's, so only the touch links the box
+    depth, robot = _scene(F=4, shift=0.3)
+    side = [0.0, 0.09, 0.0, 0.09]
+    ee = np.array([[0.1 + 0.1 * k + side[k], -0.17, 0.07] for k in range(4)])
+    closed = np.array([True, True, True, False])  # let go in the last key frame
+    assert O.GRIP_M > 0.04  # the hand 2 cm above a box corner touches it
+    tracks = O.track_objects(depth, robot, K, T_WORLD, ee=ee, closed=closed)[0]
+    assert len(_full(tracks)) == 2  # the static box and the moved one, each one track over all key frames
+    far = ee + np.array([0.0, 0.3, 0.0])  # a hand 30 cm away touches nothing: the box breaks into pieces
+    assert len(_full(O.track_objects(depth, robot, K, T_WORLD, ee=far, closed=closed)[0])) == 1
+
+
+def test_an_object_seen_again_where_it_was_lost_behind_the_arm_continues_its_track():
+    F = 5
+    depth, robot = _scene(F=F, shift=0.0)
+    r, c = _pix(0.1, -0.15)
+    depth[:, r:r + 6, c:c + 6] = 1.0  # no second box: the 8 x 8 px box below is the one object of interest
+    r, c = _pix(0.2, -0.2)
+    for k in range(F):
+        depth[k, r:r + 8, c:c + 8] = 0.94
+    depth[2, r:r + 8, c:c + 8], robot[2, r:r + 8, c:c + 8] = 0.6, True  # hidden by the arm in key frame 2
+    depth[3, r:r + 8, c:c + 6], robot[3, r:r + 8, c:c + 6] = 0.6, True  # then only a 2 px strip shows
+    tracks = O.track_objects(depth, robot, K, T_WORLD)[0]
+    box = [t for t in tracks if t[0].any() and t[0, r + 4, c + 4]]
+    assert len(box) == 1 and all(box[0][k].any() for k in (0, 1, 3, 4)) and not box[0][2].any()

@@ -166,3 +166,13 @@ def test_part_poses_are_mapped_to_their_instance_through_the_segmentation() -> N
     assert pose_owners(view, {5: "cabinet_1", 6: "obj"}) == {5: ["drawer_link"], 6: ["thing"]}
     view.K = None  # without camera matrices only name prefixes decide
     assert pose_owners(view, {5: "drawer", 6: "obj"}) == {5: ["drawer_link"]}
+
+
+def test_the_oracle_audits_each_target_against_the_object_its_phrase_names():
+    from mindvla.supervision.oracle import target_objects
+
+    env = {"instance_names": {0: "background", 1: "akita_black_bowl_1", 2: "wooden_cabinet_1", 3: "plate_1",
+                              8: "MountedPanda0", 12: "table"}}
+    goal = ["akita_black_bowl_1"]  # LIBERO's goal "(In akita_black_bowl_1 wooden_cabinet_1_top_region)"
+    assert target_objects(["top drawer", "bowl"], env, goal) == [["wooden_cabinet_1"], ["akita_black_bowl_1"]]
+    assert target_objects(["the thing"], env, goal) == [goal]  # a phrase naming nothing: the goal objects

@@ -192,6 +192,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
                              "frame": frame.to_dict(), "method": tm.method, "source_demo": src, "label": label,
                              "cloud": tm.points if tm.points is not None else world, "n_faces": int(len(tm.faces))}
     # per demo: assignment, phase check, dynamic masks, geo key frames
+    oracle_goal = [] if named else oracle_mod.target_objects(phrases, env, goal)  # what audits each target
     demos_out: dict[str, dict[str, Any]] = {}
     for name, pd in per_demo.items():
         view = pd["view"]
@@ -218,8 +219,8 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         gk = np.unique(np.linspace(0, len(view.frames) - 1, min(GEO_FRAMES, len(view.frames))).round().astype(int))
         steps = view.frames[gk]
         crops, crop_masks, crop_ok = _target_crops(view, gk, a.m[steps], chosen)
-        oracle = None if named else [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None, goal)
-                                     for c in chosen]
+        oracle = None if named else [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None, g)
+                                     for c, g in zip(chosen, oracle_goal, strict=True)]
         demos_out[name] = {
             "m": a.m, "dyn": dyn, "summary": dict(a.summary(), chosen=[c.name if c else None for c in chosen],
                                                   oracle_iou=oracle),
@@ -233,7 +234,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     return {"path": str(f.path), "task": f.path.stem, "language": language, "phrases": phrases,
             "destinations": destinations, "entities": entities, "verbs": verbs, "ranking": first_ranking,
             "votes": [dict(v) for v in votes], "instances": task_names, "meshes": meshes, "demos": demos_out,
-            "goal_objects": goal, "named": named,
+            "goal_objects": goal, "named": named, "oracle_objects": oracle_goal,
             "env_args": {k: v for k, v in f.env_args.items() if k in ("suite", "task")},
             "rrd": rrd}
 
@@ -409,6 +410,7 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         audit["oracle_coverage_median"] = float(np.median([x[1] for x in checks]))
         audit["oracle_targets_ok"] = sum(x[0] >= oracle_mod.IOU_OK for x in checks)
         audit["oracle_targets"] = len(checks)
+        audit["oracle_objects"] = res.get("oracle_objects") or []  # per target, what its IoU is measured against
     info = {"language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
             "targets": [t for t in targets if t],
             "target_slots": targets, "demos": demos_info, "audit": audit, **res["env_args"]}
@@ -465,8 +467,10 @@ def audit_markdown(audit: dict[str, Any]) -> str:
     lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU | phase ok |",
               "|---|---|---|---|---|---|---|"]
     for t, a in audit["tasks"].items():
+        against = "; ".join("/".join(o) for o in a.get("oracle_objects", []))
         iou = (f"{a['oracle_iou_median']:.2f}, coverage {a['oracle_coverage_median']:.2f} "
-               f"({a['oracle_targets_ok']}/{a['oracle_targets']})") if "oracle_iou_median" in a else "-"
+               f"({a['oracle_targets_ok']}/{a['oracle_targets']}{' vs ' + against if against else ''})"
+               ) if "oracle_iou_median" in a else "-"
         lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "
                      f"| {', '.join(a.get('goal_objects') or []) or '-'} | "
                      f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | {iou} | "

@@ -13,9 +13,14 @@ No instance id, object name, pose or mesh of the simulator is read. Per demo:
    ``1 - IoU`` of their masks plus their centroid distance in units of ``LINK_M``; a cluster no track takes
    starts a new one. A held object moves with the hand: a track whose centroid was within ``HOLD_M`` of the
    end effector while the gripper was closed (in its last key frame and in this one) is linked at its
-   centroid moved by the end effector's displacement, so that what the gripper carries between two key
-   frames stays one track. A track is a candidate: its masks per key frame (empty where it was not seen), named
-   ``object#<j>``; its segmentation score is the share of key frames it was seen in.
+   centroid moved by the end effector's displacement; and a track the end effector touched (nearest point
+   within ``GRIP_M``) links to a cluster it touches now at no distance cost when the gripper was closed in
+   either key frame (a grasp, a carry, a release), however far the visible centroid moved (a tall bottle
+   lifted by its neck, half hidden by the fingers). Then a track that never shares a key frame with an
+   earlier one and starts, within ``STITCH_GAP`` key frames of a sighting of it, mostly inside that sighting's
+   mask is joined to it (an object lost behind the arm for a moment, seen again only in part). A track is a
+   candidate: its masks per key frame (empty where it was not seen), named ``object#<j>``; its segmentation
+   score is the share of key frames it was seen in.
 
 4. **Positions that occlusion does not move**: a track's position in key frame k is its reference centroid
    (the frame where it shows most pixels, among the first quarter) plus the mean offset of the 20% of its
@@ -41,6 +46,9 @@ MIN_POINTS = 4  # pixels a cluster needs in a key frame
 LINK_M = 0.05  # m: centroid distance that costs as much as no mask overlap when linking tracks
 MAX_LINK_COST = 1.5  # links costing more start a new track
 COLOUR_M = 0.0  # m per unit RGB distance in the clustering (0: depth alone)
+GRIP_M = 0.05  # m: a cluster whose nearest point is this close to the closed gripper's end effector is held
+STITCH_GAP = 4  # key frames: a track starting this soon after another ended may continue it
+STITCH_PX = 2  # pixels of slack around where the other was last seen
 HOLD_M = 0.08  # m: a track this close to the closed gripper's end effector moves with it when linking
 MOVING_SHARE = 0.2  # a track's motion is the mean offset of its points that moved most (this share)
 
@@ -144,32 +152,83 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
     points = [back_project(depth[k], K, T_world) for k in range(F)]
     first = points[0].reshape(-1, 3)[~robot[0].reshape(-1)]
     plane = fit_table(first)
-    tracks: list[dict] = []  # {"masks": {k: mask}, "last": mask, "centroid": xyz}
+    tracks: list[dict] = []  # {"masks": {k: mask}, "last": mask, "centroid": xyz, "seen": k, "touched": bool}
     for k in range(F):
         clusters = frame_clusters(points[k], robot[k], plane, None if rgb is None else rgb[k], colour_m)
         cents = [_centroid(points[k], m) for m in clusters]
+        grip = _gripped(points[k], clusters, ee, closed, k)
         alive = [t for t in tracks if k - t["seen"] <= 3]
         taken = set()
         if alive and clusters:
-            expect = [_carried(t, ee, closed, k) for t in alive]
-            cost = np.array([[1.0 - mask_iou(t["last"], m) + np.linalg.norm(e - c) / LINK_M
-                              for m, c in zip(clusters, cents)] for t, e in zip(alive, expect)])
+            cost = np.array([[_link_cost(t, m, c, g, ee, closed, k) for m, c, g in zip(clusters, cents, grip)]
+                             for t in alive])
             rows, cols = linear_sum_assignment(cost)
             for r, c in zip(rows, cols):
                 if cost[r, c] <= MAX_LINK_COST:
                     t = alive[r]
                     t["masks"][k], t["last"], t["centroid"], t["seen"] = clusters[c], clusters[c], cents[c], k
+                    t["touched"] = grip[c]
                     taken.add(c)
         for c, (m, cen) in enumerate(zip(clusters, cents)):
             if c not in taken:
-                tracks.append({"masks": {k: m}, "last": m, "centroid": cen, "seen": k})
+                tracks.append({"masks": {k: m}, "last": m, "centroid": cen, "seen": k, "touched": grip[c]})
     out = []
-    for t in tracks:
+    for t in _stitch(tracks):
         masks = np.zeros((F, H, W), bool)
         for k, m in t["masks"].items():
             masks[k] = m
         out.append(masks)
     return out, plane
+
+
+def _link_cost(t: dict, m: np.ndarray, c: np.ndarray, gripped: bool, ee: np.ndarray | None,
+               closed: np.ndarray | None, k: int) -> float:
+    """Cost of linking track ``t`` to the cluster ``m`` (centroid ``c``) of key frame ``k``: ``1 - IoU`` plus the
+    distance to where ``t`` is expected (``_carried``) in units of ``LINK_M``; ``1 - IoU`` alone when the end
+    effector touched both while the gripper was closed in one of the two key frames (a grasp, a carry, a
+    release: what the hand holds stays that object however far its visible centroid moved)."""
+    unlike = 1.0 - mask_iou(t["last"], m)
+    if t["touched"] and gripped and closed is not None and (closed[t["seen"]] or closed[k]):
+        return unlike
+    return unlike + float(np.linalg.norm(_carried(t, ee, closed, k) - c) / LINK_M)
+
+
+def _stitch(tracks: list[dict]) -> list[dict]:
+    """Join a track to an earlier one it never shares a key frame with, when it starts within ``STITCH_GAP`` key
+    frames after a sighting of that one and mostly inside it (``STITCH_PX`` pixels of slack): one object lost for
+    a moment behind the arm, or seen again only in part."""
+    import cv2
+
+    kernel = np.ones((2 * STITCH_PX + 1, 2 * STITCH_PX + 1), np.uint8)
+    out: list[dict] = []
+    for b in sorted(tracks, key=lambda t: min(t["masks"])):
+        start = min(b["masks"])
+        first = b["masks"][start]
+        best, share = None, 0.0
+        for a in out:
+            before = [k for k in a["masks"] if start - STITCH_GAP <= k < start]
+            if not before or set(a["masks"]) & set(b["masks"]):
+                continue
+            grown = cv2.dilate(a["masks"][max(before)].astype(np.uint8), kernel).astype(bool)
+            s = float((first & grown).sum() / max(1, first.sum()))
+            if s > share:
+                best, share = a, s
+        if best is not None and share >= 0.5:
+            best["masks"].update(b["masks"])
+        else:
+            out.append(b)
+    return out
+
+
+def _gripped(points: np.ndarray, clusters: list[np.ndarray], ee: np.ndarray | None, closed: np.ndarray | None,
+             k: int) -> list[bool]:
+    """Per cluster of key frame ``k``: the end effector touches it (nearest point within ``GRIP_M``). What the
+    closed gripper held at its last sighting and a cluster the end effector touches now are one object, however
+    far the object's visible centroid moved (a tall bottle lifted by its neck), also in the key frame the
+    gripper lets go of it."""
+    if ee is None or closed is None:
+        return [False] * len(clusters)
+    return [bool(np.nanmin(np.linalg.norm(points[m] - ee[k], axis=1)) < GRIP_M) for m in clusters]
 
 
 def _carried(track: dict, ee: np.ndarray | None, closed: np.ndarray | None, k: int) -> np.ndarray:

@@ -2,7 +2,9 @@
 
 ``target_iou``: for a candidate chosen from the demonstration alone (RGB-D objects, SAM 3), the median over
 the key frames where both show (``MIN_PIXELS``) of its mask's IoU with the simulator's instance mask of the
-task's goal objects (BDDL, or the suite's declared object: ``sims.goal_objects``; the best of them), and its
+target's oracle object (``target_objects``: the goal object its phrase names, else the scene object it names
+- "top drawer" -> the cabinet, which LIBERO's goal "(In bowl cabinet_top_region)" does not list -, else the
+task's goal objects, BDDL or the suite's declared object ``sims.goal_objects``, the best of them), and its
 coverage: the share of the key frames showing the goal object in which the candidate shows too (a track
 that breaks covers less). A target counts as chosen correctly at IoU >= ``IOU_OK``. Files without a recorded
 segmentation have no oracle (None).
@@ -15,10 +17,26 @@ from typing import Any
 import numpy as np
 
 from mindvla.formats.hdf5 import DemoFile
-from mindvla.supervision.candidates import MIN_PIXELS, instance_names_from_env_args
+from mindvla.supervision.candidates import MIN_PIXELS, instance_names_from_env_args, is_object_name
 from mindvla.supervision.objects3d import mask_iou
+from mindvla.supervision.rank import lexical_similarity
 
 IOU_OK = 0.5
+
+
+def target_objects(phrases: list[str], env_args: dict, goal: list[str] | None) -> list[list[str]]:
+    """Per target phrase, the simulator objects its choice is audited against (see the module docstring)."""
+    scene = [n for n in instance_names_from_env_args(env_args).values() if is_object_name(n)]
+    out = []
+    for phrase in phrases:
+        pick = None
+        for pool in (goal or [], scene):
+            sims = [lexical_similarity(phrase, n) for n in pool]
+            if sims and max(sims) > 0:
+                pick = [pool[int(np.argmax(sims))]]
+                break
+        out.append(pick or list(goal or []))
+    return out
 
 
 def target_iou(f: DemoFile, demo: str, frames: np.ndarray, masks: np.ndarray | None,
