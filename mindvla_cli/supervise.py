@@ -3,6 +3,7 @@
     mindvla supervise parse "put both moka pots on the stove" "turn on the stove"
     mindvla supervise parse --parser qwen:/models/Qwen3-VL-2B "open the drawer"
     mindvla supervise parse --roles "put the potato and then the banana into the basket"  # + destinations
+    mindvla supervise choose --demos demos/libero_goal --range 8:40   # the oracle on the target choice alone
     mindvla supervise build --demos demos/libero_10 --out supervision/libero_10 \\
         [--vggt PATH --vae PATH --clip PATH --sam3 PATH --parser qwen:PATH] \\
         [--reconstruct rgbd-fusion|sim-mesh] [--candidates rgbd|recorded] [--workers N] [--no-rrd]
@@ -41,6 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--workers", type=int, default=1, help="processes (one task per worker)")
     b.add_argument("--device", default="cpu", help="torch device for the teachers")
     b.add_argument("--no-rrd", action="store_true", help="do not write supervision.rrd")
+    h = sub.add_parser("choose", help="per task, how many targets the demonstration-only ranking chose right (the "
+                       "simulator's instance masks as the oracle; no reconstruction, nothing written)")
+    h.add_argument("--demos", required=True, help="directory of task HDF5 files recorded --with-depth-seg")
+    h.add_argument("--range", default=":", help="demos START:STOP of every file (default: all)")
+    h.add_argument("--candidates", choices=("rgbd", "recorded"), default="rgbd", help="as for build")
+    h.add_argument("--workers", type=int, default=1, help="processes (one task per worker)")
     c = sub.add_parser("compare", help="per task, how often two builds of the same demos agree on the active "
                        "target m_t (e.g. demonstration-only vs the privileged build)")
     c.add_argument("built", help="supervision directory to check")
@@ -57,7 +64,7 @@ def _parser_path(spec: str) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     if args.action is None:
-        raise UsageError("supervise: choose an action: parse, build or compare")
+        raise UsageError("supervise: choose an action: parse, choose, build or compare")
     if args.action == "parse":
         path = _parser_path(args.parser)
         if path is None:
@@ -74,6 +81,18 @@ def run(args: argparse.Namespace) -> int:
                 print(json.dumps({"targets": roles.targets, "destinations": roles.destinations}), flush=True)
             else:
                 print(json.dumps(parser.parse(text)), flush=True)
+        return 0
+    if args.action == "choose":
+        from mindvla.supervision.build import choice_table
+
+        try:
+            a, b = (x.strip() for x in args.range.split(":"))
+            start, stop = int(a or 0), (int(b) if b else None)
+        except ValueError:
+            raise UsageError(f"--range {args.range!r}: expected START:STOP (e.g. 8:40)") from None
+        if args.workers < 1:
+            raise UsageError(f"--workers {args.workers}: must be >= 1")
+        print(choice_table(args.demos, start, stop, args.candidates, args.workers)[0], end="")
         return 0
     if args.action == "compare":
         from mindvla.supervision.oracle import assignment_agreement

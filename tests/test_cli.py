@@ -115,3 +115,11 @@ def test_help_of_every_command(capsys):
             parser.parse_args([name, "--help"])
         assert e.value.code == 0
         assert "usage: mindvla " + name in capsys.readouterr().out
+
+
+def test_supervise_choose_reads_its_range_or_says_why(tmp_path, capsys):
+    assert main(["supervise", "choose", "--demos", str(tmp_path), "--range", "a:b"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--range 'a:b': expected START:STOP" in err[0]
+    assert main(["supervise", "choose", "--demos", str(tmp_path)]) == 1  # an empty directory: one line
+    assert "no .hdf5 demo files" in capsys.readouterr().err

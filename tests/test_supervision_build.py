@@ -305,6 +305,11 @@ def test_build_from_the_demonstration_alone_on_libero_goal(tmp_path: Path) -> No
     assert a["goal_match"] is None  # unnamed candidates are not compared by name
     assert a["oracle_targets"] == 1 and a["oracle_targets_ok"] == 1 and a["oracle_iou_median"] >= 0.5
     assert "no simulator labels" in audit["summary"]["candidates"]
+    from mindvla.supervision.build import choice_table
+
+    md, res = choice_table(tmp_path / "demos")  # the target choice alone agrees with the full build's oracle
+    assert res[task]["against"] == [["akita_black_bowl_1"]] and "| **all** | | | **1/1** |" in md
+    assert res[task]["demos"]["demo_0"][0][0] == pytest.approx(a["oracle_iou_median"])
     with pytest.raises(BuildError, match="candidates"):  # a resume must not mix candidate sources
         build_supervision(tmp_path / "demos", tmp_path / "sup", reconstruct="rgbd-fusion", progress=False,
                           rrd=False, candidates="recorded")

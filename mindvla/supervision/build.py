@@ -120,6 +120,57 @@ def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: An
     return cands, sem
 
 
+def _choose(view: cand_mod.DemoView, phrases: list[str], entities: list[int], sam3: Any, clip: Any,
+            candidates: str) -> tuple[list[cand_mod.Candidate], list[Any], list[cand_mod.Candidate | None]]:
+    """Candidates of one demo, their ranking per target phrase, and the chosen candidate per target."""
+    cands, sem = _candidates(view, phrases, sam3, clip, candidates)
+    mot = cand_mod.candidate_motion(view, cands)
+    ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
+                  np.array([c.seg_score for c in cands]), mot, sem, cand_mod.interaction_times(view, cands))
+    by_id = {c.instance: c for c in cands}
+    return cands, ranked, [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
+
+
+def choice_audit(path: str, start: int = 0, stop: int | None = None, candidates: str = "rgbd",
+                 key_frames: int = 32) -> dict[str, Any]:
+    """The oracle's verdict on the target choice alone (no reconstruction, no features) for demos
+    ``[start, stop)`` of one task file: per demo, each target's (median IoU, coverage) or None."""
+    with DemoFile(path) as f:
+        goal = bddl_goal_objects(f.bddl) if f.bddl else sim_goal_objects(f.env_args.get("suite", ""),
+                                                                         f.env_args.get("task", ""))
+        phrases, entities, _, _ = _parse_task(f.language, None)
+        against = oracle_mod.target_objects(phrases, f.env_args, goal)
+        demos: dict[str, list[tuple[float, float] | None]] = {}
+        for name in f.demo_names()[start:stop]:
+            view = cand_mod.load_demo_view(f, name, need_seg=False, key_frames=key_frames, privileged=False)
+            _, _, chosen = _choose(view, phrases, entities, None, None, candidates)
+            demos[name] = [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None, g)
+                           for c, g in zip(chosen, against, strict=True)]
+    return {"task": f.path.stem, "phrases": phrases, "against": against, "demos": demos}
+
+
+def choice_table(demo_dir: str | Path, start: int = 0, stop: int | None = None, candidates: str = "rgbd",
+                 workers: int = 1) -> tuple[str, dict[str, Any]]:
+    """``choice_audit`` of every task file under ``demo_dir`` -> (markdown table, per-task results)."""
+    files = [str(p) for p in list_demo_files(demo_dir)]
+    args = [(p, start, stop, candidates) for p in files]
+    if workers > 1:
+        with spawn_pool(workers) as pool:
+            results = list(tqdm(pool.map(choice_audit, *zip(*args)), total=len(files), desc="choose", unit="task"))
+    else:
+        results = [choice_audit(*a) for a in tqdm(args, desc="choose", unit="task")]
+    rows = ["| task | targets (oracle object) | demos | right (IoU >= 0.5) |", "|---|---|---|---|"]
+    ok = n = 0
+    for r in results:
+        checks = [x for v in r["demos"].values() for x in v if x is not None]
+        right = sum(x[0] >= oracle_mod.IOU_OK for x in checks)
+        ok, n = ok + right, n + len(checks)
+        named = ", ".join(f"{p} ({'/'.join(a) or '-'})" for p, a in zip(r["phrases"], r["against"], strict=True))
+        rows.append(f"| {r['task']} | {named} | {len(r['demos'])} | {right}/{len(checks)} |")
+    rows.append(f"| **all** | | | **{ok}/{n}** |")
+    return "\n".join(rows) + "\n", {r["task"]: r for r in results}
+
+
 def analyse_task(path: str, reconstruct: str = "rgbd-fusion", teachers: Any = None, key_frames: int = 32,
                  max_demos: int | None = None, scenes: SceneModels | None = None,
                  candidates: str = "rgbd") -> dict[str, Any]:
@@ -152,12 +203,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     first_ranking: list[dict] = []
     for name in demos:
         view = cand_mod.load_demo_view(f, name, need_seg=named, key_frames=key_frames, privileged=named)
-        cands, sem = _candidates(view, phrases, sam3, clip, candidates)
-        mot = cand_mod.candidate_motion(view, cands)
-        ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
-                      np.array([c.seg_score for c in cands]), mot, sem, cand_mod.interaction_times(view, cands))
-        by_id = {c.instance: c for c in cands}
-        chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
+        cands, ranked, chosen = _choose(view, phrases, entities, sam3, clip, candidates)
         for j, c in enumerate(chosen):
             if c is not None:
                 votes[j][c.name if named else f"{phrases[j]}#{j}"] += 1
