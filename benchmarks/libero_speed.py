@@ -6,9 +6,11 @@
 Legs (one env each, all built first, then stepped in lockstep with the same seeded random actions from
 the same init state; each leg's time counts only its own steps):
 
-    before    full meshes, collision geoms drawn (mindvla's rendering before dcee226)
+    before    full meshes, collision geoms drawn (mindvla's rendering before dcee226); recording: the agentview
+              depth in its own pass (before the depth was read from the segmentation pass)
     full      full meshes, collision geoms hidden (robosuite's and the official datasets' look)
     lod-N     decimated visual meshes drawn from a render-only model (the default up to 128²)
+    lod-N-2pass  recording only: lod-N with the depth in its own pass (what one-pass depth saves)
     physics   no camera at all (the floor)
 
 Each leg is measured for evaluation (two RGB views per step) and for demo recording (two RGB views
@@ -33,17 +35,20 @@ class _Leg:
     """One env of one rendering choice, stepped in lockstep with the others."""
 
     def __init__(self, task: str, image_size: int, init_state: int, *, cameras: bool, depth_seg: bool,
-                 meshes: str | None, collision_geoms: bool):
+                 meshes: str | None, collision_geoms: bool, depth_pass: bool = False):
         from mindvla.sims.libero import LiberoEnv
 
         self.env = LiberoEnv("libero_goal", task, image_size=image_size, cameras=cameras, depth_seg=depth_seg,
                              meshes=meshes, collision_geoms=collision_geoms)
         self.cameras, self.seconds, self.frames = cameras, 0.0, []
+        self.depth_pass = depth_pass  # one more render: the depth pass observe() no longer makes
         self.env.reset(init_state)
 
     def step(self, action: np.ndarray, keep_frame: bool) -> None:
         t = time.perf_counter()
         obs, *_ = self.env.step(action)
+        if self.depth_pass:
+            self.env._renderer.depth(self.env.sim.data._data, "agentview")
         self.seconds += time.perf_counter() - t
         if self.cameras and keep_frame:
             self.frames.append((obs["agentview_rgb"].copy(), obs["eye_in_hand_rgb"].copy()))
@@ -68,8 +73,10 @@ def run(task: str = "open_the_middle_drawer_of_the_cabinet", image_size: int = 6
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 7))
     kinds = {"before": ("full", True), "full": ("full", False), **{n: (n, False) for n in lods}}
     legs = {f"{mode}/{name}": _Leg(task, image_size, init_state, cameras=True, depth_seg=depth_seg, meshes=m,
-                                   collision_geoms=c)
+                                   collision_geoms=c, depth_pass=depth_seg and name == "before")
             for mode, depth_seg in (("eval", False), ("record", True)) for name, (m, c) in kinds.items()}
+    legs[f"record/{lods[0]}-2pass"] = _Leg(task, image_size, init_state, cameras=True, depth_seg=True,
+                                           meshes=lods[0], collision_geoms=False, depth_pass=True)
     legs["physics"] = _Leg(task, image_size, init_state, cameras=False, depth_seg=False, meshes=None,
                            collision_geoms=False)
     every = max(1, steps // snapshots)
@@ -85,7 +92,8 @@ def run(task: str = "open_the_middle_drawer_of_the_cabinet", image_size: int = 6
     out["physics_identical"] = all(np.array_equal(states[0], s) for s in states)
     for mode in ("eval", "record"):
         base = legs[f"{mode}/before"].seconds
-        out[f"{mode}_speedup_vs_before"] = {n: round(base / legs[f"{mode}/{n}"].seconds, 2) for n in ("full", *lods)}
+        names = ("full", *lods, *([f"{lods[0]}-2pass"] if mode == "record" else []))
+        out[f"{mode}_speedup_vs_before"] = {n: round(base / legs[f"{mode}/{n}"].seconds, 2) for n in names}
     out["pixel_error_vs_full"] = {n: {k: round(v, 3) for k, v in _pixel_error(legs[f"eval/{n}"].frames,
                                                                             legs["eval/full"].frames).items()}
                                   for n in ("before", *lods)}

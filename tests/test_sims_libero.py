@@ -209,3 +209,12 @@ def test_official_file_images_read_in_live_orientation(obj_env, tmp_path):
     err = np.abs(read - live).mean()
     assert err < 0.5 * np.abs(read[::-1] - live).mean()  # matches the live view, not its upside-down copy
     assert err < 20  # decimated meshes (the fixture's default) differ in detail only; full meshes: test_sims_lod
+
+
+def test_depth_and_masks_of_one_pass_equal_the_separate_passes(obj_env):
+    obj_env.reset(1)
+    obs = obj_env.step(np.array([0.3, -0.2, 0.1, 0, 0, 0, 1.0]))[0]
+    r, data = obj_env._renderer, obj_env.sim.data._data
+    assert np.array_equal(obs["agentview_depth"], r.depth(data, "agentview"))
+    assert np.array_equal(obs["agentview_seg"], obj_env.segmentation("agentview"))
+    assert np.array_equal(obs["agentview_robot_mask"].astype(bool), obj_env.robot_mask("agentview"))

@@ -146,3 +146,14 @@ def test_goal_objects_name_the_instance_the_instruction_is_about():
     assert goal_objects("metaworld_mt10", "button-press-topdown-v3") == ["box"]
     assert goal_objects("metaworld_mt10", "reach-v3") is None  # a point in space, no object
     assert goal_objects("libero_goal", "turn_on_the_stove") is None  # LIBERO files carry their BDDL
+
+
+def test_depth_and_segmentation_of_one_pass_equal_the_two_passes(env):
+    from mindvla.sims.metaworld import AGENTVIEW_CAMERA, FLIPPED_CAMERAS
+
+    env.reset(1)
+    obs = env.step(np.array([0.3, -0.2, 0.1, 1.0]))[0]
+    r = env._renderer
+    assert AGENTVIEW_CAMERA in FLIPPED_CAMERAS  # the flipped path is the one checked
+    assert np.array_equal(obs["agentview_depth"], r.depth(env.data, AGENTVIEW_CAMERA))
+    assert np.array_equal(obs["agentview_seg"], r.seg(env.data, AGENTVIEW_CAMERA))

@@ -400,8 +400,8 @@ class LiberoEnv(SimEnv):
             obs["agentview_rgb"] = self._renderer.rgb(data, "agentview")
             obs["eye_in_hand_rgb"] = self._renderer.rgb(data, "robot0_eye_in_hand")
         if self.depth_seg:
-            obs["agentview_depth"] = self._renderer.depth(data, "agentview")
-            geoms = self._renderer.geom_ids(data, "agentview")  # one segmentation pass for both masks
+            # one segmentation pass for the depth and both masks
+            obs["agentview_depth"], geoms = self._renderer.depth_and_geom_ids(data, "agentview")
             obs["agentview_seg"] = self._instances(geoms)
             obs["agentview_robot_mask"] = np.isin(geoms, self._robot_geoms).astype(np.uint8)
             obs["object_poses"] = self.object_poses()

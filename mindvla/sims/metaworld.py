@@ -322,8 +322,8 @@ class MetaworldEnv(SimEnv):
             obs["agentview_rgb"] = r.rgb(self.data, AGENTVIEW_CAMERA)
             obs["eye_in_hand_rgb"] = r.rgb(self.data, EYE_IN_HAND_CAMERA)
         if self.depth_seg:
-            obs["agentview_depth"] = r.depth(self.data, AGENTVIEW_CAMERA)
-            obs["agentview_seg"] = r.seg(self.data, AGENTVIEW_CAMERA)
+            obs["agentview_depth"], geoms = r.depth_and_geom_ids(self.data, AGENTVIEW_CAMERA)  # one pass
+            obs["agentview_seg"] = r.instances(geoms)
             # the arm's own body (every body under its root): what a robot knows from its kinematic model
             obs["agentview_robot_mask"] = (obs["agentview_seg"] == self._robot_root).astype(np.uint8)
             obs["object_poses"] = self.object_poses()

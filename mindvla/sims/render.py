@@ -162,9 +162,31 @@ class CameraRenderer:
         ids[raw[..., 1] != int(mujoco.mjtObj.mjOBJ_GEOM)] = -1
         return ids
 
+    def depth_and_geom_ids(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """``depth`` and ``geom_ids`` of one frame from one pass: the segmentation pass's own depth buffer, read
+        as ``mujoco.Renderer`` reads a depth pass (which renders with the same segment flags), so both equal
+        the two separate passes bit for bit (tested). ``mujoco.Renderer`` reads one buffer per render, hence
+        the read by hand."""
+        ids = self.geom_ids(data, camera)
+        r = self._r
+        raw = np.empty((self.height, self.width), np.float32)
+        mujoco.mjr_readPixels(None, raw, r._rect, r._mjr_context)
+        extent = r._model.stat.extent
+        znear = np.float32(r._model.vis.map.znear * extent)
+        zfar = np.float32(r._model.vis.map.zfar * extent)
+        c = np.float32(-0.5) * (-(zfar + znear) / (zfar - znear)) - np.float32(0.5)
+        d = np.float32(-0.5) * (-(np.float32(2) * zfar * znear) / (zfar - znear))
+        depth = (d / (raw.astype(np.float64) + c)).astype(np.float32)[::-1]
+        if camera in self.flip_cameras:
+            depth = depth[::-1, ::-1]
+        return np.ascontiguousarray(depth), ids
+
     def seg(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         """[H, W] int32 instance id (root body id of the geom's body; -1 background), upright."""
-        g = self.geom_ids(data, camera)
+        return self.instances(self.geom_ids(data, camera))
+
+    def instances(self, g: np.ndarray) -> np.ndarray:
+        """Geom ids [H, W] (``geom_ids``) -> instance ids as ``seg`` gives them."""
         lut = self.model.body_rootid[self.model.geom_bodyid]
         return np.where(g >= 0, lut[np.maximum(g, 0)], -1).astype(np.int32)
 
