@@ -75,8 +75,8 @@ def test_paired_table_against_the_blind_floor(tmp_path: Path) -> None:
 
 
 def test_libero_goal_arm_noise_diagnosis_rederives() -> None:
-    """The paired counts of results/libero_goal/diagnosis/README.md from its two episode files."""
-    d = RESULTS / "libero_goal"
+    """The paired counts of results/libero_goal_one_arm_pose/diagnosis/README.md from its two episode files."""
+    d = RESULTS / "libero_goal_one_arm_pose"
     noise = {r["key"]: r for r in _jsonl_gz(d / "diagnosis" / "A0_validation_armnoise.jsonl.gz")}
     plain = {r["key"]: r for r in _jsonl_gz(d / "episodes" / "A0_seed0_validation.jsonl.gz")}
     pairs = [(plain[k], r) for k, r in noise.items()]
