@@ -291,3 +291,28 @@ def test_libero_envs_are_drawn_as_the_training_demos_were(tmp_path: Path) -> Non
         run_plan(policy, "libero_goal", [entry], tmp_path / "eval", plan_hash="h", workers=0, progress=False,
                  env_factory=factory)
     assert (seen["image_size"], seen["meshes"], seen["collision_geoms"]) == (32, "full", True)
+
+
+def test_a_slot_keeps_its_two_most_recently_used_envs_and_closes_the_rest() -> None:
+    from mindvla.evaluation.rollout import EpisodeRunner
+
+    built, closed = [], []
+
+    class Env:
+        def __init__(self, task: str):
+            self.task = task
+
+        def close(self) -> None:
+            closed.append(self.task)
+
+    def factory(suite: str, task: str, **kw: object) -> Env:
+        built.append(task)
+        return Env(task)
+
+    runner = EpisodeRunner("metaworld_mt10", cameras=False, env_factory=factory)
+    for task in ("reach-v3", "push-v3", "reach-v3", "pick-place-v3", "push-v3", "push-v3"):
+        assert runner._env_for({"task": task}).task == task
+    assert built == ["reach-v3", "push-v3", "pick-place-v3", "push-v3"]  # a kept env is reused
+    assert closed == ["push-v3", "reach-v3"]  # least recently used first; never more than two alive
+    runner.close()
+    assert sorted(closed[2:]) == ["pick-place-v3", "push-v3"]

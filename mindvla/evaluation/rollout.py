@@ -131,12 +131,14 @@ class EpisodeRunner:
     """Simulator side of the harness: runs episodes step by step for one slot (in a worker or inline)."""
 
     def __init__(self, suite: str, *, image_size: int = 128, cameras: bool = True, needs_expert: bool = False,
-                 out_dir: str | Path | None = None, keep_envs: bool = True,
+                 out_dir: str | Path | None = None, keep_envs: int = 2,
                  env_factory: Callable[..., Any] | None = None, render: dict[str, Any] | None = None):
         self.suite, self.image_size, self.cameras, self.render = suite, image_size, cameras, render
         self.spec = get_suite(suite)
         self.chained = self.spec.chained  # episodes are chains of subtasks in one scene
-        self.needs_expert, self.keep_envs = needs_expert, keep_envs
+        # envs kept built per slot, least recently used closed first: a LIBERO env holds ~1 GB, and a worker that
+        # kept all ten of a suite's tasks outgrew a 24 GB machine with two workers (OOM, measured)
+        self.needs_expert, self.keep_envs = needs_expert, max(1, int(keep_envs))
         self.out_dir = Path(out_dir) if out_dir else None
         self.env_factory = env_factory
         self.envs: dict[tuple[str, Any], Any] = {}
@@ -146,9 +148,12 @@ class EpisodeRunner:
     def _env_for(self, entry: dict[str, Any]) -> Any:
         suite, task = self.spec.scene_task(entry.get("task"))
         key = (task, entry.get("occlusion"))
-        if key not in self.envs:
-            if not self.keep_envs:
-                self.close()
+        if key in self.envs:
+            self.envs[key] = self.envs.pop(key)  # most recently used last
+        else:
+            while len(self.envs) >= self.keep_envs:
+                with contextlib.suppress(Exception):
+                    self.envs.pop(next(iter(self.envs))).close()
             factory = self.env_factory
             if factory is None:
                 from mindvla.sims import make_env as factory
