@@ -146,3 +146,23 @@ def test_scale_set_changes_fields_by_their_type_and_refuses_unknown_ones():
     for bad in ("libero_demos=many", "no_such_field=1", "name=x", "libero_demos"):
         with pytest.raises(UsageError, match="--scale-set"):
             bench.scale_with(bench.SCALES["libero-goal"], [bad])
+
+
+def test_stopwatch_keeps_the_time_of_a_stage_that_failed_or_is_still_running(tmp_path):
+    import time
+
+    clock = bench.Stopwatch(tmp_path / "timings.json", beat_s=0.05)
+    seen = []
+
+    def slow() -> None:
+        time.sleep(0.3)
+        seen.append(json.loads((tmp_path / "timings.json").read_text()).get("train", 0.0))  # written while running
+        raise RuntimeError("worker died")
+
+    with pytest.raises(RuntimeError):
+        clock.run("train", slow)
+    assert seen[0] >= 0.2  # the beat wrote the running stage's time (every 0.05 s, 0.3 s in)
+    assert (tmp_path / "timings.json").exists() and "train" in json.loads((tmp_path / "timings.json").read_text())
+    resumed = bench.Stopwatch(tmp_path / "timings.json", beat_s=0.05)
+    resumed.run("train", lambda: time.sleep(0.2))
+    assert resumed.stages["train"] >= 0.5  # the failed invocation's 0.3 s plus this one's 0.2 s

@@ -19,6 +19,7 @@ import gzip
 import json
 import os
 import platform
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -152,25 +153,44 @@ PAPER_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
 class Stopwatch:
-    """Wall time per stage, written to ``timings.json`` as stages finish.
+    """Wall time per stage, written to ``timings.json`` every ``beat_s`` seconds while a stage runs and when it
+    ends, also when it fails: a stage killed or crashed and then resumed counts all its invocations (less
+    than ``beat_s`` lost to a kill).
 
     The running totals live in the work folder (``work/timings.json``: a resumed run adds to the time its
     work folder has already cost, a fresh work folder starts at zero) and are copied to ``copy_to``.
     """
 
-    def __init__(self, path: Path, copy_to: Path | None = None):
-        self.path, self.copy_to = path, copy_to
+    def __init__(self, path: Path, copy_to: Path | None = None, beat_s: float = 60.0):
+        self.path, self.copy_to, self.beat_s = path, copy_to, beat_s
         path.parent.mkdir(parents=True, exist_ok=True)
         self.stages: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
+        self._lock = threading.Lock()
+
+    def _save(self, name: str, seconds: float) -> None:
+        with self._lock:
+            self.stages[name] = round(seconds, 1)
+            atomic_write_json(self.path, self.stages)
+            if self.copy_to is not None:
+                atomic_write_json(self.copy_to, self.stages)
 
     def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
-        t = time.perf_counter()
+        prior, t = self.stages.get(name, 0.0), time.perf_counter()
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(self.beat_s):
+                self._save(name, prior + time.perf_counter() - t)
+
         print(f"[bench] {name} ...", flush=True)
-        out = fn(*args, **kwargs)
-        self.stages[name] = round(self.stages.get(name, 0.0) + time.perf_counter() - t, 1)
-        atomic_write_json(self.path, self.stages)
-        if self.copy_to is not None:
-            atomic_write_json(self.copy_to, self.stages)
+        clock = threading.Thread(target=beat, daemon=True)
+        clock.start()
+        try:
+            out = fn(*args, **kwargs)
+        finally:
+            stop.set()
+            clock.join()
+            self._save(name, prior + time.perf_counter() - t)
         print(f"[bench] {name} done in {time.perf_counter() - t:.0f} s", flush=True)
         return out
 
