@@ -120,6 +120,12 @@ def _candidates(view: cand_mod.DemoView, phrases: list[str], sam3: Any, clip: An
     return cands, sem
 
 
+def _goal_objects(f: DemoFile) -> list[str]:
+    """The task's goal objects: its BDDL goal's, else the suite's declared object (``sims.goal_objects``)."""
+    env = f.env_args
+    return bddl_goal_objects(f.bddl) if f.bddl else sim_goal_objects(env.get("suite", ""), env.get("task", ""))
+
+
 def _choose(view: cand_mod.DemoView, phrases: list[str], entities: list[int], sam3: Any, clip: Any,
             candidates: str) -> tuple[list[cand_mod.Candidate], list[Any], list[cand_mod.Candidate | None]]:
     """Candidates of one demo, their ranking per target phrase, and the chosen candidate per target."""
@@ -136,8 +142,7 @@ def choice_audit(path: str, start: int = 0, stop: int | None = None, candidates:
     """The oracle's verdict on the target choice alone (no reconstruction, no features) for demos
     ``[start, stop)`` of one task file: per demo, each target's (median IoU, coverage) or None."""
     with DemoFile(path) as f:
-        goal = bddl_goal_objects(f.bddl) if f.bddl else sim_goal_objects(f.env_args.get("suite", ""),
-                                                                         f.env_args.get("task", ""))
+        goal = _goal_objects(f)
         phrases, entities, _, _ = _parse_task(f.language, None)
         against = oracle_mod.target_objects(phrases, f.env_args, goal)
         demos: dict[str, list[tuple[float, float] | None]] = {}
@@ -192,7 +197,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
              max_demos: int | None, scenes: SceneModels, candidates: str = "recorded") -> dict[str, Any]:
     named = sam3 is None and candidates == "recorded"  # candidates carry the simulator's stable names
     env = f.env_args
-    goal = bddl_goal_objects(f.bddl) if f.bddl else sim_goal_objects(env.get("suite", ""), env.get("task", ""))
+    goal = _goal_objects(f)
     language = f.language
     phrases, entities, verbs, destinations = _parse_task(language, parser)
     demos = f.demo_names()[:max_demos] if max_demos else f.demo_names()
