@@ -41,7 +41,7 @@ from mindvla import config as C
 from mindvla import runs
 from mindvla.data.dataset import WindowDataset, build_dataset, vocab_size
 from mindvla.data.normalize import load_stats, save_stats
-from mindvla.evaluation.heldout import files_render
+from mindvla.evaluation.heldout import files_render, write_demo_starts
 from mindvla.model.text import load_tokenizer
 from mindvla.model.vla import MindVLA
 from mindvla.objectives import compute_losses
@@ -307,6 +307,7 @@ def _write_run_files(cfg: C.Config, data: WindowDataset, run_dir: Path, demos: s
     if hasattr(data.tokenizer, "save"):
         data.tokenizer.save(run_dir / "tokenizer.json")
     files = sorted({str(ep.file) for ep in data.episodes})
+    write_demo_starts(run_dir, [Path(f) for f in files])  # the held-out check, also once the demos are gone
 
     runs.atomic_write_json(run_dir / "meta.json", runs.provenance(
         seed=cfg.train.seed, demos=str(demos), demo_files=files, render=files_render([Path(f) for f in files]),

@@ -128,6 +128,37 @@ def test_eval_refuses_a_training_init_state(trained: Path) -> None:
         copy.unlink()
 
 
+def test_held_out_check_outlives_the_demos(trained: Path, tmp_path: Path) -> None:
+    """Training copies the demos' first states into the run: with the demo files gone (a shipped checkpoint)
+    the check still compares them, and still refuses a plan that starts where a demo started."""
+    import shutil
+
+    import h5py
+
+    from mindvla.evaluation.heldout import STARTS, demo_files, write_demo_starts
+    from mindvla.sims import init_fingerprints
+
+    assert (trained / STARTS).exists()
+    n = check_held_out(trained, _plan())["demos_checked"]
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    meta = json.loads((run / "meta.json").read_text())
+    meta["demo_files"] = [str(tmp_path / "gone" / Path(f).name) for f in meta["demo_files"]]
+    (run / "meta.json").write_text(json.dumps(meta))
+    kept = check_held_out(run, _plan())
+    assert kept["demos_checked"] == n > 0 and kept["source"] == STARTS and kept["overlaps"] == 0
+
+    path = demo_files(trained)[0]
+    copy = tmp_path / path.name
+    copy.write_bytes(path.read_bytes())
+    with h5py.File(copy, "r+") as f:
+        f["data/demo_1"].attrs["init_fingerprint"] = init_fingerprints(SUITE, path.stem, [2])[0]
+    write_demo_starts(run, [copy])
+    copy.unlink()
+    with pytest.raises(HeldOutError, match=rf"data/demo_1 starts on {SUITE}/{path.stem} init state 2"):
+        check_held_out(run, [e for e in _plan() if e["task"] == path.stem])
+
+
 def test_validation_stream_is_neither_benchmark_nor_demo(trained: Path, tmp_path: Path) -> None:
     """--init-stream validation: fresh placements disjoint from the benchmark's and the demos' starts; the
     scripted expert solves them through the harness."""

@@ -3,9 +3,11 @@
 ``check_held_out(run_dir, plan)`` compares the first simulator state of every training demo of the run
 (``meta.json`` lists its demo files; each demo's ``init_fingerprint`` attribute, written by ``mindvla
 demos``, or the first ``states`` row of an official LIBERO file) with the first simulator state of every
-init state in the plan (``mindvla.sims.init_fingerprints``). Any pair within ``TOLERANCE`` (max abs
-difference) is an overlap: ``mindvla eval`` refuses it with one line naming the demo and the plan entry,
-unless ``--allow-train-init-states`` asks for a deliberate fitting check (the summary records it).
+init state in the plan (``mindvla.sims.init_fingerprints``). Training also copies those first states into the
+run (``demo_starts.json.gz``), so a run whose demos are gone (a shipped checkpoint) is still checked. Any pair
+within ``TOLERANCE`` (max abs difference) is an overlap: ``mindvla eval`` refuses it with one line naming the
+demo and the plan entry, unless ``--allow-train-init-states`` asks for a deliberate fitting check (the summary
+records it).
 
 ``training_render(run_dir)`` is what the training demos' images were rendered with (``env_args.render``,
 or ``image_size`` for older files; LIBERO: which meshes, whether collision geoms were drawn): evaluation
@@ -14,6 +16,7 @@ renders the same way and refuses a different size.
 
 from __future__ import annotations
 
+import gzip
 import json
 from pathlib import Path
 from typing import Any
@@ -23,11 +26,13 @@ import numpy as np
 from mindvla.errors import UsageError, UserError
 from mindvla.evaluation.protocols import VALIDATION_STREAM
 from mindvla.formats.hdf5 import DemoFile
+from mindvla.runs import atomic_write_bytes
 from mindvla.sims import init_fingerprints
 from mindvla.sims.lod import with_legacy_render
 from mindvla.sims.suites import get_suite
 
 TOLERANCE = 1e-6
+STARTS = "demo_starts.json.gz"  # in a run dir: the first simulator state of every training demo
 
 
 class HeldOutError(UserError):
@@ -112,6 +117,25 @@ def _demo_fingerprints(path: Path) -> list[tuple[str, np.ndarray | None, int | N
     return out
 
 
+def write_demo_starts(run_dir: str | Path, files: list[Path]) -> None:
+    """Copy the first simulator state of every demo in ``files`` into ``run_dir/demo_starts.json.gz``."""
+    rows = [{"file": str(f), "demo": name, "fingerprint": None if fp is None else fp.tolist(), "legacy": legacy}
+            for f in files for name, fp, legacy in _demo_fingerprints(Path(f))]
+    atomic_write_bytes(Path(run_dir) / STARTS, gzip.compress(json.dumps(rows).encode(), mtime=0))
+
+
+def read_demo_starts(run_dir: str | Path) -> list[tuple[Path, str, np.ndarray | None, int | None]]:
+    """(demo file, demo name, fingerprint or None, legacy init-state index or None) from ``demo_starts.json.gz``."""
+    path = Path(run_dir) / STARTS
+    try:
+        rows = json.loads(gzip.decompress(path.read_bytes()))
+        return [(Path(r["file"]), str(r["demo"]),
+                 None if r["fingerprint"] is None else np.asarray(r["fingerprint"], np.float64), r["legacy"])
+                for r in rows]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{path}: not a record of demo first states ({e})") from None
+
+
 def _plan_starts(plan: list[dict[str, Any]]) -> dict[tuple[str, str, str], list[int]]:
     """(suite, task, init stream) -> the init-state indices the plan starts from (chains: the LIBERO-Goal scene)."""
 
@@ -133,10 +157,15 @@ def check_held_out(run_dir: str | Path, plan: list[dict[str, Any]], allow: bool 
     files = demo_files(run_dir)
     record: dict[str, Any] = {"demos_checked": 0, "plan_starts": 0, "overlaps": 0, "allowed": bool(allow),
                               "tolerance": TOLERANCE}
-    if not files:
-        record["note"] = "the run's meta.json lists no demo files that exist here; nothing compared"
+    if files:
+        demos = [(f, name, fp, legacy) for f in files for name, fp, legacy in _demo_fingerprints(f)]
+    elif (Path(run_dir) / STARTS).exists():
+        demos = read_demo_starts(run_dir)
+        record["source"] = STARTS
+    else:
+        record["note"] = f"the run's meta.json lists no demo files that exist here and it has no {STARTS}; " \
+                         f"nothing compared"
         return record
-    demos = [(f, name, fp, legacy) for f in files for name, fp, legacy in _demo_fingerprints(f)]
     record["demos_checked"] = len(demos)
     unknown = [(f, n) for f, n, fp, legacy in demos if fp is None and legacy is None]
     if unknown and not allow:
