@@ -26,6 +26,7 @@ def test_occlusion_table_pairs_normal_and_occluded_episodes_of_the_same_plan_ent
 def test_stages_parse_in_run_order():
     assert libero.parse_stages(None) == ["demos", "supervision", "main"]
     assert libero.parse_stages("probe,main,validation") == ["main", "validation", "probe"]
+    assert libero.parse_stages("occlusion,chains") == ["chains", "occlusion"]
     with pytest.raises(UsageError, match="unknown stage"):
         libero.parse_stages("main,bogus")
 
@@ -81,3 +82,22 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     stamp = last.stat().st_mtime_ns
     libero.run_libero(scale, out, work, stages=["main"])
     assert last.stat().st_mtime_ns == stamp
+
+    # every finished run is shipped without optimizer state; an empty work folder restores it and runs the
+    # chains alone, the demos gone, with the same outcomes
+    shipped = out / libero.RUNS / "A6_seed0"
+    ckpt = shipped / "checkpoints" / (shipped / "last").read_text().strip()
+    assert (ckpt / "model.safetensors").exists() and not (ckpt / "optim.safetensors").exists()
+    assert (shipped / "demo_starts.json.gz").exists() and not (shipped / "eval").exists()
+    import shutil
+
+    shutil.rmtree(work / "demos")
+    work2 = tmp_path / "work2"
+    libero.run_libero(scale, out, work2, stages=["chains"])
+    def chain_runs(w, v):
+        return [json.loads(x) for x in open(w / "seed0" / "grid" / "runs" / v / "eval" / "chains" / "episodes.jsonl")]
+
+    for v in ("A0", "A6"):
+        assert chain_runs(work2, v) == chain_runs(work, v), v
+    held = json.loads((work2 / "seed0" / "grid" / "runs" / "A6" / "eval" / "chains" / "heldout.json").read_text())
+    assert held["source"] == "demo_starts.json.gz" and held["demos_checked"] == 1 and held["overlaps"] == 0

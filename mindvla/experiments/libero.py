@@ -13,6 +13,7 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
 - ``main``: per seed, A0 and A6 at equal budget, each on the protocol's 20 rollouts per task (official init
   states 0-19, 5 no-op steps, the protocol's step cap; one plan for every variant and seed); at the first seed
   also the scripted expert (ceiling), blind replay (floor) and the first ``Scale.chains`` CALVIN-style chains;
+- ``chains``: the chains alone, for trained runs of the first seed (a run that stopped before them);
 - ``validation``: A0, A6 (first seed) and blind replay on ``Scale.validation_rollouts`` fresh validation
   placements per task (disjoint from the demos and the official init states): where a scale's demo count and
   steps are chosen, never on the benchmark plan;
@@ -21,13 +22,17 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
 - ``probe``: ``probe layerwise`` on A0, A5 and A6 (first seed).
 
 Every stage ends by re-tabulating ``<out>`` from the episodes shipped there (``libero_tables``).
-Heavy artefacts (demos, supervision, run dirs) go to ``--work`` (default ``<out>/work``).
+Heavy artefacts (demos, supervision, run dirs) go to ``--work`` (default ``<out>/work``). Each finished
+training run is shipped too, as a run dir without optimizer state (``<out>/runs/<V>_seed<k>``, ~6 MB at the
+quick preset; ``mindvla eval --run`` reads it): a later invocation with an empty ``--work`` restores it
+instead of training again, so the chains, occlusion and evaluation stages need no demos.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +42,7 @@ from mindvla.evaluation.runner import evaluate
 from mindvla.evaluation.tables import layout_chains, layout_occlusion, mcnemar_exact, render, summarize, wilson
 from mindvla.experiments import bench as B
 from mindvla.experiments.ablate import (
+    _trained,
     evaluate_cell,
     grid_table_from_records,
     run_ablation,
@@ -46,9 +52,9 @@ from mindvla.experiments.ablate import (
     variant_config,
 )
 from mindvla.policies import ExpertPolicy
-from mindvla.runs import atomic_write_text, git_sha
+from mindvla.runs import atomic_path, atomic_write_text, git_sha, latest_checkpoint
 
-STAGES = ("demos", "supervision", "main", "validation", "grid", "occlusion", "probe")
+STAGES = ("demos", "supervision", "main", "chains", "validation", "grid", "occlusion", "probe")
 DEFAULT_STAGES = ("demos", "supervision", "main")
 
 
@@ -145,28 +151,92 @@ def _eval_one(policy_kind: str, arg: str, suite: str, plan_: list[dict[str, Any]
     return out
 
 
-def _main(scale: B.Scale, lay: Layout, seed: int, clock: B.Stopwatch) -> None:
-    clock.run(f"train + eval A0, A6 (seed {seed})", _grid, scale, lay, seed, list(scale.variants))
+def _train_eval(scale: B.Scale, lay: Layout, seed: int, variants: list[str], out: Path) -> None:
+    """Train ``variants`` (shipped to ``out`` as soon as trained), then evaluate them on the plan."""
+    _train(scale, lay, seed, variants)
+    ship_runs(scale, lay, out)
+    _grid(scale, lay, seed, variants)
+
+
+def _main(scale: B.Scale, lay: Layout, seed: int, clock: B.Stopwatch, out: Path) -> None:
+    clock.run(f"train + eval A0, A6 (seed {seed})", _train_eval, scale, lay, seed, list(scale.variants), out)
     if seed != scale.seeds[0]:
         return
     p = plan(scale)
     calls = [("expert", "", lay.suite, p, str(lay.baseline("expert")), 1, scale.image_size),
              ("replay", str(lay.demos), lay.suite, p, str(lay.baseline("replay")), 1, scale.image_size)]
     clock.run("expert (ceiling) and blind replay (floor)", run_parallel, _eval_one, calls, ["expert", "replay"], 2)
-    if scale.chains:
-        cp = chain_plan(scale)
-        calls = [("run", str(lay.run(seed, v)), "chains", cp, "", 1, scale.image_size) for v in scale.variants]
-        clock.run(f"chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls, list(scale.variants),
-                  min(scale.jobs, len(calls)))
+    _chains(scale, lay, clock)
+
+
+def _chains(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
+    if not scale.chains:
+        return
+    runs = _trained_runs(scale, lay, list(scale.variants), "chains")
+    cp = chain_plan(scale)
+    calls = [("run", str(r), "chains", cp, "", 1, scale.image_size) for r in runs]
+    clock.run(f"chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls, list(scale.variants),
+              min(scale.jobs, len(calls)))
 
 
 def _trained_runs(scale: B.Scale, lay: Layout, variants: list[str], stage: str) -> list[Path]:
     runs = [lay.run(scale.seeds[0], v) for v in variants]
     missing = [str(r) for r in runs if not (r / "last").exists()]
     if missing:
-        raise UsageError(f"--only {stage} needs the first seed's trained runs (--only main,grid): missing "
-                         f"{', '.join(missing)}")
+        raise UsageError(f"--only {stage} needs the first seed's trained runs (--only main,grid, or shipped in "
+                         f"<out>/{RUNS}): missing {', '.join(missing)}")
     return runs
+
+
+# ---------------------------------------------------------------- shipped runs
+
+RUNS = "runs"  # under <out>: one finished training run per <variant>_seed<k>, without optimizer state
+_RUN_FILES = ("config.json", "meta.json", "stats.json", "tokenizer.json", "demo_starts.json.gz", "metrics.csv")
+
+
+def ship_runs(scale: B.Scale, lay: Layout, out: Path) -> list[str]:
+    """Copy each finished training run of ``lay`` into ``out/runs/<V>_seed<k>`` (last checkpoint's weights and
+    state, config, stats, metadata, metrics; no optimizer state, no episodes): the names shipped now."""
+    shipped = []
+    for seed_dir in sorted(lay.work.glob("seed*")):
+        if not seed_dir.name[4:].isdigit():
+            continue
+        seed = int(seed_dir.name[4:])
+        for v in [*scale.variants, *scale.grid_variants]:
+            run = lay.run(seed, v)
+            if not _trained(run, scale.libero_train_steps):
+                continue
+            ckpt, dst = latest_checkpoint(run), out / RUNS / f"{v}_seed{seed}"
+            if ckpt is None or (dst / "checkpoints" / ckpt.name / "model.safetensors").exists():
+                continue
+            with atomic_path(dst) as tmp:
+                (tmp / "checkpoints" / ckpt.name).mkdir(parents=True)
+                for name in _RUN_FILES:
+                    if (run / name).exists():
+                        shutil.copy2(run / name, tmp / name)
+                for name in ("model.safetensors", "state.json"):
+                    shutil.copy2(ckpt / name, tmp / "checkpoints" / ckpt.name / name)
+                (tmp / "last").write_text(ckpt.name + "\n")
+            shipped.append(dst.name)
+    return shipped
+
+
+def restore_runs(scale: B.Scale, lay: Layout, out: Path) -> list[str]:
+    """Copy each run shipped in ``out/runs`` whose run dir in ``lay`` is missing back into place: the names."""
+    restored = []
+    for src in sorted((out / RUNS).glob("*_seed*")):
+        v, _, seed = src.name.rpartition("_seed")
+        if not seed.isdigit() or not (src / "last").exists():
+            continue
+        dst = lay.run(int(seed), v)
+        if (dst / "last").exists():
+            continue
+        if dst.exists():  # an interrupted training run: the shipped one is finished
+            shutil.rmtree(dst)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(src, dst)
+        restored.append(src.name)
+    return restored
 
 
 def _train_one(variant: str, preset: str, overrides: list[str], demos: str, supervision: str, run_dir: str,
@@ -230,20 +300,27 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
         clock.run(f"demos ({lay.suite}, {scale.libero_demos} per task)", _demos, scale, lay)
     if "supervision" in stages:
         clock.run(f"supervision ({scale.candidates} candidates, {scale.reconstruct})", _supervision, scale, lay)
-    trains = any(s in stages for s in ("main", "validation", "grid", "occlusion", "probe"))
+    restored = restore_runs(scale, lay, out)
+    if restored:
+        print(f"[bench] restored shipped runs {', '.join(restored)} from {out / RUNS}", flush=True)
+    trains = any(s in stages for s in ("main", "validation", "grid", "probe"))
     if trains and not (lay.supervision / "audit.json").exists():
         raise UsageError(f"{lay.supervision}: no supervision yet; run --only demos,supervision first")
     if "main" in stages:
         for k in seeds or scale.seeds[:1]:
-            _main(scale, lay, k, clock)
+            _main(scale, lay, k, clock, out)
+    if "chains" in stages and "main" not in stages:
+        _chains(scale, lay, clock)
     if "validation" in stages:
         _validation(scale, lay, clock)
     if "grid" in stages:
-        clock.run("grid (first seed)", _grid, scale, lay, scale.seeds[0], list(scale.variants) + scale.grid_variants)
+        clock.run("grid (first seed)", _train_eval, scale, lay, scale.seeds[0],
+                  list(scale.variants) + scale.grid_variants, out)
     if "occlusion" in stages:
         _occlusion(scale, lay, clock)
     if "probe" in stages:
         clock.run("probe layerwise", _probe, scale, lay, out)
+    ship_runs(scale, lay, out)
     ship(scale, lay, out, sha)
     return {"out": str(out), "stages": clock.stages}
 
