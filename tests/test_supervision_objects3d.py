@@ -130,3 +130,24 @@ def test_an_object_seen_again_where_it_was_lost_behind_the_arm_continues_its_tra
     tracks = O.track_objects(depth, robot, K, T_WORLD)[0]
     box = [t for t in tracks if t[0].any() and t[0, r + 4, c + 4]]
     assert len(box) == 1 and all(box[0][k].any() for k in (0, 1, 3, 4)) and not box[0][2].any()
+
+
+def test_a_part_cut_off_by_a_gap_in_depth_is_joined_to_its_rigid_body_not_to_a_neighbour_that_moves():
+    """A knob one pixel (3 cm at this camera, more than DBSCAN's reach) off its stove stays at that offset in
+    every frame: rigidly joined. A box as close to the stove at first that then slides away is not."""
+    F = 6
+    depth = np.ones((F, H, W), np.float32)
+    robot = np.zeros((F, H, W), bool)
+    r, c = _pix(-0.2, 0.1)
+    for k in range(F):
+        depth[k, r:r + 8, c:c + 8] = 0.94  # the stove's body
+        depth[k, r + 3:r + 5, c + 9:c + 11] = 0.95  # its knob, one empty pixel to the right
+        s = int(round(12 * k / (F - 1)))  # a box below the stove, one pixel off at first, then moved 12 px away
+        depth[k, r + 9 + s:r + 13 + s, c:c + 4] = 0.95
+    tracks, _ = O.track_objects(depth, robot, K, T_WORLD)
+    tracks = [t for t in tracks if t.reshape(F, -1).sum(1).min() >= O.MIN_POINTS]
+    size = [int(t[0].sum()) for t in tracks]
+    assert sorted(size) == [4, 16, 64]  # three clusters: the gap cut the knob off
+    knob, body, box = (tracks[size.index(n)] for n in (4, 64, 16))
+    assert O.rigid_parts(depth, K, T_WORLD, knob, [box, body]) == [1]
+    assert O.rigid_parts(depth, K, T_WORLD, box, [knob, body]) == []

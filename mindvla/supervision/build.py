@@ -134,7 +134,12 @@ def _choose(view: cand_mod.DemoView, phrases: list[str], entities: list[int], sa
     ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
                   np.array([c.seg_score for c in cands]), mot, sem, cand_mod.interaction_times(view, cands))
     by_id = {c.instance: c for c in cands}
-    return cands, ranked, [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
+    chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
+    if sam3 is None and candidates == "rgbd":  # a chosen part becomes its whole rigid body (not another target)
+        ids = {c.instance for c in chosen if c is not None}
+        rest = [c for c in cands if c.instance not in ids]
+        chosen = [cand_mod.with_rigid_parts(view, c, rest) if c is not None else None for c in chosen]
+    return cands, ranked, chosen
 
 
 def choice_audit(path: str, start: int = 0, stop: int | None = None, candidates: str = "rgbd",

@@ -225,6 +225,22 @@ def rgbd_candidates(view: DemoView) -> list[Candidate]:
     return out
 
 
+def with_rigid_parts(view: DemoView, chosen: Candidate, others: list[Candidate]) -> Candidate:
+    """``chosen`` grown by the RGB-D candidates in ``others`` rigidly joined to it (``objects3d.rigid_parts``):
+    the whole body of a touched part (a knob is the stove). Unchanged when none is."""
+    if view.depth is None or view.K is None or view.T_world is None:
+        return chosen
+    parts = objects3d.rigid_parts(view.depth, view.K, view.T_world, chosen.masks, [o.masks for o in others])
+    if not parts:
+        return chosen
+    masks = chosen.masks | np.any([others[j].masks for j in parts], axis=0)
+    seen = masks.reshape(len(masks), -1).sum(1) >= MIN_PIXELS
+    grown = Candidate(chosen.instance, chosen.name, masks, float(seen.mean()), chosen.source)
+    locate(view, grown)
+    grown.position, grown.valid = objects3d.track_positions(view.depth, masks, view.K, view.T_world)
+    return grown
+
+
 def pose_owners(view: DemoView, names: dict[int, str]) -> dict[int, list[str]]:
     """Recorded poses of each instance's moving parts (metaworld's "drawer_link", "button", ...).
 

@@ -50,6 +50,8 @@ GRIP_M = 0.05  # m: a cluster whose nearest point is this close to the end effec
 STITCH_GAP = 4  # key frames: a track starting this soon after another ended may continue it
 STITCH_PX = 2  # pixels of slack around where the other was last seen
 HOLD_M = 0.08  # m: a track this close to the closed gripper's end effector moves with it when linking
+ATTACH_M = 0.045  # m: two tracks this close in every key frame both are seen in ...
+RIGID_M = 0.02  # m: ... whose centroid offset varies less than this are parts of one rigid body
 MOVING_SHARE = 0.2  # a track's motion is the mean offset of its points that moved most (this share)
 
 
@@ -240,6 +242,41 @@ def _carried(track: dict, ee: np.ndarray | None, closed: np.ndarray | None, k: i
     if not np.isfinite(c).all() or np.linalg.norm(c - ee[j]) > HOLD_M:
         return c
     return c + (ee[k] - ee[j])
+
+
+def rigid_parts(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray, masks: np.ndarray,
+                others: list[np.ndarray]) -> list[int]:
+    """Indices of the tracks in ``others`` ([F, H, W] masks each) that are rigidly joined to the track ``masks``:
+    seen together in at least half the key frames the rarer of the two is seen in (4 at least), never further
+    apart than ``ATTACH_M`` (nearest points) and with an offset between their centroids that varies by less than
+    ``RIGID_M``: a stove's knob and its body, which the clustering cut apart where a gap in depth runs between
+    them. Objects that only stand side by side come apart once one is moved."""
+    from scipy.spatial import cKDTree
+
+    F = len(masks)
+    points = [back_project(depth[k], K, T_world) for k in range(F)]
+
+    def part(m: np.ndarray, k: int) -> np.ndarray:
+        p = points[k][m[k]]
+        return p[np.isfinite(p).all(1)]
+
+    seen = masks.reshape(F, -1).sum(1) >= MIN_POINTS
+    out = []
+    for j, o in enumerate(others):
+        o_seen = o.reshape(F, -1).sum(1) >= MIN_POINTS
+        both = np.flatnonzero(seen & o_seen)
+        if len(both) < max(4, 0.5 * min(seen.sum(), o_seen.sum())):
+            continue
+        offsets, near = [], True
+        for k in both:
+            p, q = part(masks, k), part(o, k)
+            if len(p) < MIN_POINTS or len(q) < MIN_POINTS or cKDTree(q).query(p)[0].min() > ATTACH_M:
+                near = False
+                break
+            offsets.append(np.median(p, 0) - np.median(q, 0))
+        if near and np.linalg.norm(np.array(offsets) - np.median(offsets, 0), axis=1).max() < RIGID_M:
+            out.append(j)
+    return out
 
 
 def track_positions(depth: np.ndarray, masks: np.ndarray, K: np.ndarray, T_world: np.ndarray
