@@ -29,6 +29,27 @@ def test_committed_tables_rebuild_from_their_episodes(folder: Path) -> None:
         assert (folder / name).read_text() == text, f"{folder / name} differs from its episodes"
 
 
+RUNS = sorted(p.parent for p in RESULTS.glob("*/runs/*/last"))
+
+
+@pytest.mark.parametrize("run", RUNS, ids=[str(p.relative_to(RESULTS)) for p in RUNS])
+def test_shipped_runs_are_the_weights_their_episodes_ran(run: Path) -> None:
+    """A run shipped beside a table (`<folder>/runs/<V>_seed<k>`) is evaluable and its weights hash to the
+    checkpoint hash of every shipped episode file of that policy."""
+    from mindvla.runs import file_sha256, latest_checkpoint
+
+    ckpt = latest_checkpoint(run)
+    assert (run / "config.json").exists() and (run / "stats.json").exists() and (run / "demo_starts.json.gz").exists()
+    assert not (ckpt / "optim.safetensors").exists()
+    digest = file_sha256(ckpt / "model.safetensors")
+    folder = run.parent.parent
+    if (folder / bench.MANIFEST).exists():
+        manifest = json.loads((folder / bench.MANIFEST).read_text())
+        mine = [p for k, p in manifest["policies"].items() if k == run.name or k.startswith(run.name + "_")]
+        for p in mine:
+            assert p["checkpoint_hashes"] == [digest], p["episodes"]
+
+
 def test_committed_seed_tables_rebuild() -> None:
     for table in RESULTS.rglob("seeds.md"):
         if (table.parent / bench.MANIFEST).exists():  # a folder's own seeds table: rebuilt with its other tables
