@@ -179,6 +179,11 @@ def _chains(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
               min(scale.jobs, len(calls)))
 
 
+def _need_supervision(lay: Layout) -> None:
+    if not (lay.supervision / "audit.json").exists():
+        raise UsageError(f"{lay.supervision}: no supervision yet; run --only demos,supervision first")
+
+
 def _trained_runs(scale: B.Scale, lay: Layout, variants: list[str], stage: str) -> list[Path]:
     runs = [lay.run(scale.seeds[0], v) for v in variants]
     missing = [str(r) for r in runs if not (r / "last").exists()]
@@ -250,6 +255,11 @@ def _train_one(variant: str, preset: str, overrides: list[str], demos: str, supe
 
 
 def _train(scale: B.Scale, lay: Layout, seed: int, variants: list[str]) -> None:
+    """Train the variants not trained yet (a restored shipped run is trained: it needs no demos, no supervision)."""
+    variants = [v for v in variants if not _trained(lay.run(seed, v), scale.libero_train_steps)]
+    if not variants:
+        return
+    _need_supervision(lay)
     n = min(scale.jobs, len(variants))
     calls = [(v, scale.preset, _overrides(scale, seed), str(lay.demos), str(lay.supervision), str(lay.run(seed, v)),
               max(1, (os.cpu_count() or 1) // n)) for v in variants]
@@ -284,6 +294,7 @@ def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
 def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
     from mindvla.experiments.probe import probe_layerwise
 
+    _need_supervision(lay)
     runs = _trained_runs(scale, lay, list(scale.probe_variants), "probe")
     probe_layerwise(runs, lay.suite, lay.demos, lay.supervision, out / "probe")
 
@@ -303,9 +314,6 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
     restored = restore_runs(scale, lay, out)
     if restored:
         print(f"[bench] restored shipped runs {', '.join(restored)} from {out / RUNS}", flush=True)
-    trains = any(s in stages for s in ("main", "validation", "grid", "probe"))
-    if trains and not (lay.supervision / "audit.json").exists():
-        raise UsageError(f"{lay.supervision}: no supervision yet; run --only demos,supervision first")
     if "main" in stages:
         for k in seeds or scale.seeds[:1]:
             _main(scale, lay, k, clock, out)
