@@ -88,7 +88,11 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     shipped = out / libero.RUNS / "A6_seed0"
     ckpt = shipped / "checkpoints" / (shipped / "last").read_text().strip()
     assert (ckpt / "model.safetensors").exists() and not (ckpt / "optim.safetensors").exists()
-    assert (shipped / "demo_starts.json.gz").exists() and not (shipped / "eval").exists()
+    assert (shipped / "demo_starts.json.gz").exists()
+    for episodes in (work / "seed0" / "grid" / "runs" / "A6").glob("eval/*/episodes.jsonl"):  # and its episodes
+        assert (shipped / episodes.relative_to(work / "seed0" / "grid" / "runs" / "A6")).read_bytes() == \
+            episodes.read_bytes()
+    (shipped / "eval" / "chains" / "episodes.jsonl").unlink()  # the chains run again on the restored weights
     import shutil
 
     shutil.rmtree(work / "demos")

@@ -24,8 +24,9 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
 Every stage ends by re-tabulating ``<out>`` from the episodes shipped there (``libero_tables``).
 Heavy artefacts (demos, supervision, run dirs) go to ``--work`` (default ``<out>/work``). Each finished
 training run is shipped too, as a run dir without optimizer state (``<out>/runs/<V>_seed<k>``, ~6 MB at the
-quick preset; ``mindvla eval --run`` reads it): a later invocation with an empty ``--work`` restores it
-instead of training again, so the chains, occlusion and evaluation stages need no demos.
+quick preset; ``mindvla eval --run`` reads it) with its evaluations' episodes so far: a later invocation with
+an empty ``--work`` restores it instead of training again and resumes its evaluations, so the chains,
+occlusion and evaluation stages need no demos.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from mindvla.experiments.ablate import (
     variant_config,
 )
 from mindvla.policies import ExpertPolicy
-from mindvla.runs import atomic_path, atomic_write_text, git_sha, latest_checkpoint
+from mindvla.runs import atomic_path, atomic_write_bytes, atomic_write_text, git_sha, latest_checkpoint
 
 STAGES = ("demos", "supervision", "main", "chains", "validation", "grid", "occlusion", "probe")
 DEFAULT_STAGES = ("demos", "supervision", "main")
@@ -201,7 +202,9 @@ _RUN_FILES = ("config.json", "meta.json", "stats.json", "tokenizer.json", "demo_
 
 def ship_runs(scale: B.Scale, lay: Layout, out: Path) -> list[str]:
     """Copy each finished training run of ``lay`` into ``out/runs/<V>_seed<k>`` (last checkpoint's weights and
-    state, config, stats, metadata, metrics; no optimizer state, no episodes): the names shipped now."""
+    state, config, stats, metadata, metrics; no optimizer state) with the episodes its evaluations have so far
+    (``eval/<name>/episodes.jsonl``, finished or not: a restored run resumes them): the names of the runs
+    whose weights were shipped now."""
     shipped = []
     for seed_dir in sorted(lay.work.glob("seed*")):
         if not seed_dir.name[4:].isdigit():
@@ -212,17 +215,23 @@ def ship_runs(scale: B.Scale, lay: Layout, out: Path) -> list[str]:
             if not _trained(run, scale.libero_train_steps):
                 continue
             ckpt, dst = latest_checkpoint(run), out / RUNS / f"{v}_seed{seed}"
-            if ckpt is None or (dst / "checkpoints" / ckpt.name / "model.safetensors").exists():
+            if ckpt is None:
                 continue
-            with atomic_path(dst) as tmp:
-                (tmp / "checkpoints" / ckpt.name).mkdir(parents=True)
-                for name in _RUN_FILES:
-                    if (run / name).exists():
-                        shutil.copy2(run / name, tmp / name)
-                for name in ("model.safetensors", "state.json"):
-                    shutil.copy2(ckpt / name, tmp / "checkpoints" / ckpt.name / name)
-                (tmp / "last").write_text(ckpt.name + "\n")
-            shipped.append(dst.name)
+            if not (dst / "checkpoints" / ckpt.name / "model.safetensors").exists():
+                with atomic_path(dst) as tmp:
+                    (tmp / "checkpoints" / ckpt.name).mkdir(parents=True)
+                    for name in _RUN_FILES:
+                        if (run / name).exists():
+                            shutil.copy2(run / name, tmp / name)
+                    for name in ("model.safetensors", "state.json"):
+                        shutil.copy2(ckpt / name, tmp / "checkpoints" / ckpt.name / name)
+                    (tmp / "last").write_text(ckpt.name + "\n")
+                shipped.append(dst.name)
+            for episodes in sorted(run.glob("eval/*/episodes.jsonl")):
+                target = dst / episodes.relative_to(run)
+                if not target.exists() or target.read_bytes() != episodes.read_bytes():
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    atomic_write_bytes(target, episodes.read_bytes())
     return shipped
 
 
