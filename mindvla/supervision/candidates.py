@@ -213,16 +213,19 @@ def rgbd_candidates(view: DemoView) -> list[Candidate]:
                                             objects3d.COLOUR_M, ee=ee, closed=view.closed[view.frames])
     except ValueError as e:
         raise DemoFileError(f"{where}: {e}") from None
-    out = []
-    for j, masks in enumerate(tracks):
-        seen = masks.reshape(len(masks), -1).sum(1) >= MIN_PIXELS
-        if not seen.any():
-            continue
-        c = Candidate(j, f"object#{j}", masks, float(seen.mean()), "rgbd")
-        locate(view, c)  # the end effector's distance to the nearest point, per key frame
-        c.position, c.valid = objects3d.track_positions(view.depth, masks, view.K, view.T_world)
-        out.append(c)
-    return out
+    out = [_rgbd_candidate(view, j, f"object#{j}", masks) for j, masks in enumerate(tracks)]
+    return [c for c in out if c is not None]
+
+
+def _rgbd_candidate(view: DemoView, instance: int, name: str, masks: np.ndarray) -> Candidate | None:
+    """One RGB-D candidate of track ``masks`` [F, H, W], located by depth (None when never seen)."""
+    seen = masks.reshape(len(masks), -1).sum(1) >= MIN_PIXELS
+    if not seen.any():
+        return None
+    c = Candidate(instance, name, masks, float(seen.mean()), "rgbd")
+    locate(view, c)  # the end effector's distance to the nearest point, per key frame
+    c.position, c.valid = objects3d.track_positions(view.depth, masks, view.K, view.T_world)
+    return c
 
 
 def with_rigid_parts(view: DemoView, chosen: Candidate, others: list[Candidate]) -> Candidate:
@@ -234,11 +237,7 @@ def with_rigid_parts(view: DemoView, chosen: Candidate, others: list[Candidate])
     if not parts:
         return chosen
     masks = chosen.masks | np.any([others[j].masks for j in parts], axis=0)
-    seen = masks.reshape(len(masks), -1).sum(1) >= MIN_PIXELS
-    grown = Candidate(chosen.instance, chosen.name, masks, float(seen.mean()), chosen.source)
-    locate(view, grown)
-    grown.position, grown.valid = objects3d.track_positions(view.depth, masks, view.K, view.T_world)
-    return grown
+    return _rgbd_candidate(view, chosen.instance, chosen.name, masks) or chosen
 
 
 def pose_owners(view: DemoView, names: dict[int, str]) -> dict[int, list[str]]:
