@@ -221,14 +221,12 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
     table_mode = not cameras
     path = task_path(out_dir, task) if out_dir is not None and not table_mode else None
     settings = {"image_size": image_size, "with_depth_seg": bool(with_depth_seg), "occlusion": occlusion}
+    settings["meshes"] = meshes or default_meshes(image_size)
+    parse_meshes(settings["meshes"])
     if get_suite(suite).is_libero:
         from mindvla.sims.libero import ARM_INIT_NOISE
 
-        settings["meshes"] = meshes or default_meshes(image_size)
         settings["arm_init_noise"] = ARM_INIT_NOISE  # files from before it have none: a different demo stream
-        parse_meshes(settings["meshes"])
-    elif meshes not in (None, "full"):
-        raise UsageError(f"--meshes {meshes}: {suite} renders its full meshes (decimated meshes are LIBERO-only)")
     cap = per_task if table_mode else (max_attempts or 3 * per_task + 5)
     prev = _previous(path, settings) if path is not None else None
     if prev is not None:

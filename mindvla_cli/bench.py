@@ -6,6 +6,7 @@
     mindvla bench train-overhead [--json]                          # L_tri + L_geo vs base vs online VGGT
     mindvla bench eval-throughput [--json]                         # harness vs serial loop
     mindvla bench libero-speed [--json]                            # LIBERO steps/s per rendering choice
+    mindvla bench metaworld-speed [--json]                         # metaworld steps/s: full vs decimated meshes
     mindvla bench gpu-throughput [--json]                          # paper preset bf16 step throughput and MFU (GPU)
     mindvla bench server-throughput [--run R] [--json]             # one batched policy server vs a copy per worker
 """
@@ -20,6 +21,7 @@ BENCHMARKS = {
     "train-overhead": "benchmarks.train_overhead",
     "eval-throughput": "benchmarks.eval_throughput",
     "libero-speed": "benchmarks.libero_speed",
+    "metaworld-speed": "benchmarks.metaworld_speed",
     "gpu-throughput": "benchmarks.gpu_throughput",
     "server-throughput": "benchmarks.server_throughput",
 }

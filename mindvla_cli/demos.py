@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--with-depth-seg", action="store_true",
                    help="also record agentview depth, instance segmentation and object poses")
     p.add_argument("--image-size", type=int, default=128, help="square image size (pixels)")
-    p.add_argument("--meshes", help="LIBERO visual meshes: 'lod-N' (at most N triangles each, drawn from a "
+    p.add_argument("--meshes", help="visual meshes: 'lod-N' (at most N triangles each, drawn from a "
                    "render-only model; default lod-500 up to 128², physics unchanged) or 'full'")
     p.add_argument("--occlusion", type=float, default=None, metavar="F",
                    help="add a static occluder hiding fraction F of the target's agentview pixels")

@@ -106,6 +106,36 @@ def test_stopwatch_totals_belong_to_the_work_folder(tmp_path):
     assert again.stages == clock.stages
 
 
+def test_stopwatch_keeps_stages_shipped_from_another_work_folder(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "timings.json").write_text(json.dumps({"demos": 500.0, "chains": 180.0}))
+    clock = bench.Stopwatch(tmp_path / "work" / "timings.json", out / "timings.json", keep=True)
+    clock.run("chains", lambda: None)
+    shipped = json.loads((out / "timings.json").read_text())
+    assert shipped["demos"] == 500.0 and shipped["chains"] < 5  # kept; a stage run again replaces its time
+    assert "demos" not in clock.stages
+
+
+def test_ship_episodes_keeps_earlier_policies_of_the_same_scale_only(tmp_path):
+    out, scale = tmp_path / "out", bench.SCALES["quick"]
+    for key in ("A0", "A6"):
+        d = tmp_path / key
+        d.mkdir()
+        (d / "episodes.jsonl").write_text(json.dumps({"success": True, "checkpoint_hash": key}) + "\n")
+    bench.ship_episodes(out, {"A0": tmp_path / "A0"}, command="c", bench_sha="s1", labels={}, scale=scale)
+    bench.ship_episodes(out, {"A6": tmp_path / "A6"}, command="c", bench_sha="s2", labels={}, scale=scale,
+                        keep=True)
+    pol = json.loads((out / bench.MANIFEST).read_text())["policies"]
+    assert sorted(pol) == ["A0", "A6"] and pol["A0"]["shipped_at_git_sha"] == "s1"
+    assert pol["A6"]["shipped_at_git_sha"] == "s2"
+    bench.ship_episodes(out, {"A6": tmp_path / "A6"}, command="c", bench_sha="s3", labels={}, scale=scale)
+    assert sorted(json.loads((out / bench.MANIFEST).read_text())["policies"]) == ["A6"]  # keep=False: only these
+    other = bench.SCALES["libero-goal"]
+    bench.ship_episodes(out, {"A0": tmp_path / "A0"}, command="c", bench_sha="s4", labels={}, scale=other, keep=True)
+    assert sorted(json.loads((out / bench.MANIFEST).read_text())["policies"]) == ["A0"]  # another scale: not kept
+
+
 def test_paper_plan_pretrains_each_variant_itself_and_estimates_from_step_times(tmp_path):
     from pathlib import Path
 

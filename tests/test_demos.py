@@ -63,7 +63,7 @@ def test_demo_file_reads_back(recorded):
         # drawer-close draws one coordinate, so a fresh placement can be near an evaluation one, never equal
         assert np.abs(evaluation - fp[None]).max(1).min() > 1e-5
     cams = {"agentview": "corner2", "eye_in_hand": "behindGripper"}
-    assert args["render"] == {"image_size": 48, "camera_names": cams, "agentview_fovy": 30.0}
+    assert args["render"] == {"image_size": 48, "camera_names": cams, "agentview_fovy": 30.0, "meshes": "lod-500"}
     # report table written, no temporary files left
     md = (out / "experts.md").read_text()
     assert f"| {TASK} | {row.attempts} | {row.successes} |" in md

@@ -105,3 +105,6 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
         assert chain_runs(work2, v) == chain_runs(work, v), v
     held = json.loads((work2 / "seed0" / "grid" / "runs" / "A6" / "eval" / "chains" / "heldout.json").read_text())
     assert held["source"] == "demo_starts.json.gz" and held["demos_checked"] == 1 and held["overlaps"] == 0
+    after = json.loads((out / "manifest.json").read_text())  # the other work folder's episodes stay shipped
+    assert set(after["policies"]) == set(manifest["policies"])
+    assert "demos (libero_goal, 1 per task)" in json.loads((out / "timings.json").read_text())

@@ -44,7 +44,7 @@ def test_legacy_libero_render_settings_are_completed():
     assert with_legacy_render({"image_size": 64}, "libero_goal") == {
         "image_size": 64, "meshes": "full", "collision_geoms": True}
     assert with_legacy_render({"image_size": 64, "meshes": "lod-500"}, "libero_goal")["meshes"] == "lod-500"
-    assert with_legacy_render({"image_size": 64}, "metaworld_mt10") == {"image_size": 64}
+    assert with_legacy_render({"image_size": 64}, "metaworld_mt10") == {"image_size": 64, "meshes": "full"}
     assert with_legacy_render({"image_size": 64}, "lerobot") == {"image_size": 64}  # an imported dataset
 
 
@@ -124,3 +124,31 @@ def test_libero_decimated_meshes_keep_physics_and_look():
     assert np.array_equal(out["full"][0], out["lod-500"][0])  # bit-identical physics
     for view in (1, 2):
         assert np.abs(out["full"][view] - out["lod-500"][view]).mean() < 12
+
+
+def test_metaworld_decimated_meshes_keep_physics_goal_site_and_look():
+    """metaworld's render-only model (built from its MjSpec, every drawn mesh decimated): the trajectory is
+    bit for bit the one of full meshes, the goal site metaworld writes into the data is drawn where it is."""
+    from mindvla.sims import make_env, make_expert
+
+    out = {}
+    for meshes in ("full", "lod-500"):
+        env = make_env("metaworld_mt10", "reach-v3", image_size=64, depth_seg=True, meshes=meshes)
+        obs = env.reset(2)
+        expert = make_expert(env)
+        for _ in range(15):
+            obs, *_ = env.step(expert.act(obs))
+        out[meshes] = obs
+        assert env.render_settings()["meshes"] == meshes
+        if meshes == "lod-500":
+            r = env._renderer.render_model
+            assert r.model.mesh_facenum.sum() < env.model.mesh_facenum.sum() / 5  # the arm's meshes too
+            goal = env.model.site("goal").id
+            assert np.allclose(r.data.site_xpos[goal], env.data.site_xpos[goal])
+        env.close()
+    full, low = out["full"], out["lod-500"]
+    assert np.array_equal(full["sim_state"], low["sim_state"])  # physics never sees the decimated meshes
+    for cam in ("agentview_rgb", "eye_in_hand_rgb"):
+        d = np.abs(full[cam].astype(int) - low[cam].astype(int))
+        assert d.mean() < 4 and (d.max(-1) > 16).mean() < 0.08, cam
+    assert (full["agentview_seg"] != low["agentview_seg"]).mean() < 0.03

@@ -158,13 +158,17 @@ class Stopwatch:
     than ``beat_s`` lost to a kill).
 
     The running totals live in the work folder (``work/timings.json``: a resumed run adds to the time its
-    work folder has already cost, a fresh work folder starts at zero) and are copied to ``copy_to``.
+    work folder has already cost, a fresh work folder starts at zero) and are copied to ``copy_to``. With
+    ``keep``, the stages ``copy_to`` already lists (shipped from another work folder) stay there; a stage run
+    again replaces its time.
     """
 
-    def __init__(self, path: Path, copy_to: Path | None = None, beat_s: float = 60.0):
+    def __init__(self, path: Path, copy_to: Path | None = None, beat_s: float = 60.0, keep: bool = False):
         self.path, self.copy_to, self.beat_s = path, copy_to, beat_s
         path.parent.mkdir(parents=True, exist_ok=True)
         self.stages: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
+        self._shipped: dict[str, float] = (json.loads(copy_to.read_text())
+                                           if keep and copy_to is not None and copy_to.exists() else {})
         self._lock = threading.Lock()
 
     def _save(self, name: str, seconds: float) -> None:
@@ -172,7 +176,7 @@ class Stopwatch:
             self.stages[name] = round(seconds, 1)
             atomic_write_json(self.path, self.stages)
             if self.copy_to is not None:
-                atomic_write_json(self.copy_to, self.stages)
+                atomic_write_json(self.copy_to, {**self._shipped, **self.stages})
 
     def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
         prior, t = self.stages.get(name, 0.0), time.perf_counter()
@@ -323,13 +327,20 @@ def _command(scale: Scale, out: Path, work: Path, seed: int) -> str:
 
 
 def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sha: str,
-                  labels: dict[str, str], scale: Scale | None = None) -> Path:
+                  labels: dict[str, str], scale: Scale | None = None, keep: bool = False) -> Path:
     """Copy each policy's ``episodes.jsonl`` to ``out/episodes/<key>.jsonl.gz`` (reproducible gzip) and its
     ``heldout.json`` to ``out/heldout/<key>.json``, and write ``out/manifest.json``: the command, git SHAs,
-    each policy's label, checkpoint hash and training SHA (and ``scale``, the scale that wrote it, when given)."""
+    each policy's label, checkpoint hash and training SHA (and ``scale``, the scale that wrote it, when given).
 
-
-    policies = {}
+    ``keep``: policies already in the manifest (shipped by an earlier invocation of the same scale, perhaps from
+    another work folder) stay listed unless ``sources`` ships them again; each entry names the SHA that shipped it.
+    """
+    policies: dict[str, Any] = {}
+    if keep and (out / MANIFEST).exists():
+        old = json.loads((out / MANIFEST).read_text())
+        if scale is None or old.get("scale") == asdict(scale):
+            policies = {k: {"shipped_at_git_sha": old.get("bench_git_sha"), **p}
+                        for k, p in old.get("policies", {}).items() if (out / p["episodes"]).exists()}
     for key, eval_dir in sources.items():
         raw = (eval_dir / "episodes.jsonl").read_bytes()
         rel = f"episodes/{key}.jsonl.gz"
@@ -346,7 +357,7 @@ def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sh
                          "checkpoint_hashes": sorted({str(r.get("checkpoint_hash")) for r in recs}),
                          "plan_hashes": sorted({str(r.get("plan_hash")) for r in recs}),
                          "trained_at_git_sha": json.loads(run_meta.read_text()).get("git_sha")
-                         if run_meta.exists() else None}
+                         if run_meta.exists() else None, "shipped_at_git_sha": bench_sha}
     path = out / MANIFEST
     recorded = {"scale": asdict(scale)} if scale else {}
     atomic_write_json(path, {"command": command, "bench_git_sha": bench_sha, **recorded, "policies": policies})

@@ -314,7 +314,7 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
     stages = stages or list(DEFAULT_STAGES)
     lay = Layout(scale, work)
     out.mkdir(parents=True, exist_ok=True)
-    clock = B.Stopwatch(work / "timings.json", out / "timings.json")
+    clock = B.Stopwatch(work / "timings.json", out / "timings.json", keep=True)
     sha = git_sha()
     if "demos" in stages:
         clock.run(f"demos ({lay.suite}, {scale.libero_demos} per task)", _demos, scale, lay)
@@ -371,7 +371,7 @@ def ship(scale: B.Scale, lay: Layout, out: Path, sha: str) -> dict[str, str]:
     if done:
         command = f"mindvla bench --scale {scale.name} --out {out} --work {lay.work}"
         B.ship_episodes(out, {k: d for k, (d, _) in done.items()}, command=command, bench_sha=sha,
-                        labels={k: lab for k, (_, lab) in done.items()}, scale=scale)
+                        labels={k: lab for k, (_, lab) in done.items()}, scale=scale, keep=True)
     for src, name in ((lay.demos / "experts.md", "demos.md"), (lay.supervision / "audit.md", "supervision.md")):
         if src.exists():  # what the policies trained on: the expert's demo table, the supervision audit
             atomic_write_text(out / name, src.read_text())

@@ -117,8 +117,9 @@ def make_env(suite: str, task: int | str, *, image_size: int = 128, cameras: boo
              meshes: str | None = None, collision_geoms: bool | None = None) -> SimEnv:
     """Build one task's env (once; reuse it across episodes with ``reset``).
 
-    ``meshes`` / ``collision_geoms``: LIBERO rendering (``mindvla.sims.libero.LiberoEnv``); None: its
-    default. metaworld draws its full meshes and collision geoms, as its own renderer does."""
+    ``meshes``: ``"full"`` or ``"lod-N"`` (decimated visual meshes, ``mindvla.sims.lod``); ``collision_geoms``:
+    LIBERO only (``mindvla.sims.libero.LiberoEnv``); None: the default. metaworld draws its collision geoms,
+    as its own renderer does."""
     name = resolve_task(suite, task)
     if image_size < 8 or image_size > 2048:
         raise SimError(f"image size must be in [8, 2048], got {image_size}")
@@ -126,9 +127,10 @@ def make_env(suite: str, task: int | str, *, image_size: int = 128, cameras: boo
     kw: dict[str, Any] = {}
     if spec.is_libero:
         kw = {k: v for k, v in (("meshes", meshes), ("collision_geoms", collision_geoms)) if v is not None}
-    elif meshes not in (None, "full") or collision_geoms is False:
-        raise SimError(f"{suite} renders full meshes with collision geoms; meshes={meshes!r} "
-                       f"collision_geoms={collision_geoms!r} is LIBERO-only")
+    elif collision_geoms is False:
+        raise SimError(f"{suite} draws its collision geoms; collision_geoms=False is LIBERO-only")
+    else:
+        kw = {"meshes": meshes} if meshes is not None else {}
     return spec.make_env(name, image_size=image_size, cameras=cameras, depth_seg=depth_seg,
                          occlusion=occlusion, seed=seed, **kw)
 

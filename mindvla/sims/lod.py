@@ -57,8 +57,8 @@ def with_legacy_render(render: dict[str, Any], suite: str | None) -> dict[str, A
     from mindvla.sims.suites import SUITES
 
     spec = SUITES.get(suite or "")  # an imported dataset may name no simulated suite ("lerobot")
-    if spec is not None and spec.is_libero and "meshes" not in render:
-        render = {**render, "meshes": "full", "collision_geoms": True}
+    if spec is not None and "meshes" not in render:
+        render = {**render, "meshes": "full", **({"collision_geoms": True} if spec.is_libero else {})}
     return render
 
 
@@ -68,13 +68,15 @@ def cache_dir() -> Path:
     return d
 
 
-def visual_only_meshes(model: mujoco.MjModel) -> np.ndarray:
-    """[nmesh] bool: meshes used only by geoms that never collide and are not in group 0."""
+def visual_only_meshes(model: mujoco.MjModel, colliders: bool = False) -> np.ndarray:
+    """[nmesh] bool: meshes used only by geoms that never collide and are not in group 0 (``colliders``: also
+    those of colliding geoms outside group 0, drawn too; the render-only model never collides)."""
     ok = np.zeros(model.nmesh, bool)
     mesh_geoms = np.flatnonzero(model.geom_type == _MESH)
     ok[np.unique(model.geom_dataid[mesh_geoms])] = True
     for g in mesh_geoms:
-        if model.geom_contype[g] or model.geom_conaffinity[g] or model.geom_group[g] == 0:
+        collides = bool(model.geom_contype[g] or model.geom_conaffinity[g]) and not colliders
+        if collides or model.geom_group[g] == 0:
             ok[model.geom_dataid[g]] = False
     return ok
 
@@ -162,7 +164,6 @@ def _mesh_key(model: mujoco.MjModel, i: int, max_faces: int) -> str:
 def simplified_xml(xml: str, model: mujoco.MjModel, max_faces: int) -> str:
     """``xml`` (what compiled ``model``) with each visual-only mesh's file replaced by a cached decimated OBJ."""
     visual = visual_only_meshes(model)
-    out_dir = cache_dir()
 
     def swap(match: re.Match) -> str:
         tag = match.group(0)
@@ -170,22 +171,51 @@ def simplified_xml(xml: str, model: mujoco.MjModel, max_faces: int) -> str:
         i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, name.group(1)) if name else -1
         if i < 0 or not visual[i] or 'file="' not in tag:
             return tag
-        path = out_dir / f"{_mesh_key(model, i, max_faces)}.obj"
-        if not path.exists():
-            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-            tmp.write_text(simplified_obj(model, i, max_faces))
-            tmp.replace(path)
+        path = _cached_obj(model, i, max_faces)
         tag = re.sub(r'\bfile="[^"]*"', f'file="{path}"', tag)
         return re.sub(r'\s(scale|refpos|refquat)="[^"]*"', "", tag)  # the OBJ is already in the file frame
 
     return re.sub(r"<mesh\s[^>]*/>", swap, xml)
 
 
+def _cached_obj(model: mujoco.MjModel, i: int, max_faces: int) -> Path:
+    """The decimated OBJ of mesh ``i`` in the cache, written (temporary name, then rename) if missing."""
+    path = cache_dir() / f"{_mesh_key(model, i, max_faces)}.obj"
+    if not path.exists():
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(simplified_obj(model, i, max_faces))
+        tmp.replace(path)
+    return path
+
+
+def simplified_spec(spec: mujoco.MjSpec, model: mujoco.MjModel, max_faces: int,
+                    colliders: bool = False) -> mujoco.MjSpec:
+    """``spec`` (what compiled ``model``, edited in place) with each visual-only mesh's file (``colliders``: each
+    drawn mesh's) replaced by a cached decimated OBJ in the file frame (models built from an ``MjSpec``)."""
+    if len(spec.meshes) != model.nmesh:
+        raise SimError(f"the spec has {len(spec.meshes)} meshes, the model {model.nmesh}")
+    visual = visual_only_meshes(model, colliders)
+    for i, mesh in enumerate(spec.meshes):  # spec order is compile order
+        if visual[i] and mesh.file:
+            mesh.file = str(_cached_obj(model, i, max_faces))
+            mesh.scale, mesh.refpos, mesh.refquat = [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
+    return spec
+
+
 class RenderModel:
     """A render-only model with decimated visual meshes; ``sync`` copies the physics pose into it."""
 
-    def __init__(self, xml: str, model: mujoco.MjModel, max_faces: int):
-        self.model = mujoco.MjModel.from_xml_string(simplified_xml(xml, model, max_faces))
+    def __init__(self, xml: str | mujoco.MjSpec, model: mujoco.MjModel, max_faces: int,
+                 sites_from_physics: bool = False, colliders: bool = False):
+        """``xml``: the MJCF text that compiled ``model``, or the ``MjSpec`` that did (consumed).
+        ``sites_from_physics``: draw sites where the physics data has them (metaworld writes its goal sites'
+        positions into the data directly) rather than where the kinematics puts them. ``colliders``: decimate
+        the drawn meshes of colliding geoms too (``MjSpec`` only; LIBERO keeps them, as its demos were drawn)."""
+        self.sites_from_physics = sites_from_physics
+        if isinstance(xml, mujoco.MjSpec):
+            self.model = simplified_spec(xml, model, max_faces, colliders).compile()
+        else:
+            self.model = mujoco.MjModel.from_xml_string(simplified_xml(xml, model, max_faces))
         if (self.model.nbody, self.model.ngeom, self.model.nq, self.model.nmocap, self.model.ncam) != (
                 model.nbody, model.ngeom, model.nq, model.nmocap, model.ncam):
             raise SimError("the render-only model does not match the physics model's structure")
@@ -207,4 +237,6 @@ class RenderModel:
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_camlight(m, d)
+        if self.sites_from_physics:
+            d.site_xpos[:], d.site_xmat[:] = data.site_xpos, data.site_xmat
         return d

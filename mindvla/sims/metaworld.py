@@ -11,7 +11,9 @@ Suites: ``metaworld_mt10`` (the ten MT10 tasks) and ``metaworld`` (all 50 v3 tas
 - Cameras: agentview = ``corner2`` narrowed to a 30° field of view (``AGENTVIEW_FOVY``; metaworld's 45°
   spends most pixels on the floor and leaves reach/pick-place goals at ~1 px in a 64² image; at 30° the
   workspace fills the frame; mounted upside down, so rotated 180 degrees), eye_in_hand = ``behindGripper``
-  (follows the hand). Images upright, uint8, ``image_size``².
+  (follows the hand). Images upright, uint8, ``image_size``². ``meshes``: ``"lod-500"`` (default up to 128²)
+  draws every drawn mesh decimated, from a render-only model (``mindvla.sims.lod``; physics unchanged),
+  ``"full"`` the original ones (files recorded before the setting existed were drawn with full meshes).
 - Proprio: ``ee_states`` = hand xyz [3], ``gripper_states`` = finger opening in [0, 1] [1],
   ``joint_states`` = the 7 arm joints [7], ``state`` = concat(ee_states, gripper_states) float32 [4].
 - Actions: 4-D (hand dx, dy, dz, grip effort), clipped to [-1, 1]. Success = ``info["success"]``.
@@ -128,6 +130,14 @@ def all_tasks() -> list[str]:
     return list(ALL_V3_ENVIRONMENTS)
 
 
+def _spec(path: str, occluder: bool) -> mujoco.MjSpec:
+    """The ``MjSpec`` of a task's model file (with the occluder body when asked)."""
+    spec = mujoco.MjSpec.from_file(path)
+    if occluder:
+        occ.add_occluder_spec(spec)
+    return spec
+
+
 def _env_class(task: str, occluder: bool) -> type:
     """metaworld's class for ``task``; with ``occluder`` a subclass whose model has the occluder body."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
@@ -137,9 +147,7 @@ def _env_class(task: str, occluder: bool) -> type:
         return cls
 
     def _initialize_simulation(self: Any) -> tuple[mujoco.MjModel, mujoco.MjData]:
-        spec = mujoco.MjSpec.from_file(self.fullpath)
-        occ.add_occluder_spec(spec)
-        model = spec.compile()
+        model = _spec(self.fullpath, True).compile()
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
         return model, mujoco.MjData(model)
@@ -154,8 +162,10 @@ class MetaworldEnv(SimEnv):
     max_steps = 500  # metaworld's max_path_length; step() refuses to go past it
 
     def __init__(self, task: str, suite: str = "metaworld", image_size: int = 128, cameras: bool = True,
-                 depth_seg: bool = False, occlusion: float | None = None, seed: int = 0):
+                 depth_seg: bool = False, occlusion: float | None = None, seed: int = 0, meshes: str | None = None):
         import metaworld
+
+        from mindvla.sims import lod
 
         if task not in INSTRUCTIONS:
             raise SimError(f"unknown metaworld task '{task}'; tasks: {', '.join(all_tasks())}")
@@ -182,8 +192,14 @@ class MetaworldEnv(SimEnv):
         self._robot_root = m.body(ROBOT_ROOT).id
         self._object_bodies = self._pose_bodies()
         self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
-        self._renderer = (_render.CameraRenderer(m, image_size, image_size, FLIPPED_CAMERAS)
-                          if need_renderer else None)
+        self.meshes = meshes or lod.default_meshes(image_size)
+        faces = lod.parse_meshes(self.meshes)
+        self._renderer = None
+        if need_renderer:
+            low_poly = (lod.RenderModel(_spec(self._env.fullpath, occlusion is not None), m, faces,
+                                        sites_from_physics=True, colliders=True) if faces else None)
+            self._renderer = _render.CameraRenderer(m, image_size, image_size, FLIPPED_CAMERAS,
+                                                    render_model=low_poly)
         self._occluder = occ.Occluder.find(m) if occlusion is not None else None
         self._arm_geoms = np.flatnonzero(m.body_rootid[m.geom_bodyid] == self._robot_root)
         self.occlusion_info: occ.OcclusionResult | None = None
@@ -238,7 +254,7 @@ class MetaworldEnv(SimEnv):
 
     def render_settings(self) -> dict[str, Any]:
         return {"image_size": int(self.image_size), "camera_names": dict(self.camera_names),
-                "agentview_fovy": float(AGENTVIEW_FOVY)}
+                "agentview_fovy": float(AGENTVIEW_FOVY), "meshes": self.meshes}
 
     def _start(self, mt_task: Any, seed: int) -> dict[str, Any]:
         self._env.set_task(mt_task)
