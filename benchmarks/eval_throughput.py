@@ -6,8 +6,9 @@
 
 The serial loop is how the public LIBERO evaluation scripts do it: one env, rebuilt for every episode,
 one policy call per step with batch 1, rendering every step with full meshes (the harness draws as the
-run's training demos were drawn: decimated meshes for LIBERO demos recorded since dcee226, so the two
-legs' images differ by the pixel error ``benchmarks/libero_speed.py`` reports). Both run the same plan
+run's training demos were drawn, by default decimated meshes: LIBERO demos since dcee226, metaworld since
+830b8f7; the two legs' images differ by the pixel error ``benchmarks/libero_speed.py`` / ``metaworld_speed.py``
+report). Both run the same plan
 entries (same init states and seeds) in one invocation, so the ratio is measured on the same machine at the same time.
 Cameras are rendered in both even for the expert (``needs_images``), so the simulator work is the same.
 With ``--run`` a third leg runs the harness rendering every frame (``skip_unread_frames=False``): the
@@ -67,7 +68,7 @@ def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_si
     policy_s, steps, results = 0.0, 0, []
     t0 = time.perf_counter()
     for e in entries:
-        kw = {"meshes": "full"} if spec.is_libero else {}  # the public scripts draw robosuite's full meshes
+        kw = {"meshes": "full"}  # the public scripts draw the simulator's full meshes
         env = spec.make_env(e.get("task"), image_size=image_size, occlusion=e.get("occlusion"), **kw)
         obs = env.reset(e["init_state"], e["seed"])
         for _ in range(e["wait_steps"]):
