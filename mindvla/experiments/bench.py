@@ -126,6 +126,8 @@ SCALES: dict[str, Scale] = {
         libero_rollouts=0, libero_max_steps=None, chains=0, chain_max_steps=None, workers=4,
         record_workers=5,  # one process per task (measured: demos 245 s vs 247 s with 4, supervision 65 vs 75 s)
         overrides=[],  # the quick preset (config.py) holds the model and training settings and why
+        # supervision from the demonstration alone (results/supervision/metaworld/: 9 of 12 targets on 3 demos a task)
+        candidates="rgbd", reconstruct="rgbd-fusion",
     ),
     # The seed's experiment on LIBERO-Goal on two cores (experiments/libero.py); sizes fitted to the machine
     # (results/libero_goal/README.md has the stage times), the protocol's step cap and rollouts kept
