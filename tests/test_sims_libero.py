@@ -218,3 +218,24 @@ def test_depth_and_masks_of_one_pass_equal_the_separate_passes(obj_env):
     assert np.array_equal(obs["agentview_depth"], r.depth(data, "agentview"))
     assert np.array_equal(obs["agentview_seg"], obj_env.segmentation("agentview"))
     assert np.array_equal(obs["agentview_robot_mask"].astype(bool), obj_env.robot_mask("agentview"))
+
+
+def test_an_episode_in_a_reused_env_is_the_episode_of_a_fresh_env(goal_env):
+    """A soft reset keeps robosuite's integrated gripper command; the env resets it, so what ran before (here:
+    another episode ending on a closed gripper) does not change an episode."""
+    rng = np.random.default_rng(0)
+    goal_env.reset(0, seed=7)
+    for a in rng.uniform(-1, 1, (40, 7)):
+        goal_env.step(np.r_[a[:6], 1.0])
+    actions = rng.uniform(-1, 1, (30, 7))
+    goal_env.reset(1, seed=5)
+    for a in actions:
+        goal_env.step(a)
+    fresh = LiberoEnv("libero_goal", CHAIN_SCENE_TASK, cameras=False)
+    try:
+        fresh.reset(1, seed=5)
+        for a in actions:
+            fresh.step(a)
+        assert np.array_equal(fresh.get_state(), goal_env.get_state())
+    finally:
+        fresh.close()

@@ -2,7 +2,8 @@
 
 ``LiberoEnv(suite, task)`` builds the robosuite model of one task once and reuses it across episodes:
 ``reset(init_state)`` does a soft sim reset and loads the benchmark's init state (``set_init_state``)
-instead of rebuilding the model (2-3 s). Actions: 7-D OSC_POSE deltas in [-1, 1] (xyz, axis-angle,
+instead of rebuilding the model (2-3 s); an episode runs in a reused env as in a fresh one (the gripper's
+integrated command, which a soft reset keeps, is reset too; tested). Actions: 7-D OSC_POSE deltas in [-1, 1] (xyz, axis-angle,
 gripper -1 open / +1 close) at 20 Hz. Success: the task's BDDL goal predicates.
 
 Images are rendered by ``mindvla.sims.render.CameraRenderer`` (upright, no shadows/reflections/AA)
@@ -296,6 +297,12 @@ class LiberoEnv(SimEnv):
         return self._after_reset()
 
     def _after_reset(self) -> dict[str, Any]:
+        # robosuite's grippers integrate their command (``current_action``, speed-limited) and a soft reset keeps
+        # it: without this, an episode's first steps depended on the previous episode's last gripper command
+        for robot in self.env.robots:
+            gripper = getattr(robot, "gripper", None)
+            if hasattr(gripper, "current_action"):
+                gripper.current_action = np.zeros(gripper.dof)
         if self._occluder is not None:
             from mindvla.sims import occlusion as occ
 
