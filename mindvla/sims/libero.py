@@ -3,8 +3,8 @@
 ``LiberoEnv(suite, task)`` builds the robosuite model of one task once and reuses it across episodes:
 ``reset(init_state)`` does a soft sim reset and loads the benchmark's init state (``set_init_state``)
 instead of rebuilding the model (2-3 s); an episode runs in a reused env as in a fresh one (the gripper's
-integrated command, which a soft reset keeps, is reset too; tested). Actions: 7-D OSC_POSE deltas in [-1, 1] (xyz, axis-angle,
-gripper -1 open / +1 close) at 20 Hz. Success: the task's BDDL goal predicates.
+integrated command, which a soft reset keeps, is reset too; tested). Actions: 7-D OSC_POSE deltas in
+[-1, 1] (xyz, axis-angle, gripper -1 open / +1 close) at 20 Hz. Success: the task's BDDL goal predicates.
 
 Images are rendered by ``mindvla.sims.render.CameraRenderer`` (upright, no shadows/reflections/AA)
 instead of robosuite's camera observables, so ``cameras=False`` renders nothing at all. As robosuite does,
