@@ -67,7 +67,7 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     readme = (out / "README.md").read_text()
     assert "scale `micro`" in readme and "git SHA" in readme and "teachers:" in readme and "30-step cap" in readme
     assert "Target supervision per task" in readme and "not VGGT weights" in readme
-    assert "(privileged)" in (out / "supervision.md").read_text()
+    assert "no simulator labels" in (out / "supervision.md").read_text()  # the demonstration-only default
     stages = json.loads((out / "timings.json").read_text())
     assert {"demos (metaworld)", "supervision (metaworld)", "open-loop replay baseline"} <= set(stages)
     md = (out / "metaworld.md").read_text()
