@@ -23,6 +23,26 @@ def test_occlusion_table_pairs_normal_and_occluded_episodes_of_the_same_plan_ent
     assert "| A6 | 9 | 8/9 (88.9%" in md and "0.25 (measured 0.240)" in md and "3 vs 0, p = 0.25" in md
 
 
+def test_probe_summary_pairs_the_aligned_layers_per_held_out_object(tmp_path):
+    rows = ["run,condition,layer,aligned,decodability"]
+    rows += [f"A6,instruction,{k},{int(k in (3, 6))},0" for k in range(8)]
+    rows += [f"A0,instruction,{k},0,0" for k in range(8)]
+    (tmp_path / "layerwise.csv").write_text("\n".join(rows) + "\n")
+    folds = ["run,condition,layer,held_out,decodability,retrieval,alpha,ceiling"]
+    for o, (a6, a0) in enumerate([(0.5, 0.3), (0.4, 0.3), (0.2, 0.3)]):  # A6 higher on two of three objects
+        for cond in ("instruction", "control"):
+            for k in range(8):
+                bump = 0.0 if k in (3, 6) else 1.0  # unaligned layers must not count
+                folds += [f"A6,{cond},{k},obj{o},{a6 + bump},0,1,1", f"A0,{cond},{k},obj{o},{a0},0,1,1"]
+    (tmp_path / "layerwise_folds.csv").write_text("\n".join(folds) + "\n")
+    text = libero.probe_summary(tmp_path)
+    assert "Aligned layers 3, 6" in text
+    assert "instruction: A6 0.367 vs A0 0.300, difference +0.067 ± 0.088 s.e.m. over 3 held-out objects (A6 higher " \
+           "on 2)" in text
+    assert "the seed's direction" in text and "not the seed's" not in text
+    assert libero.probe_summary(tmp_path / "absent") == ""
+
+
 def test_stages_parse_in_run_order():
     assert libero.parse_stages(None) == ["demos", "supervision", "main"]
     assert libero.parse_stages("probe,main,validation") == ["main", "validation", "probe"]

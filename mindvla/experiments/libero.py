@@ -37,6 +37,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
@@ -304,7 +306,9 @@ def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
     from mindvla.experiments.probe import probe_layerwise
 
     _need_supervision(lay)
-    runs = _trained_runs(scale, lay, list(scale.probe_variants), "probe")
+    # the variants trained so far (A5 comes with the grid); A0 and A6 at least, the pair the probe compares
+    trained = [v for v in scale.probe_variants if (lay.run(scale.seeds[0], v) / "last").exists()]
+    runs = _trained_runs(scale, lay, sorted({*trained, *scale.variants}, key=scale.probe_variants.index), "probe")
     probe_layerwise(runs, lay.suite, lay.demos, lay.supervision, out / "probe")
 
 
@@ -497,6 +501,43 @@ def _probe_table(d: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def probe_summary(d: Path, run: str = "A6", reference: str = "A0") -> str:
+    """One paragraph from ``layerwise_folds.csv``: ``run``'s centred cosine on the layers L_geo aligns, against
+    ``reference`` on the same layers, paired per held-out object (mean over those layers per fold, then the
+    difference, mean ± s.e.m. over folds); the same for the target-masked control. "" before the probe ran."""
+    import csv
+
+    rows_path, folds_path = d / "layerwise.csv", d / "layerwise_folds.csv"
+    if not rows_path.exists() or not folds_path.exists():
+        return ""
+    aligned = sorted({int(r["layer"]) for r in csv.DictReader(rows_path.open())
+                      if r["run"] == run and r["aligned"] == "1"})
+    folds = list(csv.DictReader(folds_path.open()))
+    if not aligned or not {run, reference} <= {f["run"] for f in folds}:
+        return ""
+    out, first = [], 0.0
+    for condition in ("instruction", "control"):
+        per: dict[str, dict[str, list[float]]] = {run: {}, reference: {}}
+        for f in folds:
+            if f["condition"] == condition and f["run"] in per and int(f["layer"]) in aligned:
+                per[f["run"]].setdefault(f["held_out"], []).append(float(f["decodability"]))
+        objects = sorted(set(per[run]) & set(per[reference]))
+        a = np.array([np.mean(per[run][o]) for o in objects])
+        b = np.array([np.mean(per[reference][o]) for o in objects])
+        diff = a - b
+        sem = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+        won = int((diff > 0).sum())
+        first = first if out else float(diff.mean())
+        name = "instruction" if condition == "instruction" else "target phrase masked (control)"
+        out.append(f"{name}: {run} {a.mean():.3f} vs {reference} {b.mean():.3f}, difference {diff.mean():+.3f} "
+                   f"± {sem:.3f} s.e.m. over {len(objects)} held-out objects ({run} higher on {won})")
+    direction = ("the seed's direction (the aligned layers carry more target geometry with L_geo)"
+                 if first > 0 else
+                 "not the seed's direction (the aligned layers do not carry more target geometry with L_geo)")
+    return (f"Aligned layers {', '.join(map(str, aligned))}, centred cosine of the held-out object's geometry "
+            f"descriptor, paired per held-out object: " + "; ".join(out) + f". That is {direction}.")
+
+
 def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, stages: dict[str, float],
             sha: str) -> str:
     hw = B.hardware()
@@ -533,7 +574,12 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
     lines += ["What the policies trained on: `demos.md` (the scripted expert's attempts and successes per task) and "
               "`supervision.md` (the supervision audit: targets chosen per task, the oracle IoU check).", ""]
     if probe_md:
-        lines += ["## Layer-wise linear probe (A0, A5, A6; `probe/layerwise.png`)", "", probe_md, ""]
+        probed = list(dict.fromkeys(line.split(" | ")[0].lstrip("| ") for line in probe_md.splitlines()[2:]))
+        absent = [v for v in scale.probe_variants if v not in probed]
+        lines += [f"## Layer-wise linear probe ({', '.join(probed)}; `probe/layerwise.png`)", "",
+                  probe_summary(out / "probe"), "", probe_md, ""]
+        if absent:
+            lines += [f"Not probed yet: {', '.join(absent)} (trained by `--only grid`; then `--only probe` again).", ""]
     missing = [t for t, n in sections if n not in tables]
     if missing:
         lines += ["## Not run yet", "", *(f"- {t}" for t in missing), ""]
