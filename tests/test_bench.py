@@ -117,6 +117,16 @@ def test_stopwatch_keeps_stages_shipped_from_another_work_folder(tmp_path):
     assert "demos" not in clock.stages
 
 
+def test_two_invocations_on_one_work_folder_keep_each_others_stage_times(tmp_path):
+    work, out = tmp_path / "work" / "timings.json", tmp_path / "out" / "timings.json"
+    out.parent.mkdir()
+    chains = bench.Stopwatch(work, out, keep=True)  # started first, still running when the probe ends
+    probe = bench.Stopwatch(work, out, keep=True)
+    probe.run("probe", lambda: None)
+    chains.run("chains", lambda: None)
+    assert set(json.loads(work.read_text())) == set(json.loads(out.read_text())) == {"probe", "chains"}
+
+
 def test_ship_episodes_keeps_earlier_policies_of_the_same_scale_only(tmp_path):
     out, scale = tmp_path / "out", bench.SCALES["quick"]
     for key in ("A0", "A6"):

@@ -162,7 +162,7 @@ class Stopwatch:
     The running totals live in the work folder (``work/timings.json``: a resumed run adds to the time its
     work folder has already cost, a fresh work folder starts at zero) and are copied to ``copy_to``. With
     ``keep``, the stages ``copy_to`` already lists (shipped from another work folder) stay there; a stage run
-    again replaces its time.
+    again replaces its time. Two invocations timing different stages of one work folder at once keep both.
     """
 
     def __init__(self, path: Path, copy_to: Path | None = None, beat_s: float = 60.0, keep: bool = False):
@@ -171,14 +171,21 @@ class Stopwatch:
         self.stages: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
         self._shipped: dict[str, float] = (json.loads(copy_to.read_text())
                                            if keep and copy_to is not None and copy_to.exists() else {})
+        self._keep = keep
+        self._mine: set[str] = set()  # the stages this stopwatch timed
         self._lock = threading.Lock()
 
     def _save(self, name: str, seconds: float) -> None:
         with self._lock:
             self.stages[name] = round(seconds, 1)
+            self._mine.add(name)
+            # another invocation on the same work folder may have saved its stages since: keep them
+            on_disk = json.loads(self.path.read_text()) if self.path.exists() else {}
+            self.stages = {**on_disk, **{k: self.stages[k] for k in self._mine}}
             atomic_write_json(self.path, self.stages)
             if self.copy_to is not None:
-                atomic_write_json(self.copy_to, {**self._shipped, **self.stages})
+                shipped = json.loads(self.copy_to.read_text()) if self._keep and self.copy_to.exists() else {}
+                atomic_write_json(self.copy_to, {**self._shipped, **shipped, **self.stages})
 
     def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
         prior, t = self.stages.get(name, 0.0), time.perf_counter()
