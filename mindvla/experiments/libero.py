@@ -577,7 +577,14 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
         probed = list(dict.fromkeys(line.split(" | ")[0].lstrip("| ") for line in probe_md.splitlines()[2:]))
         absent = [v for v in scale.probe_variants if v not in probed]
         lines += [f"## Layer-wise linear probe ({', '.join(probed)}; `probe/layerwise.png`)", "",
-                  probe_summary(out / "probe"), "", probe_md, ""]
+                  probe_summary(out / "probe"), "",
+                  "Read it with its construction in mind: the descriptor is the geometric teacher feature that "
+                  "L_geo regresses A6's layers to (here the embedded geometric stand-in, not VGGT weights), and A6 "
+                  "trained on every object's; the probe holds an object out of its own fit only. So a higher A6 "
+                  "curve says the alignment took hold in the layers and transfers across objects under a linear "
+                  "read-out, not that the geometry emerged unprompted; the masked-phrase control says how much "
+                  "of it the instruction carries. Retrieval's null sits at or below chance by construction "
+                  "(`mindvla/experiments/probe.py`).", "", probe_md, ""]
         if absent:
             lines += [f"Not probed yet: {', '.join(absent)} (trained by `--only grid`; then `--only probe` again).", ""]
     missing = [t for t, n in sections if n not in tables]
