@@ -146,6 +146,17 @@ def test_ship_episodes_keeps_earlier_policies_of_the_same_scale_only(tmp_path):
     assert sorted(json.loads((out / bench.MANIFEST).read_text())["policies"]) == ["A0"]  # another scale: not kept
 
 
+def test_the_manifest_and_readme_name_the_code_each_policys_episodes_were_evaluated_at(tmp_path):
+    out, d = tmp_path / "out", tmp_path / "A0"
+    d.mkdir()
+    recs = [{"success": True, "git_sha": "abc"}, {"success": False, "git_sha": "def"}, {"success": True}]
+    (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    bench.ship_episodes(out, {"A0": d}, command="c", bench_sha="s", labels={})
+    pol = json.loads((out / bench.MANIFEST).read_text())["policies"]["A0"]
+    assert pol["evaluated_at_git_shas"] == ["abc", "def", "not recorded"]  # a resumed evaluation spans versions
+    assert "- evaluated at: A0 `abc` + `def` + `not recorded`" in bench._trained_at(out)
+
+
 def test_paper_plan_pretrains_each_variant_itself_and_estimates_from_step_times(tmp_path):
     from pathlib import Path
 

@@ -20,6 +20,7 @@ from mindvla.evaluation import protocols as P
 from mindvla.evaluation.rollout import EvalError, read_episodes, run_plan
 from mindvla.evaluation.tables import summarize
 from mindvla.policies import ExpertPolicy, ReplayPolicy
+from mindvla.runs import git_sha
 from mindvla.sims import chains as G
 
 pytestmark = pytest.mark.sim
@@ -53,6 +54,7 @@ def test_expert_through_policy_api_succeeds(reference: Path) -> None:
     assert all(0 < r["steps"] < 500 and r["checkpoint_hash"] == "expert" for r in recs)
     assert [r["key"] for r in recs] == [P.entry_key(e) for e in _plan()]  # plan order
     assert {r["plan_hash"] for r in recs} == {P.plan_hash(_plan())}
+    assert {r["git_sha"] for r in recs} == {git_sha()}  # the evaluating code
 
 
 class _Counting(ExpertPolicy):

@@ -39,7 +39,7 @@ from tqdm import tqdm
 from mindvla.errors import UsageError, UserError
 from mindvla.evaluation.heldout import check_held_out, resolve_image_size, training_render
 from mindvla.evaluation.protocols import entry_key, entry_signature
-from mindvla.runs import atomic_write_json, atomic_write_text
+from mindvla.runs import atomic_write_json, atomic_write_text, git_sha
 from mindvla.seeding import stable_seed
 from mindvla.sims import make_expert
 from mindvla.sims.chains import GoalView, goal_of
@@ -545,6 +545,7 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                  env_factory: Callable[..., Any] | None, extra: dict[str, Any], desc: str,
                  render: dict[str, Any] | None = None, skip_unread_frames: bool = True) -> None:
     n_slots = max(1, min(workers, len(todo)))
+    code = git_sha()  # the evaluating code, in every record: a resumed evaluation may span two versions
     needs_images = getattr(policy, "needs_images", True) or bool(video_keys) or rrd
     kwargs = {"suite": suite, "image_size": image_size, "cameras": needs_images,
               "needs_expert": getattr(policy, "needs_expert", False), "out_dir": str(out_dir),
@@ -608,7 +609,8 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                         continue
                     kind, payload, _ = pool[i].recv()
                     if kind == "done":
-                        rec = {**payload, **extra, "checkpoint_hash": ckpt, "plan_hash": plan_hash}
+                        rec = {**payload, **extra, "checkpoint_hash": ckpt, "plan_hash": plan_hash,
+                               "git_sha": code}
                         log.write(json.dumps(rec, sort_keys=True) + "\n")
                         log.flush()
                         os.fsync(log.fileno())

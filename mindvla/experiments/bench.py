@@ -278,13 +278,22 @@ def _teachers(sup: Path) -> dict[str, str]:
         return {}
 
 
+UNRECORDED = "not recorded"  # episodes written before the evaluation recorded its code's SHA
+
+
 def _trained_at(out: Path) -> list[str]:
-    """The README line naming the git SHA each shipped policy was trained at (none without a manifest)."""
+    """The README lines naming the git SHA each shipped policy was trained at and the SHAs its episodes were
+    evaluated at (none without a manifest)."""
     if not (out / MANIFEST).exists():
         return []
     pols = json.loads((out / MANIFEST).read_text())["policies"].items()
-    return ["- trained at: " + ", ".join(f"{k} `{p['trained_at_git_sha']}`" for k, p in pols
-                                         if p.get("trained_at_git_sha"))]
+    lines = ["- trained at: " + ", ".join(f"{k} `{p['trained_at_git_sha']}`" for k, p in pols
+                                          if p.get("trained_at_git_sha"))]
+    evaluated = [f"{k} " + " + ".join(f"`{s}`" for s in p["evaluated_at_git_shas"]) for k, p in pols
+                 if p.get("evaluated_at_git_shas")]
+    if evaluated:
+        lines.append("- evaluated at: " + ", ".join(evaluated))
+    return lines
 
 
 def _readme(scale: Scale, out: Path, stages: dict[str, float], teachers: dict[str, str], seed: int,
@@ -365,6 +374,7 @@ def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sh
         policies[key] = {"label": labels.get(key, key), "episodes": rel, "n_episodes": len(recs), "heldout": held,
                          "checkpoint_hashes": sorted({str(r.get("checkpoint_hash")) for r in recs}),
                          "plan_hashes": sorted({str(r.get("plan_hash")) for r in recs}),
+                         "evaluated_at_git_shas": sorted({str(r.get("git_sha") or UNRECORDED) for r in recs}),
                          "trained_at_git_sha": json.loads(run_meta.read_text()).get("git_sha")
                          if run_meta.exists() else None, "shipped_at_git_sha": bench_sha}
     path = out / MANIFEST
