@@ -11,6 +11,9 @@ the same init state; each leg's time counts only its own steps):
     full      full meshes, collision geoms hidden (robosuite's and the official datasets' look)
     lod-N     decimated visual meshes drawn from a render-only model (the default up to 128²)
     lod-N-2pass  recording only: lod-N with the depth in its own pass (what one-pass depth saves)
+    lod-N-readK  evaluation only: lod-N rendering only every K-th step (``--read-every``, default 3: the
+              quick preset's chunk of 3 runs open-loop with a one-step history, so the harness renders only the
+              frames the policy reads); what one simulated evaluation step costs in the harness
     physics   no camera at all (the floor)
 
 Each leg is measured for evaluation (two RGB views per step) and for demo recording (two RGB views
@@ -44,13 +47,15 @@ class _Leg:
         self.depth_pass = depth_pass  # one more render: the depth pass observe() no longer makes
         self.env.reset(init_state)
 
-    def step(self, action: np.ndarray, keep_frame: bool) -> None:
+    def step(self, action: np.ndarray, keep_frame: bool, render: bool = True) -> None:
         t = time.perf_counter()
+        self.env.cameras = self.cameras and render  # as the harness skips a frame no policy reads
         obs, *_ = self.env.step(action)
+        self.env.cameras = self.cameras
         if self.depth_pass:
             self.env._renderer.depth(self.env.sim.data._data, "agentview")
         self.seconds += time.perf_counter() - t
-        if self.cameras and keep_frame:
+        if self.cameras and render and keep_frame:
             self.frames.append((obs["agentview_rgb"].copy(), obs["eye_in_hand_rgb"].copy()))
 
 
@@ -64,7 +69,8 @@ def _pixel_error(a: list[tuple[np.ndarray, np.ndarray]], b: list[tuple[np.ndarra
 
 
 def run(task: str = "open_the_middle_drawer_of_the_cabinet", image_size: int = 64, steps: int = 60,
-        faces: list[int] | None = None, seed: int = 0, init_state: int = 0, snapshots: int = 6) -> dict[str, Any]:
+        faces: list[int] | None = None, seed: int = 0, init_state: int = 0, snapshots: int = 6,
+        read_every: int = 3) -> dict[str, Any]:
     """Every leg's env is built first, then all are stepped in lockstep (one action, every leg), so a
     change of machine load hits every leg alike; per-leg time counts only its own ``env.step``."""
     from mindvla.sims.lod import DEFAULT_FACES, meshes_label
@@ -77,12 +83,15 @@ def run(task: str = "open_the_middle_drawer_of_the_cabinet", image_size: int = 6
             for mode, depth_seg in (("eval", False), ("record", True)) for name, (m, c) in kinds.items()}
     legs[f"record/{lods[0]}-2pass"] = _Leg(task, image_size, init_state, cameras=True, depth_seg=True,
                                            meshes=lods[0], collision_geoms=False, depth_pass=True)
+    read = f"{lods[0]}-read{read_every}"
+    legs[f"eval/{read}"] = _Leg(task, image_size, init_state, cameras=True, depth_seg=False, meshes=lods[0],
+                                collision_geoms=False)
     legs["physics"] = _Leg(task, image_size, init_state, cameras=False, depth_seg=False, meshes=None,
                            collision_geoms=False)
     every = max(1, steps // snapshots)
     for k, a in enumerate(actions):
-        for leg in legs.values():
-            leg.step(a, keep_frame=(k + 1) % every == 0)
+        for name, leg in legs.items():
+            leg.step(a, keep_frame=(k + 1) % every == 0, render=name != f"eval/{read}" or k % read_every == 0)
     out: dict[str, Any] = {"task": task, "image_size": image_size, "steps": steps, "init_state": init_state,
                            "cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0], "legs": {}}
     for name, leg in legs.items():
@@ -92,7 +101,7 @@ def run(task: str = "open_the_middle_drawer_of_the_cabinet", image_size: int = 6
     out["physics_identical"] = all(np.array_equal(states[0], s) for s in states)
     for mode in ("eval", "record"):
         base = legs[f"{mode}/before"].seconds
-        names = ("full", *lods, *([f"{lods[0]}-2pass"] if mode == "record" else []))
+        names = ("full", *lods, *([f"{lods[0]}-2pass"] if mode == "record" else [read]))
         out[f"{mode}_speedup_vs_before"] = {n: round(base / legs[f"{mode}/{n}"].seconds, 2) for n in names}
     out["pixel_error_vs_full"] = {n: {k: round(v, 3) for k, v in _pixel_error(legs[f"eval/{n}"].frames,
                                                                             legs["eval/full"].frames).items()}
@@ -110,10 +119,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--faces", type=int, nargs="+", help="triangles per decimated mesh, one leg each "
                    "(default: the library's)")
     p.add_argument("--init-state", type=int, default=0)
+    p.add_argument("--read-every", type=int, default=3, help="the read leg renders every K-th step (default 3: "
+                   "the quick preset's open-loop chunk)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    res = run(args.task, args.image_size, args.steps, args.faces, init_state=args.init_state)
+    res = run(args.task, args.image_size, args.steps, args.faces, init_state=args.init_state,
+              read_every=args.read_every)
     if args.json:
         print(json.dumps(res, indent=1))
         return 0
