@@ -43,6 +43,17 @@ def test_probe_summary_pairs_the_aligned_layers_per_held_out_object(tmp_path):
     assert libero.probe_summary(tmp_path / "absent") == ""
 
 
+def test_chains_paired_table_pairs_the_same_chains():
+    ref = [{"key": f"chains/{i}", "completed": c} for i, c in enumerate([0, 1, 2, 0, 3, 1])]
+    a6 = [{"key": f"chains/{i}", "completed": c} for i, c in enumerate([1, 1, 3, 0, 3, 2, 5])]  # chain 6 unpaired
+    csv_text, md = libero.chains_paired_table([("A6", a6)], "A0", ref)
+    row = dict(zip(*(line.split(",") for line in csv_text.splitlines())))
+    assert (row["n"], row["avg_len"], row["ref_avg_len"], row["mean_diff"]) == ("6", "1.6667", "1.1667", "0.5000")
+    assert (row["only_policy_ge1"], row["only_ref_ge1"]) == ("1", "0")  # chain 0: 1 vs 0
+    assert (row["only_policy_ge2"], row["only_ref_ge2"], row["only_policy_ge3"]) == ("1", "0", "1")
+    assert "| A6 vs A0 | 6 | 1.67 ± 0.49 vs 1.17 ± 0.48 | +0.50 ± 0.22 | 0.25 | 1 vs 0, p = 1 |" in md
+
+
 def test_stages_parse_in_run_order():
     assert libero.parse_stages(None) == ["demos", "supervision", "main"]
     assert libero.parse_stages("probe,main,validation") == ["main", "validation", "probe"]

@@ -31,6 +31,8 @@ occlusion and evaluation stages need no demos.
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 import shutil
@@ -441,6 +443,11 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
     if kinds["chains"]:
         tables["table2.csv"], tables["table2.md"] = render(layout_chains(
             [(labels[k], summarize(rs)) for k, rs in kinds["chains"].items()]))
+        ref = f"A0_seed{s0}_chains"
+        others = [(k, rs) for k, rs in kinds["chains"].items() if k != ref]
+        if ref in kinds["chains"] and others:
+            tables["table2_paired.csv"], tables["table2_paired.md"] = chains_paired_table(
+                [(labels[k], rs) for k, rs in others], labels[ref], kinds["chains"][ref])
     if kinds["occluded"]:
         rows = []
         for k, rs in kinds["occluded"].items():
@@ -451,6 +458,54 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
             [(k.removesuffix("_occluded"), plan_recs.get(k.removesuffix("_occluded"), []), rs)
              for k, rs in kinds["occluded"].items()])
     return tables
+
+
+def chains_paired_table(rows: list[tuple[str, list[dict[str, Any]]]], ref_label: str,
+                        ref: list[dict[str, Any]]) -> tuple[str, str]:
+    """Table II's paired test: per policy against ``ref`` on the same chains (paired by chain key), the average
+    length of each with ± 1 s.e.m., the mean per-chain difference, the Wilcoxon signed-rank p on the per-chain
+    completed counts (scipy, zero differences dropped), and per k the exact McNemar p of "≥ k subtasks done"."""
+    from scipy import stats
+
+    by = {r["key"]: int(r.get("completed", 0)) for r in ref}
+    csv_rows, md = [], []
+    for label, recs in rows:
+        pairs = [(int(r.get("completed", 0)), by[r["key"]]) for r in recs if r["key"] in by]
+        n = len(pairs)
+        if not n:
+            continue
+        a, b = np.array([x for x, _ in pairs]), np.array([y for _, y in pairs])
+        d = a - b
+
+        def sem(x: np.ndarray) -> float:
+            return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+        p_w = float(stats.wilcoxon(a, b).pvalue) if np.any(d != 0) else 1.0
+        ks = []
+        for k in range(1, 6):
+            only_p, only_r = int(((a >= k) & (b < k)).sum()), int(((b >= k) & (a < k)).sum())
+            ks.append((only_p, only_r, mcnemar_exact(only_p, only_r)))
+        csv_rows.append({"policy": label, "reference": ref_label, "n": n, "avg_len": f"{a.mean():.4f}",
+                         "avg_len_sem": f"{sem(a):.4f}", "ref_avg_len": f"{b.mean():.4f}",
+                         "ref_avg_len_sem": f"{sem(b):.4f}", "mean_diff": f"{d.mean():.4f}",
+                         "mean_diff_sem": f"{sem(d):.4f}", "p_wilcoxon": f"{p_w:.4g}",
+                         **{f"only_policy_ge{k}": o for k, (o, _, _) in enumerate(ks, 1)},
+                         **{f"only_ref_ge{k}": o for k, (_, o, _) in enumerate(ks, 1)},
+                         **{f"p_mcnemar_ge{k}": f"{q:.4g}" for k, (_, _, q) in enumerate(ks, 1)}})
+        md.append([f"{label} vs {ref_label}", str(n),
+                   f"{a.mean():.2f} ± {sem(a):.2f} vs {b.mean():.2f} ± {sem(b):.2f}",
+                   f"{d.mean():+.2f} ± {sem(d):.2f}", f"{p_w:.3g}",
+                   *(f"{o} vs {r}, p = {q:.3g}" for o, r, q in ks)])
+    header = ["pair", "chains", "avg. length ± s.e.m.", "difference per chain", "Wilcoxon p",
+              *(f"≥ {k} done: only policy vs only reference, exact p" for k in range(1, 6))]
+    buf = io.StringIO()
+    if csv_rows:
+        w = csv.DictWriter(buf, list(csv_rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(csv_rows)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in md]
+    return buf.getvalue(), "\n".join(lines) + "\n"
 
 
 def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, Any]]]]) -> tuple[str, str]:
@@ -490,8 +545,6 @@ def _probe_table(d: Path) -> str:
     path = d / "layerwise.csv"
     if not path.exists():
         return ""
-    import csv
-
     rows = list(csv.DictReader(path.open()))
     if not rows:
         return ""
@@ -505,8 +558,6 @@ def probe_summary(d: Path, run: str = "A6", reference: str = "A0") -> str:
     """One paragraph from ``layerwise_folds.csv``: ``run``'s centred cosine on the layers L_geo aligns, against
     ``reference`` on the same layers, paired per held-out object (mean over those layers per fold, then the
     difference, mean ± s.e.m. over folds); the same for the target-masked control. "" before the probe ran."""
-    import csv
-
     rows_path, folds_path = d / "layerwise.csv", d / "layerwise_folds.csv"
     if not rows_path.exists() or not folds_path.exists():
         return ""
@@ -561,6 +612,7 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
                  "paired.md"),
                 ("Table II: CALVIN-style chains (first N of the fixed 1000; SR of 1..5 consecutive subtasks)",
                  "table2.md"),
+                ("Table II, paired: the same chains against A0", "table2_paired.md"),
                 ("Table III: ablation (first seed)", "table3.md"),
                 ("Table IV: normal vs occluded (the same episodes with the occluder)", "table4.md"),
                 ("A0 vs A6 over training seeds (rates, mean, pooled exact McNemar on the summed discordant pairs)",
