@@ -39,7 +39,7 @@ def test_probe_summary_pairs_the_aligned_layers_per_held_out_object(tmp_path):
     assert "Aligned layers 3, 6" in text
     assert "instruction: A6 0.367 vs A0 0.300, difference +0.067 ± 0.088 s.e.m. over 3 held-out objects (A6 higher " \
            "on 2)" in text
-    assert "the seed's direction" in text and "not the seed's" not in text
+    assert "no clear direction" in text  # +0.067 ± 0.088
     assert libero.probe_summary(tmp_path / "absent") == ""
 
 

@@ -566,7 +566,7 @@ def probe_summary(d: Path, run: str = "A6", reference: str = "A0") -> str:
     folds = list(csv.DictReader(folds_path.open()))
     if not aligned or not {run, reference} <= {f["run"] for f in folds}:
         return ""
-    out, first = [], 0.0
+    out, first = [], (0.0, float("nan"))
     for condition in ("instruction", "control"):
         per: dict[str, dict[str, list[float]]] = {run: {}, reference: {}}
         for f in folds:
@@ -578,13 +578,17 @@ def probe_summary(d: Path, run: str = "A6", reference: str = "A0") -> str:
         diff = a - b
         sem = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan")
         won = int((diff > 0).sum())
-        first = first if out else float(diff.mean())
+        first = first if out else (float(diff.mean()), sem)
         name = "instruction" if condition == "instruction" else "target phrase masked (control)"
         out.append(f"{name}: {run} {a.mean():.3f} vs {reference} {b.mean():.3f}, difference {diff.mean():+.3f} "
                    f"± {sem:.3f} s.e.m. over {len(objects)} held-out objects ({run} higher on {won})")
-    direction = ("the seed's direction (the aligned layers carry more target geometry with L_geo)"
-                 if first > 0 else
-                 "not the seed's direction (the aligned layers do not carry more target geometry with L_geo)")
+    mean, err = first
+    if mean > 2 * err:  # NaN (one object) is neither
+        direction = "the seed's direction (the aligned layers carry more target geometry with L_geo)"
+    elif mean < -2 * err:
+        direction = "the opposite of the seed's direction (the aligned layers carry less target geometry with L_geo)"
+    else:
+        direction = "no clear direction (the difference is within two s.e.m. of zero)"
     return (f"Aligned layers {', '.join(map(str, aligned))}, centred cosine of the held-out object's geometry "
             f"descriptor, paired per held-out object: " + "; ".join(out) + f". That is {direction}.")
 
