@@ -15,6 +15,13 @@ of the file (the result equals one recording of the larger count).
 ``actions`` holds what the expert meant at each recorded state: its noise-free ``label`` where it has
 one (metaworld: the noisy action is executed, the clean one recorded), else the executed action.
 
+``continuations`` (LIBERO-Goal only, the chains' scene): that share of the attempts (chosen per attempt by a
+hash of stream, task and attempt) first runs the scripted expert of another task that may precede this one in
+a chain (``chains.predecessors``; drawn the same way), unrecorded and unrendered, up to the chains' step budget,
+and then records this task from where it left the scene: the arm where the other task ended, the drawer open, the
+bowl moved. What CALVIN-style chains ask of a policy (no reset between subtasks) and fresh starts never show
+it. A prelude that fails counts as a failed attempt; demo attrs ``prelude`` / ``prelude_steps`` name it.
+
 ``cameras=False`` (table mode) renders nothing, writes no HDF5 and runs exactly ``per_task`` attempts
 per task: the expert table with an unbiased success rate. The report goes to ``DIR/experts.md`` and
 ``DIR/experts.csv``.
@@ -53,7 +60,7 @@ from mindvla.sims.suites import get_suite
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
 DEPTH_SEG_KEYS = ("agentview_depth", "agentview_seg", "agentview_robot_mask")
 DEFAULT_NOISE = {"metaworld": 0.1}  # suite prefix -> action noise std; others: the expert's own default
-LEGACY_SETTINGS = {"arm_init_noise": 0.0}  # what a file recorded before a setting existed did
+LEGACY_SETTINGS = {"arm_init_noise": 0.0, "continuations": 0.0}  # what a file recorded before a setting existed did
 
 
 @dataclass
@@ -97,13 +104,44 @@ def _default_noise(suite: str, noise: float | None) -> float | None:
     return next((v for k, v in DEFAULT_NOISE.items() if suite.startswith(k)), None)
 
 
+def run_prelude(env: Any, task: str, obs: dict[str, Any], seed: int) -> tuple[bool, dict[str, Any], int]:
+    """Run the scripted expert of LIBERO-Goal subtask ``task`` in ``env`` (whatever task it was built for; one
+    scene), rendering nothing, until its goal holds or the chains' step budget is spent: (reached, the
+    observation of the state it left, rendered as the env renders, steps)."""
+    from mindvla.sims.chains import CHAIN_STEPS, GoalView, goal_of
+
+    goal = goal_of(task)
+    expert = make_expert(GoalView(env, goal))
+    expert.reset(obs, seed=seed)
+    cams, depth_seg = env.cameras, env.depth_seg
+    env.cameras = env.depth_seg = False  # the prelude's frames are never read
+    reached, steps = False, 0
+    try:
+        while steps < CHAIN_STEPS:
+            obs, *_ = env.step(np.asarray(expert.act(obs), np.float32))
+            steps += 1
+            reached = env.check_predicates(goal)
+            if reached or getattr(expert, "failed", False):
+                break
+    finally:
+        env.cameras, env.depth_seg = cams, depth_seg
+    return reached, {**obs, **env.observe()}, steps
+
+
 def run_episode(env: Any, expert: Any, index: int, seed: int, record: bool, max_steps: int | None = None,
-                stream_seed: int = 0) -> tuple[bool, int, dict[str, Any] | None, dict[str, Any]]:
-    """One expert episode from fresh placement ``index`` of demo stream ``stream_seed``; returns
-    (success, steps, recorded arrays or None, episode info)."""
+                stream_seed: int = 0, prelude: str | None = None
+                ) -> tuple[bool, int, dict[str, Any] | None, dict[str, Any]]:
+    """One expert episode from fresh placement ``index`` of demo stream ``stream_seed`` (after ``prelude``'s
+    expert, see ``run_prelude``); returns (success, steps, recorded arrays or None, episode info)."""
     obs = env.reset_fresh(index, stream_seed=stream_seed, seed=seed)
     first = {k: obs[k] for k in ("camera_K", "camera_T_world") if k in obs}
-    fingerprint = env.fingerprint()
+    fingerprint = env.fingerprint()  # the fresh placement: what the held-out check compares
+    prelude_steps = 0
+    if prelude is not None:
+        reached, obs, prelude_steps = run_prelude(env, prelude, obs, seed)
+        if not reached:
+            return False, 0, None, {"contact": False, "occluded_fraction": None, "first_obs": first,
+                                    "fingerprint": fingerprint, "prelude_steps": prelude_steps}
     expert.reset(obs, seed=seed)
     cap = min(max_steps or env.max_steps, env.max_steps)
     frames: dict[str, list] = {}
@@ -130,7 +168,7 @@ def run_episode(env: Any, expert: Any, index: int, seed: int, record: bool, max_
         if success or getattr(expert, "failed", False):  # an expert may give up early (LIBERO)
             break
     ep_info = {"contact": contact, "occluded_fraction": obs.get("occluded_fraction"), "first_obs": first,
-               "fingerprint": fingerprint}
+               "fingerprint": fingerprint, "prelude_steps": prelude_steps}
     if not record:
         return success, len(actions), None, ep_info
     arrays = {"actions": np.stack(actions), "obs": {k: np.stack(v) for k, v in frames.items()},
@@ -145,7 +183,7 @@ def _env_args(env: Any, suite: str, task: str, obs: dict[str, Any], settings: di
     args: dict[str, Any] = {
         "env_name": task, "type": get_suite(suite).hdf5_env_type,
         "env_kwargs": {"suite": suite, "task": task, "camera_heights": image_size, "camera_widths": image_size},
-        "suite": suite, "task": task, **settings,
+        "suite": suite, "task": task, **{k: v for k, v in settings.items() if k != "continuations" or v},
         "camera_names": getattr(env, "camera_names", {}), "action_dim": int(env.action_dim),
         "max_steps": int(env.max_steps), "render": env.render_settings(),
         "instance_names": {str(k): v for k, v in env.instance_names.items()},
@@ -213,14 +251,16 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
                 with_depth_seg: bool = False, image_size: int = 128, cameras: bool = True,
                 noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
                 max_steps: int | None = None, progress: bool | None = None, queue: Any = None,
-                meshes: str | None = None) -> TaskReport:
+                meshes: str | None = None, continuations: float = 0.0) -> TaskReport:
     """Record one task (see the module docstring); ``queue`` receives one item per finished attempt."""
 
     t0 = time.perf_counter()
     task = resolve_task(suite, task)
+    _check_continuations(suite, continuations)
     table_mode = not cameras
     path = task_path(out_dir, task) if out_dir is not None and not table_mode else None
-    settings = {"image_size": image_size, "with_depth_seg": bool(with_depth_seg), "occlusion": occlusion}
+    settings = {"image_size": image_size, "with_depth_seg": bool(with_depth_seg), "occlusion": occlusion,
+                "continuations": float(continuations)}
     settings["meshes"] = meshes or default_meshes(image_size)
     parse_meshes(settings["meshes"])
     if get_suite(suite).is_libero:
@@ -261,8 +301,9 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
     try:
         for attempt in range(start, cap):
             ep_seed = _episode_seed(seed, attempt)
+            prelude = prelude_task(task, seed, attempt, continuations)
             ok, steps, arrays, info = run_episode(env, expert, attempt, ep_seed, record=path is not None,
-                                                  max_steps=max_steps, stream_seed=seed)
+                                                  max_steps=max_steps, stream_seed=seed, prelude=prelude)
             row.attempts += 1
             row.contacts += int(info["contact"])
             if info["occluded_fraction"] is not None:
@@ -280,6 +321,8 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
                                               "init_fingerprint": info["fingerprint"], "seed": ep_seed}
                 if info["occluded_fraction"] is not None:
                     demo_attrs["occluded_fraction"] = float(info["occluded_fraction"])
+                if prelude is not None:
+                    demo_attrs.update(prelude=prelude, prelude_steps=int(info["prelude_steps"]))
                 writer.add(Demo(name="", actions=arrays["actions"], obs=arrays["obs"], states=arrays["states"],
                                 rewards=arrays["rewards"], extra={f"object_poses/{k}": v
                                                                   for k, v in arrays["poses"].items()},
@@ -316,6 +359,27 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
     return row
 
 
+def _check_continuations(suite: str, share: float) -> None:
+    if not 0.0 <= share <= 1.0:
+        raise UsageError(f"--continuations must lie in [0, 1], got {share}")
+    if share and suite != "libero_goal":
+        raise UsageError(f"--continuations needs the chains' scene (libero_goal), not {suite}")
+
+
+def prelude_task(task: str, seed: int, attempt: int, share: float) -> str | None:
+    """The subtask a continuation attempt starts after (None: a fresh start), drawn by hash of (stream, task,
+    attempt): the same attempt always gets the same prelude, whatever else the run records."""
+    if share <= 0.0:
+        return None
+    from mindvla.seeding import stable_seed
+    from mindvla.sims.chains import predecessors
+
+    if stable_seed("continuation", seed, task, attempt) % 10_000 >= round(share * 10_000):
+        return None
+    options = predecessors(task)
+    return options[stable_seed("continuation-of", seed, task, attempt) % len(options)] if options else None
+
+
 def _bddl(env: Any) -> str | None:
     path = getattr(env, "bddl_file", None)
     return Path(path).read_text() if path else None
@@ -329,7 +393,7 @@ def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_d
                  workers: int = 1, with_depth_seg: bool = False, image_size: int = 128, cameras: bool = True,
                  noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
                  max_steps: int | None = None, progress: bool | None = None, command: str = "",
-                 meshes: str | None = None) -> DemoReport:
+                 meshes: str | None = None, continuations: float = 0.0) -> DemoReport:
     """Record ``per_task`` successful demos of each task (see the module docstring); writes the report."""
 
     if per_task < 1:
@@ -338,12 +402,13 @@ def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_d
         raise UsageError(f"--seed must be >= 0 (negative streams are reserved for validation), got {seed}")
     if workers < 1:
         raise UsageError(f"--workers must be at least 1, got {workers}")
+    _check_continuations(suite, continuations)
     names = resolve_tasks(suite, tasks)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     common = dict(suite=suite, per_task=per_task, out_dir=str(out_dir), seed=seed, with_depth_seg=with_depth_seg,
                   image_size=image_size, cameras=cameras, noise=noise, occlusion=occlusion,
-                  max_attempts=max_attempts, max_steps=max_steps, meshes=meshes)
+                  max_attempts=max_attempts, max_steps=max_steps, meshes=meshes, continuations=continuations)
     rows: dict[str, TaskReport] = {}
     if workers == 1 or len(names) == 1:
         for name in tqdm(names, desc=suite, unit="task", disable=None if progress is None else not progress):

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add a static occluder hiding fraction F of the target's agentview pixels")
     p.add_argument("--noise", type=float, default=None,
                    help="expert action noise std (default: metaworld 0.1, LIBERO the expert's own)")
+    p.add_argument("--continuations", type=float, default=0.0, metavar="SHARE",
+                   help="libero_goal: share of attempts recorded after another task's expert left the scene "
+                        "(the states CALVIN-style chains reach; default 0)")
     p.add_argument("--max-attempts", type=int, default=None, help="attempts cap per task (default 3N+5)")
     p.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the suite's)")
     p.add_argument("--table-only", "--no-cameras", dest="table_only", action="store_true",
@@ -105,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         args.suite, args.tasks, args.per_task, args.out, seed=args.seed, workers=args.workers,
         with_depth_seg=args.with_depth_seg, image_size=args.image_size, cameras=not args.table_only,
         noise=args.noise, occlusion=args.occlusion, max_attempts=args.max_attempts, max_steps=args.max_steps,
-        command=command, meshes=args.meshes)
+        command=command, meshes=args.meshes, continuations=args.continuations)
     print(report.to_markdown(), end="")
     print(f"wrote {report.table_path}")
     short = [r.task for r in report.rows if not args.table_only and r.kept < args.per_task]

@@ -203,3 +203,49 @@ def test_a_file_from_another_demo_stream_version_is_refused(tmp_path):
     with pytest.raises(UsageError, match="arm_init_noise=0.0"):
         _previous(path, {"image_size": 64, "arm_init_noise": 0.02})
     assert _previous(path, {"image_size": 64})["n"] == 1
+
+
+def test_continuation_attempts_are_drawn_per_attempt_and_refused_outside_the_chains_scene(tmp_path):
+    from mindvla.demos import prelude_task
+    from mindvla.sims.chains import predecessors
+
+    task = "turn_on_the_stove"
+    draws = [prelude_task(task, 0, a, 0.5) for a in range(200)]
+    assert draws == [prelude_task(task, 0, a, 0.5) for a in range(200)]  # a function of (stream, task, attempt)
+    assert 70 < sum(d is not None for d in draws) < 130 and {d for d in draws if d} <= set(predecessors(task))
+    assert all(prelude_task(task, 0, a, 0.0) is None for a in range(50))
+    assert all(prelude_task(task, 0, a, 1.0) is not None for a in range(50))
+    with pytest.raises(UsageError, match="libero_goal"):
+        record_demos("metaworld_mt10", TASK, per_task=1, out_dir=tmp_path, continuations=0.5)
+
+
+@pytest.mark.slow
+def test_a_continuation_demo_starts_where_its_prelude_left_the_scene(tmp_path):
+    """LIBERO-Goal, every attempt a continuation: the recorded demo starts after another task's expert reached
+    its goal (not from the fresh placement the held-out check names), and the file says which."""
+    pytest.importorskip("libero.libero")
+    from mindvla.demos import prelude_task
+    from mindvla.sims.chains import goal_of
+    from mindvla.sims.libero import LiberoEnv
+
+    task = "turn_on_the_stove"
+    report = record_demos("libero_goal", task, per_task=1, out_dir=tmp_path, image_size=32, continuations=1.0,
+                          max_attempts=3, progress=False)
+    assert report.rows[0].kept == 1
+    with DemoFile(task_path(tmp_path, task)) as f:
+        name = f.demo_names()[0]
+        attrs = dict(f.data[name].attrs)
+        first_state = np.asarray(f.require(name, "states")[0])
+        assert f.env_args["continuations"] == 1.0
+    assert attrs["prelude"] == prelude_task(task, 0, int(attrs["init_index"]), 1.0)
+    assert 0 < attrs["prelude_steps"] <= 360
+    env = LiberoEnv("libero_goal", task, cameras=False)
+    try:
+        env.set_state(first_state)
+        assert env.check_predicates(goal_of(attrs["prelude"]))  # the prelude's goal holds where the demo starts
+        assert not env.check_predicates(goal_of(task))
+        fresh = env.reset_fresh(int(attrs["init_index"]), stream_seed=0, seed=int(attrs["seed"]))
+        assert not np.allclose(env.fingerprint(), first_state[1:]) and fresh is not None
+        assert np.allclose(env.fingerprint(), attrs["init_fingerprint"])  # the fresh placement, for the check
+    finally:
+        env.close()

@@ -47,3 +47,16 @@ def test_task_graph_matches_libero_bddl() -> None:
     G.check_task_graph()  # goals and start state come from the libero package's BDDL files
     bddl = G.libero_goal_bddl()
     assert list(bddl) == get_suite("libero_goal").tasks()
+
+
+def test_predecessors_are_the_second_positions_a_chain_allows() -> None:
+    for task in G.CHAIN_TASKS:
+        pre = G.predecessors(task)
+        assert task not in pre
+        for other in G.CHAIN_TASKS:  # exactly the first subtasks after which this one may run
+            ok = other != task and G.preconditions_hold(other, G.CHAIN_INIT) and G.preconditions_hold(
+                task, G.apply_effect(other, G.CHAIN_INIT))
+            assert (other in pre) == ok
+    # the bowl in the top drawer is not free: nothing that needs it may follow
+    assert "open_the_top_drawer_and_put_the_bowl_inside" not in G.predecessors("put_the_bowl_on_the_plate")
+    assert "put_the_bowl_on_the_stove" in G.predecessors("turn_on_the_stove")

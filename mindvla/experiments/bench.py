@@ -73,7 +73,18 @@ class Scale:
     grid_variants: list[str] = field(default_factory=list)  # the rest of the ablation grid, at the first seed
     occlusion: float | None = None  # occluded fraction of the target in the occlusion stage (None: no stage)
     probe_variants: list[str] = field(default_factory=list)  # runs of the first seed the layer-wise probe reads
+    libero_continuations: float = 0.0  # share of LIBERO-Goal demos recorded after another task's expert (demos.py)
     validation_rollouts: int = 0  # episodes per task on validation placements (validation stage; 0: no stage)
+
+
+def same_scale(recorded: dict[str, Any] | None, scale: Scale) -> bool:
+    """Whether a manifest's recorded scale is ``scale``, a field it predates counting as its default."""
+    if recorded is None:
+        return False
+    try:
+        return asdict(Scale(**recorded)) == asdict(scale)
+    except TypeError:  # a field this version no longer has
+        return False
 
 
 def scale_with(scale: Scale, items: list[str]) -> Scale:
@@ -226,10 +237,10 @@ def hardware() -> dict[str, Any]:
 
 
 def _demos(suite: str, tasks: list[str] | str, per_task: int, out: Path, image_size: int, seed: int, workers: int,
-           command: str = "") -> Path:
+           command: str = "", continuations: float = 0.0) -> Path:
     """Scripted demos with depth, segmentation and the robot mask (what supervision from the demo needs)."""
     record_demos(suite, tasks, per_task, out, seed=seed, workers=workers, with_depth_seg=True,
-                 image_size=image_size, command=command or f"mindvla bench ({suite})")
+                 image_size=image_size, command=command or f"mindvla bench ({suite})", continuations=continuations)
     return out
 
 
@@ -356,7 +367,7 @@ def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sh
     policies: dict[str, Any] = {}
     if keep and (out / MANIFEST).exists():
         old = json.loads((out / MANIFEST).read_text())
-        if scale is None or old.get("scale") == asdict(scale):
+        if scale is None or same_scale(old.get("scale"), scale):
             policies = {k: {"shipped_at_git_sha": old.get("bench_git_sha"), **p}
                         for k, p in old.get("policies", {}).items() if (out / p["episodes"]).exists()}
     for key, eval_dir in sources.items():

@@ -129,7 +129,8 @@ def _overrides(scale: B.Scale, seed: int) -> list[str]:
 
 def _demos(scale: B.Scale, lay: Layout) -> None:
     B._demos(lay.suite, _tasks(scale) or "all", scale.libero_demos, lay.demos, scale.image_size, 0,
-             scale.record_workers or scale.workers, command=f"mindvla bench --scale {scale.name} (demos)")
+             scale.record_workers or scale.workers, command=f"mindvla bench --scale {scale.name} (demos)",
+             continuations=scale.libero_continuations)
 
 
 def _supervision(scale: B.Scale, lay: Layout) -> None:

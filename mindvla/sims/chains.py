@@ -186,6 +186,13 @@ def fixed_chains() -> tuple[tuple[int, tuple[str, ...]], ...]:
     return tuple(chains)
 
 
+def predecessors(task: str, state: frozenset = CHAIN_INIT) -> list[str]:
+    """The other subtasks that can run from ``state`` and leave ``task`` possible: what a chain may do just
+    before it (the prelude of a continuation demo, ``mindvla.demos``)."""
+    return [t for t in CHAIN_TASKS if t != task and preconditions_hold(t, state)
+            and preconditions_hold(task, apply_effect(t, state))]
+
+
 def goal_of(task: str) -> list[list[str]]:
     """A LIBERO-Goal subtask's BDDL goal predicates (lists, as the libero parser gives them)."""
     return [list(p) for p in CHAIN_TASKS[task].goal]
