@@ -11,7 +11,9 @@ run's training demos were drawn, by default decimated meshes: LIBERO demos since
 report). Both run the same plan
 entries (same init states and seeds) in one invocation, so the ratio is measured on the same machine at the same time.
 Cameras are rendered in both even for the expert (``needs_images``), so the simulator work is the same.
-With ``--run`` a third leg runs the harness rendering every frame (``skip_unread_frames=False``): the
+With ``--run`` the serial loop runs again drawing as the run's demos were drawn (``serial_run_render``: the same
+pixels, so the same outcomes where the policy is seeded per episode, as both legs seed it), and a leg runs the
+harness rendering every frame (``skip_unread_frames=False``): the
 ratio to the default harness is what skipping the frames a one-step-history policy never reads buys.
 The speed-up is per simulated step (a stochastic policy samples differently in batch 1 and batched,
 so episodes may end at other steps); the wall-time ratio is reported too. "Policy share" is the
@@ -57,8 +59,11 @@ class Timed:
         return out
 
 
-def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_size: int) -> dict[str, Any]:
-    """One env rebuilt per episode, one policy call per step (batch 1)."""
+def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_size: int,
+                render: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One env rebuilt per episode, one policy call per step (batch 1), the policy seeded per episode as the
+    harness seeds it; ``render``: draw as these settings say (the run's demos) instead of full meshes."""
+    from mindvla.seeding import stable_seed
     from mindvla.sims.chains import GoalView, goal_of
     from mindvla.sims.suites import get_suite
 
@@ -69,6 +74,8 @@ def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_si
     t0 = time.perf_counter()
     for e in entries:
         kw = {"meshes": "full"}  # the public scripts draw the simulator's full meshes
+        if render is not None:
+            kw = {k: render[k] for k in ("meshes", "collision_geoms") if k in render}
         env = spec.make_env(e.get("task"), image_size=image_size, occlusion=e.get("occlusion"), **kw)
         obs = env.reset(e["init_state"], e["seed"])
         for _ in range(e["wait_steps"]):
@@ -78,6 +85,8 @@ def serial_loop(policy: Any, suite: str, entries: list[dict[str, Any]], image_si
             expert = spec.make_expert(GoalView(env, goal_of(e["subtasks"][0])) if spec.chained else env)
             expert.reset(obs, seed=int(e["seed"]))
         policy.reset(1)
+        if hasattr(policy, "reset_env"):  # the episode's own seed, as the harness gives it
+            policy.reset_env(0, seed=stable_seed("policy", e["seed"], 0))
         ok, t = False, 0
         sub = 0
         while t < e["max_steps"]:
@@ -145,6 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     serial_policy = Timed(policy)
     s = serial_loop(serial_policy, args.suite, entries, args.image_size)
     h = harness(policy, args.suite, entries, args.workers, args.image_size)
+    s_run = None
+    if args.run:  # the same serial loop drawing as the run's demos: what the harness alone buys, same pixels
+        from mindvla.evaluation.heldout import training_render
+
+        serial_policy.seconds = 0.0
+        s_run = serial_loop(serial_policy, args.suite, entries, args.image_size, render=training_render(args.run))
     # a learned policy reads one frame per chunk (one-step history): the same harness rendering every frame
     h_all = harness(policy, args.suite, entries, args.workers, args.image_size, skip_unread_frames=False) \
         if args.run else None
@@ -162,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
         "wall_ratio": round(s["wall_s"] / h["wall_s"], 2),
         "same_outcomes": s["results"] == h["results"],
     }
+    if s_run is not None:
+        out["serial_run_render"] = figures(s_run)
+        out["speedup_vs_serial_run_render"] = round((h["steps"] / h["wall_s"]) / (s_run["steps"] / s_run["wall_s"]), 2)
+        out["same_outcomes_vs_serial_run_render"] = s_run["results"] == h["results"]
     if h_all is not None:
         out["harness_every_frame"] = figures(h_all)
         out["frame_skip_speedup"] = round((h["steps"] / h["wall_s"]) / (h_all["steps"] / h_all["wall_s"]), 2)
@@ -176,6 +195,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"policy {100 * r['policy_share']:.1f}%")
         print(f"  speed-up {out['speedup']:.2f}x per step ({out['wall_ratio']:.2f}x wall); "
               f"same outcomes: {out['same_outcomes']}")
+        if s_run is not None:
+            r = out["serial_run_render"]
+            print(f"  serial drawing as the run's demos {r['wall_s']:.2f} s, {r['steps_per_s']:.1f} steps/s: harness "
+                  f"{out['speedup_vs_serial_run_render']:.2f}x; same outcomes: "
+                  f"{out['same_outcomes_vs_serial_run_render']}")
         if h_all is not None:
             r = out["harness_every_frame"]
             print(f"  harness rendering every frame {r['wall_s']:.2f} s, {r['steps_per_s']:.1f} steps/s: skipping "
