@@ -253,6 +253,26 @@ def test_build_recorded_metaworld_demo(tmp_path: Path) -> None:
     assert SupervisionStore(tmp_path / "sup_sam3").targets("pick-place-v3") == [tid]
 
 
+@pytest.mark.sim
+def test_a_task_without_a_target_phrase_looks_for_no_candidates(tmp_path: Path, monkeypatch) -> None:
+    from mindvla.demos import record_demos
+    from mindvla.supervision import candidates as cand_mod
+
+    demos = tmp_path / "demos"
+    record_demos("metaworld_mt10", ["reach-v3"], per_task=1, out_dir=demos, with_depth_seg=True, image_size=32,
+                 max_attempts=3, progress=False)
+
+    def no(*a, **k):
+        raise AssertionError("candidates tracked for a task with no target")
+
+    monkeypatch.setattr(cand_mod, "rgbd_candidates", no)
+    audit = build_supervision(demos, tmp_path / "sup", progress=False, rrd=False, candidates="rgbd",
+                              reconstruct="rgbd-fusion")
+    a = audit["tasks"]["reach-v3"]
+    assert a["phrases"] == [] and a["instances"] == []
+    assert SupervisionStore(tmp_path / "sup").targets("reach-v3") == []
+
+
 class _FrameOracle:
     """A segmenter with SAM 3's interface that answers from the demo's recorded segmentation."""
 

@@ -129,6 +129,8 @@ def _goal_objects(f: DemoFile) -> list[str]:
 def _choose(view: cand_mod.DemoView, phrases: list[str], entities: list[int], sam3: Any, clip: Any,
             candidates: str) -> tuple[list[cand_mod.Candidate], list[Any], list[cand_mod.Candidate | None]]:
     """Candidates of one demo, their ranking per target phrase, and the chosen candidate per target."""
+    if not phrases:  # no target to look for (metaworld's reach: a point in space): no candidates to find
+        return [], [], []
     cands, sem = _candidates(view, phrases, sam3, clip, candidates)
     mot = cand_mod.candidate_motion(view, cands)
     ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
