@@ -631,7 +631,7 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
     lines += ["What the policies trained on: `demos.md` (the scripted expert's attempts and successes per task) and "
               "`supervision.md` (the supervision audit: targets chosen per task, the oracle IoU check).", ""]
     if probe_md:
-        probed = list(dict.fromkeys(line.split(" | ")[0].lstrip("| ") for line in probe_md.splitlines()[2:]))
+        probed = list(dict.fromkeys(r["run"] for r in csv.DictReader((out / "probe" / "layerwise.csv").open())))
         absent = [v for v in scale.probe_variants if v not in probed]
         lines += [f"## Layer-wise linear probe ({', '.join(probed)}; `probe/layerwise.png`)", "",
                   probe_summary(out / "probe"), "",
