@@ -86,6 +86,46 @@ def test_targets_the_phrases_cannot_tell_apart_follow_the_order_of_interaction()
     assert [r.chosen for r in rs] == [0, 1]
 
 
+def test_alike_targets_take_the_last_objects_the_gripper_held() -> None:
+    """The demo moves the bowl (fragment 3) out of the drawer's way, opens the drawer (0), then puts the bowl
+    (fragment 2, its track broke) inside: the instruction's two targets are the last two objects held."""
+    names = [f"object#{i}" for i in range(4)]
+    mot = np.array([0.4, 0.0, 0.6, 0.9])
+    times = np.array([18.0, np.nan, 28.0, 6.0])
+    rs = rank(["top drawer", "bowl"], [0, 1], names, [0, 1, 2, 3], np.ones(4), mot, times=times,
+              handled=[3, 0, 2])
+    assert [r.chosen for r in rs] == [0, 2] and "last 2 objects the gripper held" in rs[0].why
+    rs = rank(["top drawer", "bowl"], [0, 1], names, [0, 1, 2, 3], np.ones(4), mot, times=times, handled=[3, 0, 3])
+    assert [r.chosen for r in rs] == [0, 3]  # one bowl track throughout
+    # fewer distinct objects held than targets: the best candidates, in the order of interaction
+    rs = rank(["top drawer", "bowl"], [0, 1], names, [0, 1, 2, 3], np.ones(4), mot, times=times, handled=[3])
+    assert [r.chosen for r in rs] == [3, 2]
+    # a single target is left to its scores
+    r = rank(["bowl"], [0], names, [0, 1, 2, 3], np.ones(4), mot, times=times, handled=[3, 0, 2])[0]
+    assert r.chosen == 3
+
+
+def test_handled_in_order_names_one_object_per_closed_spell() -> None:
+    from mindvla.supervision.candidates import handled_in_order
+
+    F = 12
+    closed = np.zeros(F, bool)
+    closed[1:4] = closed[6:8] = closed[9:12] = True
+    near = {1: [1, 2, 3, 10], 2: [6, 7, 9], 3: [11]}  # instance -> key frames within CONTACT_M of the hand
+    cands = []
+    for i, ks in near.items():
+        d = np.full(F, 1.0)
+        d[ks] = 0.01
+        cands.append(Candidate(i, f"object#{i}", np.zeros((F, 4, 4), bool), 1.0, "rgbd", ee_dist=d))
+    view = DemoView(path=None, name="d", T=F, frames=np.arange(F), rgb=np.zeros((F, 4, 4, 3), np.uint8),  # type: ignore[arg-type]
+                    depth=None, seg=None, ee=np.zeros((F, 3)), closed=closed, poses={}, K=None, T_world=None,
+                    instance_names={})
+    # spells [1, 4): 1; [6, 8): 2; [9, 12): 2 (frames 9) ties with 1 (10) and 3 (11): first best -> 1
+    assert handled_in_order(view, cands) == [1, 2, 1]
+    view.ee = None
+    assert handled_in_order(view, cands) == []
+
+
 def test_clip_semantic_overrides_lexical() -> None:
     sem = np.array([[0.1, 0.9]])
     r = rank(["thing"], [0], ["a_1", "b_1"], [1, 2], np.ones(2), np.zeros(2), semantic=sem)[0]

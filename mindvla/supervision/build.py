@@ -134,7 +134,8 @@ def _choose(view: cand_mod.DemoView, phrases: list[str], entities: list[int], sa
     cands, sem = _candidates(view, phrases, sam3, clip, candidates)
     mot = cand_mod.candidate_motion(view, cands)
     ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
-                  np.array([c.seg_score for c in cands]), mot, sem, cand_mod.interaction_times(view, cands))
+                  np.array([c.seg_score for c in cands]), mot, sem, cand_mod.interaction_times(view, cands),
+                  cand_mod.handled_in_order(view, cands))
     by_id = {c.instance: c for c in cands}
     chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
     if sam3 is None and candidates == "rgbd":  # a chosen part becomes its whole rigid body (not another target)

@@ -380,6 +380,26 @@ def interaction_times(view: DemoView, cands: list[Candidate]) -> np.ndarray:
     return out
 
 
+def handled_in_order(view: DemoView, cands: list[Candidate]) -> list[int]:
+    """The instance each closed-gripper spell of the key frames held (the candidate within ``CONTACT_M`` of the
+    end effector in most of its frames), in order, repeats collapsed: [bowl, drawer, bowl] for a demo that moves
+    the bowl out of the drawer's way, opens the drawer, then puts the bowl in."""
+    closed = view.closed[view.frames]
+    if view.ee is None or not cands:
+        return []
+    near = np.stack([(c.ee_dist < CONTACT_M) if c.ee_dist is not None else np.zeros(len(closed), bool)
+                     for c in cands])  # [C, F]
+    out: list[int] = []
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], closed.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):  # closed key frames [a, b)
+        held = near[:, a:b].sum(1)
+        if held.max() > 0:
+            j = int(np.argmax(held))
+            if not out or out[-1] != cands[j].instance:
+                out.append(cands[j].instance)
+    return out
+
+
 def candidate_motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
     """Interaction cue per candidate in [0, 1]: ``rank.motion_scores`` on the key frames; for RGB-D objects
     (no name to match) the mean of that and ``contact_scores``."""

@@ -135,27 +135,41 @@ class Ranked:
 
 def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids: list[int],
          seg_scores: np.ndarray, motion: np.ndarray, semantic: np.ndarray | None = None,
-         times: np.ndarray | None = None) -> list[Ranked]:
+         times: np.ndarray | None = None, handled: list[int] | None = None) -> list[Ranked]:
     """Choose one candidate instance per target.
 
     names / instance_ids / seg_scores [C] / motion [C] describe the candidates; ``semantic`` [P, C] replaces
     the lexical match (e.g. CLIP similarities); ``times`` [C]: when the demonstration handled each candidate
-    (NaN: never), which orders the targets when the phrases cannot. A repeated entity keeps its first
-    choice; a new entity takes the best candidate not chosen for an earlier one.
+    (NaN: never); ``handled``: the instances the gripper held, one per closed spell, in order. When the
+    phrases cannot tell the candidates apart, N targets take the last N distinct objects handled (an
+    instruction's targets are what the demo handled last; what it moved before was out of the way), else the
+    best N in the order ``times`` gives. A repeated entity keeps its first choice; a new entity takes the
+    best candidate not chosen for an earlier one.
     """
     C = len(names)
     if C == 0:
         return [Ranked(p, why="no candidate instances") for p in phrases]
     out = _rank_each(phrases, entities, names, instance_ids, seg_scores, motion, semantic)
     if times is not None:
-        _order_by_interaction(out, entities, instance_ids, np.asarray(times, float))
+        _order_by_interaction(out, entities, instance_ids, np.asarray(times, float), handled or [])
     return out
 
 
+def _last_distinct(handled: list[int], n: int) -> list[int]:
+    """The last ``n`` distinct instances of ``handled``, in the order of their last handling."""
+    tail: list[int] = []
+    for i in reversed(handled):
+        if i not in tail:
+            tail.insert(0, i)
+        if len(tail) == n:
+            break
+    return tail
+
+
 def _order_by_interaction(out: list[Ranked], entities: list[int], instance_ids: list[int],
-                          times: np.ndarray) -> None:
-    """Give the chosen instances to the targets in the order they were handled, when every target ranked the
-    candidates alike (then only that order tells them apart)."""
+                          times: np.ndarray, handled: list[int]) -> None:
+    """When every target ranked the candidates alike (then only the demo's handling tells them apart): give
+    the targets the last distinct objects handled, else the chosen instances in the order they were handled."""
     firsts = {}
     for r, ent in zip(out, entities, strict=True):
         firsts.setdefault(ent, r)
@@ -164,17 +178,23 @@ def _order_by_interaction(out: list[Ranked], entities: list[int], instance_ids: 
         return
     alike = all([(s["instance"], s["score"]) for s in r.scores] == [(s["instance"], s["score"]) for s in rs[0].scores]
                 for r in rs)
-    when = {int(i): t for i, t in zip(instance_ids, times, strict=True)}
-    chosen = [r.chosen for r in rs]
-    if not alike or any(not np.isfinite(when.get(c, np.nan)) for c in chosen):
+    if not alike:
         return
-    ordered = sorted(chosen, key=lambda c: when[c])
+    chosen = [r.chosen for r in rs]
+    tail = _last_distinct([i for i in handled if i in set(map(int, instance_ids))], len(rs))
+    if len(tail) == len(rs):
+        ordered, how = tail, f"of the last {len(rs)} objects the gripper held"
+    else:
+        when = {int(i): t for i, t in zip(instance_ids, times, strict=True)}
+        if any(not np.isfinite(when.get(c, np.nan)) for c in chosen):
+            return
+        ordered, how = sorted(chosen, key=lambda c: when[c]), "in the order of interaction"
     if ordered == chosen:
         return
     for r, c in zip(rs, ordered, strict=True):
         r.chosen = c
         parts = next(s for s in r.scores if s["instance"] == c)
-        r.why = (f"{parts['name']}: target {rs.index(r) + 1} of {len(rs)} in the order of interaction "
+        r.why = (f"{parts['name']}: target {rs.index(r) + 1} of {len(rs)} {how} "
                  f"(the phrases rank the candidates alike); score {parts['score']:.3f}")
 
 
