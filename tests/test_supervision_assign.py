@@ -48,12 +48,29 @@ def test_two_target_assignment_switches_after_first_manipulation() -> None:
 def test_phase_check_fails_when_the_wrong_object_moves() -> None:
     closed, pos, ee = _two_target_demo()
     a = assign(100, [9, 7], closed, pos, ee)  # the parser's order disagrees with what moved
-    assert not a.phase_ok and any("moved instance" in r for r in a.reasons)
+    assert not a.phase_ok and any("no stage for target" in r for r in a.reasons)
     one = closed.copy()
     one[50:] = False
     pos[9][:] = pos[9][0]
     a = assign(100, [7, 9], one, pos, ee)  # only one manipulation for two targets
     assert not a.phase_ok and any("no stage for target" in r for r in a.reasons)
+
+
+def test_a_later_target_moved_out_of_the_way_first_is_preparation() -> None:
+    """Move B aside (10-30), handle A (50-75), then B again (80-95): [A, B] in order, the first stage A's."""
+    closed, pos, ee = _two_target_demo()
+    a_pos, b_pos = pos[7].copy(), pos[9].copy()
+    pos = {7: b_pos, 9: a_pos}  # the first stage now carries instance 9 (target 1), the second 7 (target 0)
+    pos[9][80:96] = np.linspace(pos[9][79], pos[9][79] + (0, 0, 0.2), 16)
+    pos[9][96:] = pos[9][95]
+    closed2 = closed.copy()
+    closed2[80:96] = True
+    a = assign(100, [7, 9], closed2, pos, ee)
+    assert a.phase_ok, a.reasons
+    assert [s.target for s in a.stages] == [0, 0, 1] and (a.m[:76] == 0).all() and (a.m[76:] == 1).all()
+    # without the last handling of B the order is wrong: target 1 never comes after target 0
+    a = assign(100, [7, 9], closed, pos, ee)
+    assert not a.phase_ok
 
 
 def test_push_stage_without_grasp() -> None:

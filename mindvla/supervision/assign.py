@@ -9,8 +9,10 @@
 3. Each stage's **mover** is the chosen instance that travelled farthest during it (None if none moved
    more than ``MOVE_MIN``).
 4. Stages are **matched in order** to the targets: a stage whose mover is the current target's instance
-   stays with it; one whose mover is a later target's instance advances to that target; a stage without a
-   mover advances one target (after the first). Consecutive stages of the same target merge.
+   stays with it; one whose mover is a later target's instance advances to that target, unless the current
+   target is still handled afterwards (the later one was moved out of its way first: the bowl before the
+   drawer is opened for it), then it stays; a stage without a mover advances one target (after the first).
+   Consecutive stages of the same target merge.
 5. ``m_t = k`` from the step after target k-1's manipulation ends through the end of target k's; after the
    last manipulation the last target stays active; before any stage, target 0.
 
@@ -141,7 +143,10 @@ def assign(T: int, target_instances: list[int | None], closed: np.ndarray,
         advance = i > 0 and k + 1 < n and stages[i - 1].target == k
         if s.mover is not None:
             later = [j for j in range(k, n) if target_instances[j] == s.mover]
-            if later:
+            if (later and later[0] > k and target_instances[k] not in target_instances[later[0]:]
+                    and any(t.mover == target_instances[k] for t in stages[i + 1:])):
+                pass  # a later target moved out of the way before target k's turn: preparation, k stays
+            elif later:
                 k = later[0]
             else:
                 if s.mover not in target_instances and advance:
