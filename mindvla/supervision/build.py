@@ -50,6 +50,7 @@ from mindvla.supervision.rank import rank
 from mindvla.supervision.reconstruct import (
     METHODS,
     SceneModels,
+    fusion_frames,
     match_scene_instance,
     rgbd_fusion,
     sim_mesh,
@@ -228,6 +229,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     for j in range(len(phrases)):
         task_names.append(votes[j].most_common(1)[0][0] if votes[j] else None)
     # reconstruct + canonical views per distinct chosen instance
+    oracle_goal = [] if named else oracle_mod.target_objects(phrases, env, goal)  # what audits each target
     meshes: dict[str, dict[str, Any]] = {}
     for j, inst_name in enumerate(task_names):
         if inst_name is None or inst_name in meshes:
@@ -244,14 +246,18 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         else:
             tm = rgbd_fusion(pd["view"], cand)
         mesh = tm.trimesh()
+        chamfer = None
+        if not named and reconstruct == "rgbd-fusion" and oracle_goal[j]:  # the simulator's mesh as the oracle
+            step = int(pd["view"].frames[fusion_frames(pd["view"], cand)[0]])
+            chamfer = oracle_mod.reconstruction_chamfer(scenes, f, src, step, mesh, oracle_goal[j])
         views, frame = canonical_views(mesh)
         world = tm.vertices @ tm.to_world[:3, :3].T + tm.to_world[:3, 3]
         meshes[inst_name] = {"hash": tm.geometry_hash(), "views": {"rgb": views["rgb"], "depth": views["depth"],
                                                                    "mask": views["mask"].astype(np.uint8)},
                              "frame": frame.to_dict(), "method": tm.method, "source_demo": src, "label": label,
-                             "cloud": tm.points if tm.points is not None else world, "n_faces": int(len(tm.faces))}
+                             "cloud": tm.points if tm.points is not None else world, "n_faces": int(len(tm.faces)),
+                             "oracle_chamfer": chamfer}
     # per demo: assignment, phase check, dynamic masks, geo key frames
-    oracle_goal = [] if named else oracle_mod.target_objects(phrases, env, goal)  # what audits each target
     demos_out: dict[str, dict[str, Any]] = {}
     for name, pd in per_demo.items():
         view = pd["view"]
@@ -470,6 +476,9 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         audit["oracle_targets_ok"] = sum(x[0] >= oracle_mod.IOU_OK for x in checks)
         audit["oracle_targets"] = len(checks)
         audit["oracle_objects"] = res.get("oracle_objects") or []  # per target, what its IoU is measured against
+    chamfer = [res["meshes"].get(n, {}).get("oracle_chamfer") if n else None for n in res["instances"]]
+    if any(c is not None for c in chamfer):  # per target: (mm, simulator object) of its reconstruction
+        audit["oracle_chamfer_mm"] = [None if c is None else [round(c[0], 1), c[1]] for c in chamfer]
     info = {"language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
             "targets": [t for t in targets if t],
             "target_slots": targets, "demos": demos_info, "audit": audit, **res["env_args"]}
@@ -504,6 +513,10 @@ def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
                "candidates": candidates_label(writer.index["teachers"], writer.index.get("candidates", "recorded")),
                "oracle_targets": sum(a.get("oracle_targets", 0) for a in rows.values()),
                "oracle_targets_ok": sum(a.get("oracle_targets_ok", 0) for a in rows.values())}
+    chamfer = [c[0] for a in rows.values() for c in a.get("oracle_chamfer_mm") or [] if c is not None]
+    if chamfer:
+        summary["oracle_chamfer_median_mm"] = round(float(np.median(chamfer)), 1)
+        summary["oracle_chamfer_targets"] = len(chamfer)
     audit = {"summary": summary, "tasks": rows}
     atomic_write_json(out / "audit.json", audit)
     atomic_write_text(out / "audit.md", audit_markdown(audit))
@@ -523,16 +536,21 @@ def audit_markdown(audit: dict[str, Any]) -> str:
     if s.get("oracle_targets"):
         lines.append(f"- oracle (the simulator's instance masks, read only here): targets chosen correctly "
                      f"(IoU >= {oracle_mod.IOU_OK}) {s['oracle_targets_ok']}/{s['oracle_targets']} demo targets")
-    lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU | phase ok |",
-              "|---|---|---|---|---|---|---|"]
+    if s.get("oracle_chamfer_targets"):
+        lines.append(f"- reconstruction error (symmetric Chamfer to the simulator's mesh of the oracle object, read "
+                     f"only here): median {s['oracle_chamfer_median_mm']} mm over {s['oracle_chamfer_targets']} "
+                     "reconstructed targets")
+    lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU | Chamfer (mm) | phase ok |",
+              "|---|---|---|---|---|---|---|---|"]
     for t, a in audit["tasks"].items():
         against = "; ".join("/".join(o) for o in a.get("oracle_objects", []))
         iou = (f"{a['oracle_iou_median']:.2f}, coverage {a['oracle_coverage_median']:.2f} "
                f"({a['oracle_targets_ok']}/{a['oracle_targets']}{' vs ' + against if against else ''})"
                ) if "oracle_iou_median" in a else "-"
+        cd = ", ".join("-" if c is None else f"{c[0]:.1f}" for c in a.get("oracle_chamfer_mm") or []) or "-"
         lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "
                      f"| {', '.join(a.get('goal_objects') or []) or '-'} | "
-                     f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | {iou} | "
+                     f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | {iou} | {cd} | "
                      f"{a.get('phase_ok', 0)}/{a.get('demos', 0)} |")
     lines.append("")
     for t, a in audit["tasks"].items():

@@ -8,6 +8,12 @@ task's goal objects, BDDL or the suite's declared object ``sims.goal_objects``, 
 coverage: the share of the key frames showing the goal object in which the candidate shows too (a track
 that breaks covers less). A target counts as chosen correctly at IoU >= ``IOU_OK``. Files without a recorded
 segmentation have no oracle (None).
+
+``chamfer_mm``: the reconstruction's error, the symmetric Chamfer distance (mean of the two mean
+nearest-neighbour distances from ``CHAMFER_POINTS`` points sampled on one surface to ten times as many on
+the other, which keeps the sampling's own gap under a millimetre at object sizes; mm) between the
+reconstructed mesh and the simulator's mesh of the oracle object, posed in the demo's state at the
+reconstruction's first frame. A wrong choice is measured against the right object too.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from mindvla.supervision.objects3d import mask_iou
 from mindvla.supervision.rank import lexical_similarity
 
 IOU_OK = 0.5
+CHAMFER_POINTS = 2000
 
 
 def target_objects(phrases: list[str], env_args: dict, goal: list[str] | None) -> list[list[str]]:
@@ -81,3 +88,37 @@ def assignment_agreement(built: Any, reference: Any) -> dict[str, dict[str, Any]
         out[task] = {"demos": len(demos), "steps": steps, "agreement": same / steps if steps else None,
                      "targets": len(built.targets(task)), "reference_targets": len(reference.targets(task))}
     return out
+
+
+def chamfer_mm(a: Any, b: Any, n: int = CHAMFER_POINTS, seed: int = 0) -> float:
+    """Symmetric Chamfer distance (mm) between two trimesh surfaces in the same (metric) frame."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    def pts(m: Any, k: int, s: int) -> np.ndarray:
+        return np.asarray(trimesh.sample.sample_surface(m, k, seed=s)[0])
+
+    d_ab = cKDTree(pts(b, 10 * n, seed + 1)).query(pts(a, n, seed))[0].mean()
+    d_ba = cKDTree(pts(a, 10 * n, seed + 2)).query(pts(b, n, seed + 3))[0].mean()
+    return float(500.0 * (d_ab + d_ba))  # mean of the two directions, m -> mm
+
+
+def reconstruction_chamfer(scenes: Any, f: DemoFile, demo: str, step: int, mesh: Any,
+                           objects: list[str]) -> tuple[float, str] | None:
+    """(Chamfer mm, object) of a world-frame reconstruction ``mesh`` against the nearest of the simulator's
+    ``objects`` in demo ``demo``'s recorded state at ``step``; None where the scene cannot be rebuilt."""
+    from mindvla.supervision.reconstruct import ReconstructError, sim_mesh
+
+    states = f.data[demo].get("states") if demo in f.data else None
+    if states is None or not objects:
+        return None
+    best = None
+    for name in objects:
+        try:
+            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(states[min(step, len(states) - 1)]), name)
+        except ReconstructError:
+            continue
+        d = chamfer_mm(mesh, tm.trimesh().apply_transform(tm.to_world))
+        best = min(best, (d, name)) if best else (d, name)
+    return best
+
