@@ -328,6 +328,16 @@ def test_build_from_the_demonstration_alone_on_libero_goal(tmp_path: Path) -> No
     mm, against = a["oracle_chamfer_mm"][0]  # the fused bowl against the simulator's bowl mesh
     assert against == "akita_black_bowl_1" and 0 < mm < 40 and audit["summary"]["oracle_chamfer_targets"] == 1
     assert "Chamfer" in (tmp_path / "sup" / "audit.md").read_text()
+    from mindvla.formats.hdf5 import DemoFile
+    from mindvla.supervision.oracle import contact_phases
+    from mindvla.supervision.reconstruct import SceneModels
+
+    scenes = SceneModels()
+    with DemoFile(tmp_path / "demos" / f"{task}.hdf5") as f:  # the simulator's contacts, replayed from the states
+        touch = contact_phases(scenes, f, "demo_0", [["akita_black_bowl_1"]])
+        T = len(f.data["demo_0"]["actions"])
+    scenes.close()
+    assert touch is not None and len(touch) == T and touch[0] == -1 and 20 < (touch == 0).sum() < T
     from mindvla.supervision.build import choice_table
 
     md, res = choice_table(tmp_path / "demos")  # the target choice alone agrees with the full build's oracle

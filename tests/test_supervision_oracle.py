@@ -16,3 +16,15 @@ def test_chamfer_is_near_zero_for_the_same_surface_and_grows_with_the_error() ->
     assert abs(chamfer_mm(box, shifted) - chamfer_mm(shifted, box)) < 0.5  # symmetric
     solid = trimesh.creation.icosphere(radius=0.05)
     assert chamfer_mm(solid, trimesh.creation.icosphere(radius=0.04)) > 8.0  # 10 mm smaller all round
+
+
+def test_oracle_m_follows_the_last_contact_of_each_target() -> None:
+    import numpy as np
+
+    from mindvla.supervision.oracle import oracle_m
+
+    # the bowl (target 1) is moved aside first, then the drawer (0) is opened, then the bowl goes in
+    touch = np.array([-1, 1, 1, -1, 0, 0, -1, -1, 1, 1, -1], np.int16)
+    assert oracle_m(touch, 2).tolist() == [0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1]
+    assert oracle_m(np.array([-1, 0, -1], np.int16), 2).tolist() == [0, 0, 0]  # target 1 never touched
+    assert oracle_m(np.array([1, 1, 0, 0], np.int16), 2).tolist() == [0, 0, 0, 0]  # out of order: 1 never after 0

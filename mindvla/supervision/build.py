@@ -286,9 +286,14 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         crops, crop_masks, crop_ok = _target_crops(view, gk, a.m[steps], chosen)
         oracle = None if named else [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None, g)
                                      for c, g in zip(chosen, oracle_goal, strict=True)]
+        m_agree = None  # one target: m_t is 0 throughout in both, nothing to audit
+        if not named and len(set(entities)) > 1 and all(oracle_goal):
+            touch = oracle_mod.contact_phases(scenes, f, name, oracle_goal)
+            if touch is not None and len(touch) == view.T:
+                m_agree = int((oracle_mod.oracle_m(touch, len(oracle_goal)) == a.m).sum())
         demos_out[name] = {
             "m": a.m, "dyn": dyn, "summary": dict(a.summary(), chosen=[c.name if c else None for c in chosen],
-                                                  oracle_iou=oracle),
+                                                  oracle_iou=oracle, oracle_m_steps=m_agree),
             "geo_steps": steps.astype(np.int32), "scene_frames": view.rgb[gk],
             "scene_depth": None if view.depth is None else view.depth[gk], "crops": crops, "crop_masks": crop_masks,
             "crop_ok": crop_ok,
@@ -476,6 +481,10 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         audit["oracle_targets_ok"] = sum(x[0] >= oracle_mod.IOU_OK for x in checks)
         audit["oracle_targets"] = len(checks)
         audit["oracle_objects"] = res.get("oracle_objects") or []  # per target, what its IoU is measured against
+    agree = [(v["oracle_m_steps"], v["length"]) for v in demos_info.values()
+             if v.get("oracle_m_steps") is not None and v["phase_ok"]]
+    if agree:  # m_t against the simulator's contact phases, over the demos that supervise (phase check passed)
+        audit["oracle_m_steps"] = [sum(a for a, _ in agree), sum(n for _, n in agree)]
     chamfer = [res["meshes"].get(n, {}).get("oracle_chamfer") if n else None for n in res["instances"]]
     if any(c is not None for c in chamfer):  # per target: (mm, simulator object) of its reconstruction
         audit["oracle_chamfer_mm"] = [None if c is None else [round(c[0], 1), c[1]] for c in chamfer]
@@ -513,6 +522,9 @@ def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
                "candidates": candidates_label(writer.index["teachers"], writer.index.get("candidates", "recorded")),
                "oracle_targets": sum(a.get("oracle_targets", 0) for a in rows.values()),
                "oracle_targets_ok": sum(a.get("oracle_targets_ok", 0) for a in rows.values())}
+    steps = [a["oracle_m_steps"] for a in rows.values() if a.get("oracle_m_steps")]
+    if steps:
+        summary["oracle_m_steps"] = [sum(a for a, _ in steps), sum(n for _, n in steps)]
     chamfer = [c[0] for a in rows.values() for c in a.get("oracle_chamfer_mm") or [] if c is not None]
     if chamfer:
         summary["oracle_chamfer_median_mm"] = round(float(np.median(chamfer)), 1)
@@ -540,18 +552,24 @@ def audit_markdown(audit: dict[str, Any]) -> str:
         lines.append(f"- reconstruction error (symmetric Chamfer to the simulator's mesh of the oracle object, read "
                      f"only here): median {s['oracle_chamfer_median_mm']} mm over {s['oracle_chamfer_targets']} "
                      "reconstructed targets")
-    lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU | Chamfer (mm) | phase ok |",
-              "|---|---|---|---|---|---|---|---|"]
+    if s.get("oracle_m_steps"):
+        a, n = s["oracle_m_steps"]
+        lines.append(f"- m_t equal to the simulator's contact phases (tasks with several targets, demos that passed "
+                     f"the phase check): {a}/{n} steps ({100 * a / n:.1f}%); one-target tasks agree by construction")
+    lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU | Chamfer (mm) | m_t = contact "
+              "phases | phase ok |", "|---|---|---|---|---|---|---|---|---|"]
     for t, a in audit["tasks"].items():
         against = "; ".join("/".join(o) for o in a.get("oracle_objects", []))
         iou = (f"{a['oracle_iou_median']:.2f}, coverage {a['oracle_coverage_median']:.2f} "
                f"({a['oracle_targets_ok']}/{a['oracle_targets']}{' vs ' + against if against else ''})"
                ) if "oracle_iou_median" in a else "-"
         cd = ", ".join("-" if c is None else f"{c[0]:.1f}" for c in a.get("oracle_chamfer_mm") or []) or "-"
+        ms = a.get("oracle_m_steps")
+        mt = f"{100 * ms[0] / ms[1]:.1f}% of {ms[1]} steps" if ms else "-"
         lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "
                      f"| {', '.join(a.get('goal_objects') or []) or '-'} | "
                      f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | {iou} | {cd} | "
-                     f"{a.get('phase_ok', 0)}/{a.get('demos', 0)} |")
+                     f"{mt} | {a.get('phase_ok', 0)}/{a.get('demos', 0)} |")
     lines.append("")
     for t, a in audit["tasks"].items():
         lines += [f"## {t}", "", f"instruction: {a.get('language', '')}", ""]

@@ -14,6 +14,11 @@ nearest-neighbour distances from ``CHAMFER_POINTS`` points sampled on one surfac
 the other, which keeps the sampling's own gap under a millimetre at object sizes; mm) between the
 reconstructed mesh and the simulator's mesh of the oracle object, posed in the demo's state at the
 reconstruction's first frame. A wrong choice is measured against the right object too.
+
+``contact_phases`` / ``oracle_m``: the simulator's own answer to "which target is active": the demo's recorded
+states replayed in the rebuilt scene, each step's contacts between the gripper's bodies and each target's
+oracle object, and m_t from them as ``assign`` defines it (target k from the step after target k-1's last
+contact through its own last one). The audit reports the share of steps where the built m_t equals it.
 """
 
 from __future__ import annotations
@@ -121,4 +126,53 @@ def reconstruction_chamfer(scenes: Any, f: DemoFile, demo: str, step: int, mesh:
         d = chamfer_mm(mesh, tm.trimesh().apply_transform(tm.to_world))
         best = min(best, (d, name)) if best else (d, name)
     return best
+
+
+def contact_phases(scenes: Any, f: DemoFile, demo: str, objects: list[list[str]]) -> np.ndarray | None:
+    """[T] per recorded state: the index of the target whose oracle object (any of ``objects[j]``) a gripper
+    body touches (-1: none; the later target where both are touched); None where the scene cannot be rebuilt."""
+    import mujoco
+
+    from mindvla.supervision.reconstruct import ReconstructError, _set_state, instance_geoms
+
+    states = f.data[demo].get("states") if demo in f.data else None
+    if states is None:
+        return None
+    try:
+        env = scenes.env(f.path, f.env_args, f.bddl)
+    except ReconstructError:
+        return None
+    model, _ = _set_state(env, np.asarray(states[0]))
+    grip = {b for b in range(model.nbody)
+            if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith("gripper0")}
+    grip_geoms = {g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in grip}
+    owner = {}
+    for j, names in enumerate(objects):
+        for n in names:
+            for g in instance_geoms(env, n)[0]:
+                owner[g] = j
+    if not grip_geoms or not owner:
+        return None
+    touch = np.full(len(states), -1, np.int16)
+    for t in range(len(states)):
+        _, d = _set_state(env, np.asarray(states[t]))
+        for c in d.contact[:d.ncon]:
+            a, b = int(c.geom1), int(c.geom2)
+            j = owner.get(b, -1) if a in grip_geoms else owner.get(a, -1) if b in grip_geoms else -1
+            touch[t] = max(touch[t], j)
+    return touch
+
+
+def oracle_m(touch: np.ndarray, n: int) -> np.ndarray:
+    """m_t [T] from ``contact_phases``: target k from the step after target k-1's last contact through its own."""
+    m = np.zeros(len(touch), np.int16)
+    t0, last = 0, 0
+    for j in range(n):
+        hit = np.nonzero(touch == j)[0]
+        if not len(hit) or hit[-1] < t0:
+            continue
+        m[t0:hit[-1] + 1] = j
+        t0, last = hit[-1] + 1, j
+    m[t0:] = last
+    return m
 
