@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", help="libero-goal: comma-separated stages to run (demos, supervision, main, "
                    "validation, grid, occlusion, probe; default demos,supervision,main); the tables are rewritten "
                    "after any")
+    p.add_argument("--grid-variants", help="libero-goal, --only grid: only these of the grid's variants "
+                   "(comma-separated, in this order; e.g. A1,A3); a later invocation adds the rest to the same grid")
     p.add_argument("--demos-root", default=None, help="paper scale: folder with <suite>/*.hdf5 demos")
     for name, what in (("vggt", "VGGT checkpoint"), ("vae", "VAE (diffusers AutoencoderKL) directory"),
                        ("sam3", "SAM 3 directory (candidates)"), ("clip", "CLIP directory (ranking, text encoder)"),
@@ -80,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
     res = run_bench(args.scale, out, work=args.work, seed=args.seed, demos_root=args.demos_root,
                     overrides=args.overrides, seeds=seeds, only=args.only,
                     teachers={k: getattr(args, k) for k in ("vggt", "vae", "sam3", "clip", "qwen")},
-                    dry_run=args.dry_run, scale_set=args.scale_set)
+                    dry_run=args.dry_run, scale_set=args.scale_set,
+                    grid_variants=args.grid_variants.split(",") if args.grid_variants else None)
     if args.dry_run:
         return 0
     print(f"wrote {res['out']}/" + ("seeds.md" if args.scale == "quick" else "README.md"))

@@ -62,6 +62,17 @@ def test_stages_parse_in_run_order():
         libero.parse_stages("main,bogus")
 
 
+def test_grid_variants_must_be_the_scales_and_go_with_the_grid_stage(tmp_path):
+    scale = bench.SCALES["libero-goal"]
+    for wrong, stages, match in ((["A1", "A9"], ["grid"], "distinct names among A1,A2"),
+                                 (["A1", "A1"], ["grid"], "distinct"), (["A1"], ["main"], "applies to --only grid")):
+        with pytest.raises(UsageError, match=match):
+            libero.run_libero(scale, tmp_path / "out", tmp_path / "work", stages=stages, grid_variants=wrong)
+    assert not (tmp_path / "out").exists()  # refused before anything ran
+    with pytest.raises(UsageError, match="libero scales"):
+        bench.run_bench("quick", tmp_path / "q", grid_variants=["A1"])
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path):

@@ -720,7 +720,7 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
               demos_root: str | Path | None = None, overrides: list[str] | None = None,
               seeds: list[int] | None = None, only: str | None = None,
               teachers: dict[str, str | None] | None = None, dry_run: bool = False,
-              scale_set: list[str] | None = None) -> dict[str, Any]:
+              scale_set: list[str] | None = None, grid_variants: list[str] | None = None) -> dict[str, Any]:
     if scale_name not in SCALES:
         raise UsageError(f"unknown scale {scale_name!r}; valid: {', '.join(SCALES)}")
     scale = scale_with(SCALES[scale_name], scale_set or [])
@@ -731,9 +731,9 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
     if scale.runner == "libero":
         from mindvla.experiments.libero import parse_stages, run_libero
 
-        return run_libero(scale, out, work, seeds, parse_stages(only))
-    if only:
-        raise UsageError(f"--only applies to the libero scales, not --scale {scale_name}")
+        return run_libero(scale, out, work, seeds, parse_stages(only), grid_variants)
+    if only or grid_variants:
+        raise UsageError(f"--only and --grid-variants apply to the libero scales, not --scale {scale_name}")
     if scale.runner == "quick":
         return run_seeds(scale, out, work, seeds or [seed])
     return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed, teachers=teachers,

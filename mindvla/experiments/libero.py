@@ -3,6 +3,7 @@
     mindvla bench --scale libero-goal --out results/libero_goal                    # demos, supervision, seed 0
     mindvla bench --scale libero-goal --out results/libero_goal --only main --seeds 1,2
     mindvla bench --scale libero-goal --out results/libero_goal --only grid        # A1-A5, TC at seed 0
+    mindvla bench --scale libero-goal --out results/libero_goal --only grid --grid-variants A1,A3  # a share
     mindvla bench --scale libero-goal --out results/libero_goal --only occlusion,probe
 
 Stages (``--only``; each resumable, each meant as one uninterrupted invocation on two cores):
@@ -17,7 +18,8 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
 - ``validation``: A0, A6 (first seed) and blind replay on ``Scale.validation_rollouts`` fresh validation
   placements per task (disjoint from the demos and the official init states): where a scale's demo count and
   steps are chosen, never on the benchmark plan;
-- ``grid``: the other variants at the first seed, on the same plan;
+- ``grid``: the other variants at the first seed, on the same plan (``--grid-variants``: only those, in that
+  order; a later invocation adds the rest to the same grid);
 - ``occlusion``: A0 and A6 (first seed) on the same episodes with the occluder;
 - ``probe``: ``probe layerwise`` on A0, A5 and A6 (first seed).
 
@@ -316,9 +318,18 @@ def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
 
 
 def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = None,
-               stages: list[str] | None = None) -> dict[str, Any]:
-    """The stages asked for (default: demos, supervision, main at the scale's first seed), then the tables."""
+               stages: list[str] | None = None, grid_variants: list[str] | None = None) -> dict[str, Any]:
+    """The stages asked for (default: demos, supervision, main at the scale's first seed), then the tables.
+    ``grid_variants``: the grid stage runs only these of ``scale.grid_variants`` (a budget's share of one grid)."""
     stages = stages or list(DEFAULT_STAGES)
+    grid = list(scale.grid_variants)
+    if grid_variants is not None:
+        grid = [v.strip() for v in grid_variants if v.strip()]
+        if not grid or len(set(grid)) != len(grid) or any(v not in scale.grid_variants for v in grid):
+            raise UsageError(f"--grid-variants {','.join(grid_variants)}: want distinct names among "
+                             f"{','.join(scale.grid_variants) or '(this scale has no grid)'}")
+        if "grid" not in stages:
+            raise UsageError("--grid-variants applies to --only grid")
     lay = Layout(scale, work)
     out.mkdir(parents=True, exist_ok=True)
     clock = B.Stopwatch(work / "timings.json", out / "timings.json", keep=True)
@@ -338,8 +349,7 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
     if "validation" in stages:
         _validation(scale, lay, clock)
     if "grid" in stages:
-        clock.run("grid (first seed)", _train_eval, scale, lay, scale.seeds[0],
-                  list(scale.variants) + scale.grid_variants, out)
+        clock.run("grid (first seed)", _train_eval, scale, lay, scale.seeds[0], list(scale.variants) + grid, out)
     if "occlusion" in stages:
         _occlusion(scale, lay, clock)
     if "probe" in stages:
