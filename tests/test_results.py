@@ -78,7 +78,8 @@ def test_seeds_table_pools_discordant_pairs(tmp_path: Path) -> None:
     # seed 0: A6 alone succeeds twice; seed 1: A6 alone once, A0 alone once -> pooled 3 vs 1
     assert rows["A6"][1:4] == ["1.0000", "0.5000", "0.7500"]
     assert rows["A6"][4:6] == ["3", "1"] and float(rows["A6"][6]) == pytest.approx(mcnemar_exact(3, 1), rel=1e-3)
-    assert "| A6 | 4/4 (100%) | 2/4 (50%) | 75.0% | 3 vs 1, p = 0.625 |" in md
+    assert "| A6 | 4/4 (100%) | 2/4 (50%) | 75.0% | 3 vs 1, p = 0.625 | +25.0 ± 25.0 (+50.0, +0.0) |" in md
+    assert rows["A6"][7:9] == ["25.00", "25.00"]  # the seed as the unit: mean and s.e.m. of the differences
     assert "(reference)" in md.splitlines()[2]
 
 

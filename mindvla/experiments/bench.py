@@ -470,6 +470,8 @@ def seeds_table_from(shipped: list[dict[str, list[dict[str, Any]]]], names: list
                      policies: tuple[str, ...] = ("A0", "A6"), base: str = "A0") -> tuple[str, str]:
     """``seeds_table`` from one policy -> episode records dict per seed (``names``: the seeds' column names)."""
     csv_rows, md = [], []
+    base_rates = [sum(bool(r["success"]) for r in recs.get(base, [])) / max(len(recs.get(base, [])), 1)
+                  for recs in shipped]
     for key in policies:
         rates, cells = [], []
         b_sum = c_sum = 0
@@ -484,13 +486,24 @@ def seeds_table_from(shipped: list[dict[str, list[dict[str, Any]]]], names: list
                 c_sum += res["b_only"]
         mean = sum(rates) / len(rates)
         p = mcnemar_exact(b_sum, c_sum) if key != base else None
+        # the training seed as the unit: per-seed differences, their mean and standard error
+        diffs = [100 * (r - b) for r, b in zip(rates, base_rates, strict=True)]
+        d_mean = sum(diffs) / len(diffs)
+        d_sem = (sum((d - d_mean) ** 2 for d in diffs) / (len(diffs) - 1) / len(diffs)) ** 0.5 if len(diffs) > 1 \
+            else float("nan")
         csv_rows.append({"policy": key, **{f"seed_{i}": f"{r:.4f}" for i, r in enumerate(rates)},
                          "mean": f"{mean:.4f}", "pooled_only_policy": b_sum if key != base else "",
                          "pooled_only_base": c_sum if key != base else "",
-                         "pooled_p_mcnemar_exact": f"{p:.4g}" if p is not None else ""})
+                         "pooled_p_mcnemar_exact": f"{p:.4g}" if p is not None else "",
+                         "diff_mean_pp": f"{d_mean:.2f}" if key != base else "",
+                         "diff_sem_pp": f"{d_sem:.2f}" if key != base and len(diffs) > 1 else ""})
+        over = (f"{d_mean:+.1f} ± {d_sem:.1f}" if len(diffs) > 1 else f"{d_mean:+.1f} (one seed)") + \
+            f" ({', '.join(f'{d:+.1f}' for d in diffs)})"
         md.append([key, *cells, f"{100 * mean:.1f}%",
-                   f"{b_sum} vs {c_sum}, p = {p:.3g}" if p is not None else "(reference)"])
-    return render((csv_rows, md, ["policy", *names, "mean", f"pooled vs {base}: only policy vs only {base}, exact p"]))
+                   f"{b_sum} vs {c_sum}, p = {p:.3g}" if p is not None else "(reference)",
+                   over if key != base else "(reference)"])
+    return render((csv_rows, md, ["policy", *names, "mean", f"pooled vs {base}: only policy vs only {base}, exact p",
+                                  f"vs {base} per seed (points): mean ± s.e.m. over seeds (each seed)"]))
 
 
 # ---------------------------------------------------------------- the quick scale

@@ -630,8 +630,9 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
                 ("Table II, paired: the same chains against A0", "table2_paired.md"),
                 ("Table III: ablation (first seed)", "table3.md"),
                 ("Table IV: normal vs occluded (the same episodes with the occluder)", "table4.md"),
-                ("A0 vs A6 over training seeds (rates, mean, pooled exact McNemar on the summed discordant pairs)",
-                 "seeds.md"),
+                ("A0 vs A6 over training seeds (rates, mean, pooled exact McNemar on the summed discordant pairs, "
+                 "which counts episodes and so ignores how much a training seed moves a variant; the last column "
+                 "takes the seed as the unit)", "seeds.md"),
                 (f"Validation placements (not the benchmark: {scale.validation_rollouts} fresh placements per task, "
                  "disjoint from the demos and the official init states; where the scale is chosen)", "validation.md"),
                 ("Validation placements: paired tests (A6 vs A0, each against blind replay)", "validation_paired.md")]
