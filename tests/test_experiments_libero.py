@@ -62,6 +62,23 @@ def test_stages_parse_in_run_order():
         libero.parse_stages("main,bogus")
 
 
+def test_an_evaluation_beside_others_takes_its_share_of_the_cores(monkeypatch):
+    import os
+
+    import torch
+
+    seen = []
+    monkeypatch.setattr(libero, "evaluate", lambda *a, **k: seen.append(torch.get_num_threads()))
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    before = torch.get_num_threads()
+    try:
+        libero._eval_one("expert", "", "libero_goal", [], "out", 1, 64, 2)
+        libero._eval_one("expert", "", "libero_goal", [], "out", 1, 64, 8)
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [2, 1]
+
+
 def test_grid_variants_must_be_the_scales_and_go_with_the_grid_stage(tmp_path):
     scale = bench.SCALES["libero-goal"]
     for wrong, stages, match in ((["A1", "A9"], ["grid"], "distinct names among A1,A2"),

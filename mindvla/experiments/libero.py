@@ -148,8 +148,13 @@ def _grid(scale: B.Scale, lay: Layout, seed: int, variants: list[str]) -> None:
 
 
 def _eval_one(policy_kind: str, arg: str, suite: str, plan_: list[dict[str, Any]], out: str, workers: int,
-              image_size: int) -> str:
-    """One evaluation in its own process: a trained run (``run``), the expert or blind replay of ``arg``'s demos."""
+              image_size: int, parallel: int = 1) -> str:
+    """One evaluation in its own process: a trained run (``run``), the expert or blind replay of ``arg``'s demos.
+    ``parallel``: how many run beside it; the policy takes its share of the cores (as ``ablate.run_cell`` does:
+    two evaluations of two torch threads each on two cores spend their time waiting for each other)."""
+    import torch
+
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, parallel)))
     if policy_kind == "run":
         evaluate_cell(Path(arg), suite, plan_, workers=workers, image_size=image_size)
     elif policy_kind == "replay":
@@ -171,8 +176,8 @@ def _main(scale: B.Scale, lay: Layout, seed: int, clock: B.Stopwatch, out: Path)
     if seed != scale.seeds[0]:
         return
     p = plan(scale)
-    calls = [("expert", "", lay.suite, p, str(lay.baseline("expert")), 1, scale.image_size),
-             ("replay", str(lay.demos), lay.suite, p, str(lay.baseline("replay")), 1, scale.image_size)]
+    calls = [("expert", "", lay.suite, p, str(lay.baseline("expert")), 1, scale.image_size, 2),
+             ("replay", str(lay.demos), lay.suite, p, str(lay.baseline("replay")), 1, scale.image_size, 2)]
     clock.run("expert (ceiling) and blind replay (floor)", run_parallel, _eval_one, calls, ["expert", "replay"], 2)
     _chains(scale, lay, clock)
 
@@ -182,7 +187,7 @@ def _chains(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
         return
     runs = _trained_runs(scale, lay, list(scale.variants), "chains")
     cp = chain_plan(scale)
-    calls = [("run", str(r), "chains", cp, "", 1, scale.image_size) for r in runs]
+    calls = [("run", str(r), "chains", cp, "", 1, scale.image_size, min(scale.jobs, len(runs))) for r in runs]
     clock.run(f"chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls, list(scale.variants),
               min(scale.jobs, len(calls)))
 
@@ -291,20 +296,21 @@ def _validation(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     if not all((lay.run(seed, v) / "last").exists() for v in scale.variants):
         clock.run(f"train A0, A6 (seed {seed})", _train, scale, lay, seed, list(scale.variants))
     vp = validation_plan(scale)
-    calls = [("run", str(lay.run(seed, v)), lay.suite, vp, "", 1, scale.image_size) for v in scale.variants]
+    n = min(scale.jobs, len(scale.variants) + 1)
+    calls = [("run", str(lay.run(seed, v)), lay.suite, vp, "", 1, scale.image_size, n) for v in scale.variants]
     calls.append(("replay", str(lay.demos), lay.suite, vp, str(lay.baseline("replay", "validation")), 1,
-                  scale.image_size))
+                  scale.image_size, n))
     clock.run(f"validation ({scale.validation_rollouts} placements per task) A0, A6, replay", run_parallel,
-              _eval_one, calls, [*scale.variants, "replay"], min(scale.jobs, len(calls)))
+              _eval_one, calls, [*scale.variants, "replay"], n)
 
 
 def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     _trained_runs(scale, lay, list(scale.variants), "occlusion")
     seed = scale.seeds[0]
     p = plan(scale, occlusion=scale.occlusion)
-    calls = [("run", str(lay.run(seed, v)), lay.suite, p, "", 1, scale.image_size) for v in scale.variants]
-    clock.run(f"occlusion {scale.occlusion} A0, A6", run_parallel, _eval_one, calls, list(scale.variants),
-              min(scale.jobs, len(calls)))
+    n = min(scale.jobs, len(scale.variants))
+    calls = [("run", str(lay.run(seed, v)), lay.suite, p, "", 1, scale.image_size, n) for v in scale.variants]
+    clock.run(f"occlusion {scale.occlusion} A0, A6", run_parallel, _eval_one, calls, list(scale.variants), n)
 
 
 def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
