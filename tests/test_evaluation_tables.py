@@ -96,7 +96,7 @@ def test_occlusion_layout(tmp_path: Path) -> None:
     row = next(csv.DictReader(io.StringIO(csv_text)))
     assert float(row["normal"]) == 0.75 and float(row["occluded_0.5"]) == 0.25
     assert "Drop 0.5 (pts)" in md and "| 50.0 |" in md
-    assert summ[0]["suites"]["metaworld_mt10@occlusion=0.5"]["contact_failures"] == 1
+    assert summ[0]["suites"]["metaworld_mt10@occlusion=0.5"]["occluder_passes"] == 1
     assert a.exists() and b.exists()
 
 

@@ -14,13 +14,14 @@ from mindvla.experiments import bench, libero
 def test_occlusion_table_pairs_normal_and_occluded_episodes_of_the_same_plan_entries():
     normal = [{"task": "t", "episode": i, "success": i < 8} for i in range(10)]
     occluded = [{"task": "t", "episode": i, "success": i < 5 or i == 9, "occlusion": 0.25,
-                 "occluded_fraction": 0.2 + 0.01 * i} for i in range(10)]
+                 "occluded_fraction": 0.2 + 0.01 * i, "contact": i == 2} for i in range(10)]
     csv_text, md = libero.occlusion_table([("A6", normal, occluded[:9])])  # episode 9 unpaired: left out
     row = dict(zip(csv_text.splitlines()[0].split(","), csv_text.splitlines()[1].split(",")))
     assert (row["n"], row["normal_k"], row["occluded_k"], row["only_normal"], row["only_occluded"]) == \
         ("9", "8", "5", "3", "0")
     assert row["measured_occluded_fraction"] == "0.2400"
-    assert "| A6 | 9 | 8/9 (88.9%" in md and "0.25 (measured 0.240)" in md and "3 vs 0, p = 0.25" in md
+    assert "| A6 | 9 | 8/9 (88.9%" in md and "0.25 (measured 0.240)" in md and "3 vs 0, p = 0.25 | 1/9 |" in md
+    assert row["arm_through_occluder"] == "1"
 
 
 def test_probe_summary_pairs_the_aligned_layers_per_held_out_object(tmp_path):

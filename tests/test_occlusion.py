@@ -59,7 +59,7 @@ def test_generic_placement_hides_requested_fraction(fraction):
     r.close()
 
 
-def test_arm_contact_reported():
+def test_arm_through_the_visual_only_box_is_reported():
     model = mujoco.MjModel.from_xml_string(occ.inject_occluder(SCENE))
     data = mujoco.MjData(model)
     o = occ.Occluder.find(model)
@@ -68,10 +68,12 @@ def test_arm_contact_reported():
     mujoco.mj_forward(model, data)
     assert not occ.occluder_contact(model, data, o.geom_ids, arm)
     hit = False
+    arm_body = model.body("arm").id
     for _ in range(500):
         mujoco.mj_step(model, data)
         hit = hit or occ.occluder_contact(model, data, o.geom_ids, arm)
     assert hit
+    assert data.xpos[arm_body][2] < 0.3 - 0.02  # the box is seen, never felt: the sphere fell through it
     assert not occ.occluder_contact(model, data, o.geom_ids, np.array([model.geom("floor").id]))
 
 

@@ -2,7 +2,7 @@
 
     main process                                   worker process k (spawn)
     policy.act([obs_0 .. obs_{W-1}])  --action-->  env (built lazily, one per task, reused)
-                                      <--obs-----  step, success / cap / contact, video, rerun
+                                      <--obs-----  step, success / cap, video, rerun
     on "done": append one line to episodes.jsonl (flushed), give the slot the next entry
 
 ``episodes.jsonl`` holds one JSON line per finished episode. Running the same command again reads
@@ -245,9 +245,8 @@ class EpisodeRunner:
         occ = _occluded(obs) if occ is None else occ
         if occ is not None:
             self.occ.append(occ)
-        if _contact(info):
+        if _contact(info):  # the arm passed through the (visual-only) occluder: recorded, not an end
             self.contact = True
-            return "done", self._finish(False)
         if self.chained:
             if self.env.check_predicates(goal_of(self.entry["subtasks"][self.sub])):
                 self.sub_steps.append(self.t)

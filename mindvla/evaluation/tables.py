@@ -134,7 +134,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         contact = sum(bool(r.get("contact")) for r in rs)
         if _is_occluded(rs[0]):
             occ = [r["occluded_fraction"] for r in rs if r.get("occluded_fraction") is not None]
-            s["contact_failures"] = contact
+            s["occluder_passes"] = contact  # episodes in which the arm passed through the visual-only occluder
             s["mean_occluded_fraction"] = sum(occ) / len(occ) if occ else None
         suites[name] = s
     return {"suites": suites, "episodes": len(records),

@@ -542,15 +542,18 @@ def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, A
         p = mcnemar_exact(only_n, only_o) if n else float("nan")
         (nlo, nhi), (olo, ohi) = wilson(kn, n), wilson(ko, n)
         level = occluded[0].get("occlusion") if occluded else None
+        passes = sum(bool(b.get("contact")) for _, b in pairs)
         csv_rows.append({"policy": label, "n": n, "occlusion": level, "normal_k": kn, "normal_lo": f"{nlo:.4f}",
                          "normal_hi": f"{nhi:.4f}", "occluded_k": ko, "occluded_lo": f"{olo:.4f}",
                          "occluded_hi": f"{ohi:.4f}", "measured_occluded_fraction": "" if frac is None else
-                         f"{frac:.4f}", "only_normal": only_n, "only_occluded": only_o, "p_mcnemar_exact": f"{p:.4g}"})
+                         f"{frac:.4f}", "only_normal": only_n, "only_occluded": only_o, "p_mcnemar_exact": f"{p:.4g}",
+                         "arm_through_occluder": passes})
         md.append([label, str(n), _cell(kn, n, nlo, nhi), _cell(ko, n, olo, ohi), f"{100 * (kn - ko) / max(n, 1):.1f}",
                    f"{level} (measured {frac:.3f})" if frac is not None else str(level),
-                   f"{only_n} vs {only_o}, p = {p:.3g}"])
+                   f"{only_n} vs {only_o}, p = {p:.3g}", f"{passes}/{n}"])
     return render((csv_rows, md, ["policy", "n", "normal (Wilson 95%)", "occluded (Wilson 95%)", "drop (pts)",
-                                  "occluder: asked (measured fraction)", "only normal vs only occluded, exact p"]))
+                                  "occluder: asked (measured fraction)", "only normal vs only occluded, exact p",
+                                  "arm through the (visual-only) occluder"]))
 
 
 def _cell(k: int, n: int, lo: float, hi: float) -> str:

@@ -32,7 +32,7 @@ goal_predicates("libero_goal", t))`` and ``env.set_language(...)``.
 Occlusion variant (``occlusion=F``, tasks with one target, see ``occlusion_target``): a static box from
 ``mindvla.sims.occlusion`` is compiled into the model (robosuite XML processor) and placed at every
 reset so that F +- 0.05 of the target's agentview pixels are hidden (measured from the segmentation);
-obs carry ``occluded_fraction``, step infos ``occluder_contact`` (arm or gripper touches the box).
+obs carry ``occluded_fraction``, step infos ``occluder_contact`` (arm or gripper overlaps the visual-only box).
 
 ``env.cameras`` / ``env.depth_seg`` may be switched off after construction for fast stepping.
 

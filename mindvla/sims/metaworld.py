@@ -24,7 +24,7 @@ Suites: ``metaworld_mt10`` (the ten MT10 tasks) and ``metaworld`` (all 50 v3 tas
   see render.py). ``instance_names``: root body id -> body name ("obj", "drawer", "base" = the arm, ...).
 - ``occlusion=F`` adds a static box between the agentview camera and the instruction's target, placed at
   every reset so that F ± 0.05 of the target's agentview pixels are hidden (``occlusion.py``); obs carry
-  ``occluded_fraction`` and step infos ``occluder_contact`` (arm touches the box).
+  ``occluded_fraction`` and step infos ``occluder_contact`` (arm overlaps the visual-only box).
 - ``sim_state`` [39] (metaworld's own observation vector, goal included) is privileged: the expert reads it.
 """
 

@@ -9,14 +9,18 @@ Generic over any MuJoCo model (metaworld here, LIBERO/robosuite in libero.py)::
     result.fraction                            # measured hidden fraction of the target's pixels
     occluder_contact(model, data, occluder.geom_ids, arm_geom_ids)   # per step
 
-The occluder is a body without joints (welded to the world, so it never collides with the table or
-other static geoms), carrying one box geom. Placement, at each reset: the box faces the camera, sits
+The occluder is a body without joints carrying one box geom that is seen, never felt: it takes part in no
+collision (contype = conaffinity = 0), so the arm, the objects and a drawer opening move through it as if
+it were not there and the test measures what it is meant to, how a policy copes with a target it sees only
+in part (a colliding box on the camera-target ray stood in front of every drawer: the scripted expert failed
+3 of 3 occluded "open the middle drawer" episodes). Placement, at each reset: the box faces the camera, sits
 ``distance`` metres in front of the target on the camera-target ray, is sized to cover the whole target,
 and is slid sideways and up in the image plane (bisection, 30 degrees off the horizontal so that
 its edge crosses the pixel grid diagonally) until the hidden fraction of the target's pixels,
 measured from the segmentation, is within ``tol`` of the request. Hidden fraction = 1 - (target pixels
 visible with the box) / (target pixels visible without it). When it is not used it is parked far away.
-The box collides with dynamic bodies (the arm, free objects); ``occluder_contact`` reports arm contact.
+``occluder_contact`` reports whether an arm geom overlaps the box (MuJoCo's signed geom distance < 0): the
+arm passing through where a real occluder would stand, recorded per episode, never an end of it.
 """
 
 from __future__ import annotations
@@ -75,7 +79,7 @@ def occluder_xml(name: str = OCCLUDER_BODY) -> str:
     px, py, pz = PARKED
     return (f'<body name="{name}" pos="{px} {py} {pz}">'
             f'<geom name="{OCCLUDER_GEOM}" type="box" size="{hx} {hy} {hz}" rgba="{r} {g} {b} {a}" '
-            f'contype="7" conaffinity="7" group="1"/></body>')
+            f'contype="0" conaffinity="0" group="1"/></body>')
 
 
 def inject_occluder(xml: str, name: str = OCCLUDER_BODY) -> str:
@@ -90,7 +94,7 @@ def add_occluder_spec(spec: mujoco.MjSpec, name: str = OCCLUDER_BODY) -> None:
     """Add the occluder body to a ``mujoco.MjSpec`` (before ``spec.compile()``)."""
     body = spec.worldbody.add_body(name=name, pos=list(PARKED))
     body.add_geom(name=OCCLUDER_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(_INIT_HALF),
-                  rgba=list(OCCLUDER_RGBA), contype=7, conaffinity=7, group=1)
+                  rgba=list(OCCLUDER_RGBA), contype=0, conaffinity=0, group=1)
 
 
 def _look_quat(forward: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -204,10 +208,13 @@ def place_occluder(model: mujoco.MjModel, data: mujoco.MjData, occ: Occluder, ca
 
 def occluder_contact(model: mujoco.MjModel, data: mujoco.MjData, occluder_geoms: np.ndarray,
                      arm_geoms: np.ndarray) -> bool:
-    """Whether any active contact pairs an occluder geom with an arm geom."""
-    if data.ncon == 0:
-        return False
-    g1 = data.contact.geom1[: data.ncon]
-    g2 = data.contact.geom2[: data.ncon]
-    occ1, occ2 = np.isin(g1, occluder_geoms), np.isin(g2, occluder_geoms)
-    return bool(np.any((occ1 & np.isin(g2, arm_geoms)) | (occ2 & np.isin(g1, arm_geoms))))
+    """Whether any arm geom overlaps an occluder geom (signed distance < 0; the box collides with nothing, so
+    contacts never name it). Bounding spheres first: most steps no arm geom is near the box."""
+    fromto = np.zeros(6)
+    for o in occluder_geoms:
+        near = np.linalg.norm(data.geom_xpos[arm_geoms] - data.geom_xpos[o], axis=1) \
+            <= model.geom_rbound[arm_geoms] + model.geom_rbound[o]
+        for g in np.asarray(arm_geoms)[near]:
+            if mujoco.mj_geomDistance(model, data, int(o), int(g), 0.0, fromto) < 0:
+                return True
+    return False
