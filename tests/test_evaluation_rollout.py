@@ -55,6 +55,9 @@ def test_expert_through_policy_api_succeeds(reference: Path) -> None:
     assert [r["key"] for r in recs] == [P.entry_key(e) for e in _plan()]  # plan order
     assert {r["plan_hash"] for r in recs} == {P.plan_hash(_plan())}
     assert {r["git_sha"] for r in recs} == {git_sha()}  # the evaluating code
+    import torch
+
+    assert {r["torch_threads"] for r in recs} == {torch.get_num_threads()}  # what a policy's numerics depend on
 
 
 class _Counting(ExpertPolicy):

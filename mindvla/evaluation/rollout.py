@@ -113,6 +113,15 @@ def _merge_in_plan_order(out_dir: Path, entries: list[dict[str, Any]]) -> list[d
 # ---------------------------------------------------------------- worker side
 
 
+def _torch_threads() -> int | None:
+    """torch's intra-op thread count in this (the policy's) process; None without torch."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    return int(torch.get_num_threads())
+
+
 def _contact(info: dict[str, Any]) -> bool:
     for k in ("occluder_contact", "contact"):
         if k in info:
@@ -545,6 +554,9 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                  render: dict[str, Any] | None = None, skip_unread_frames: bool = True) -> None:
     n_slots = max(1, min(workers, len(todo)))
     code = git_sha()  # the evaluating code, in every record: a resumed evaluation may span two versions
+    # and the policy's torch threads: another count sums in another order, so a diffusion policy samples other
+    # actions (LIBERO-Goal, 1 vs 2 threads: 0 of 37 episodes kept their actions, 5 changed outcome)
+    threads = _torch_threads()
     needs_images = getattr(policy, "needs_images", True) or bool(video_keys) or rrd
     kwargs = {"suite": suite, "image_size": image_size, "cameras": needs_images,
               "needs_expert": getattr(policy, "needs_expert", False), "out_dir": str(out_dir),
@@ -609,7 +621,7 @@ def _run_entries(policy: Any, suite: str, todo: list[dict[str, Any]], part: Path
                     kind, payload, _ = pool[i].recv()
                     if kind == "done":
                         rec = {**payload, **extra, "checkpoint_hash": ckpt, "plan_hash": plan_hash,
-                               "git_sha": code}
+                               "git_sha": code, "torch_threads": threads}
                         log.write(json.dumps(rec, sort_keys=True) + "\n")
                         log.flush()
                         os.fsync(log.fileno())
