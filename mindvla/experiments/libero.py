@@ -20,7 +20,8 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
   steps are chosen, never on the benchmark plan;
 - ``grid``: the other variants at the first seed, on the same plan (``--grid-variants``: only those, in that
   order; a later invocation adds the rest to the same grid);
-- ``occlusion``: A0 and A6 (first seed) on the same episodes with the occluder;
+- ``occlusion``: A0 and A6 (first seed) on the same episodes with the occluder (``sims.occlusion``: seen, never
+  felt);
 - ``probe``: ``probe layerwise`` on A0, A5 and A6 (first seed).
 
 Every stage ends by re-tabulating ``<out>`` from the episodes shipped there (``libero_tables``).
@@ -638,7 +639,8 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
                  "table2.md"),
                 ("Table II, paired: the same chains against A0", "table2_paired.md"),
                 ("Table III: ablation (first seed)", "table3.md"),
-                ("Table IV: normal vs occluded (the same episodes with the occluder)", "table4.md"),
+                ("Table IV: normal vs occluded (the same episodes with a visual-only occluder hiding the asked "
+                 "share of the target's agentview pixels; the arm passes through it)", "table4.md"),
                 ("A0 vs A6 over training seeds (rates, mean, pooled exact McNemar on the summed discordant pairs, "
                  "which counts episodes and so ignores how much a training seed moves a variant; the last column "
                  "takes the seed as the unit)", "seeds.md"),
