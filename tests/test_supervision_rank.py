@@ -216,3 +216,6 @@ def test_the_oracle_audits_each_target_against_the_object_its_phrase_names():
     goal = ["akita_black_bowl_1"]  # LIBERO's goal "(In akita_black_bowl_1 wooden_cabinet_1_top_region)"
     assert target_objects(["top drawer", "bowl"], env, goal) == [["wooden_cabinet_1"], ["akita_black_bowl_1"]]
     assert target_objects(["the thing"], env, goal) == [goal]  # a phrase naming nothing: the goal objects
+    pots = {"instance_names": {1: "moka_pot_1", 2: "moka_pot_2", 3: "flat_stove_1"}}  # "put both moka pots ..."
+    assert target_objects(["moka pot", "moka pot"], pots, ["moka_pot_1", "moka_pot_2", "flat_stove_1"]) == \
+        [["moka_pot_1", "moka_pot_2"]] * 2  # either pot is right for either target

@@ -37,7 +37,9 @@ CHAMFER_POINTS = 2000
 
 
 def target_objects(phrases: list[str], env_args: dict, goal: list[str] | None) -> list[list[str]]:
-    """Per target phrase, the simulator objects its choice is audited against (see the module docstring)."""
+    """Per target phrase, the simulator objects its choice is audited against (see the module docstring): every
+    object the phrase names equally well ("moka pot": moka_pot_1 and moka_pot_2, either is right; two targets
+    never share a candidate, and two disjoint masks cannot both reach IoU 0.5 with one object)."""
     scene = [n for n in instance_names_from_env_args(env_args).values() if is_object_name(n)]
     out = []
     for phrase in phrases:
@@ -45,7 +47,7 @@ def target_objects(phrases: list[str], env_args: dict, goal: list[str] | None) -
         for pool in (goal or [], scene):
             sims = [lexical_similarity(phrase, n) for n in pool]
             if sims and max(sims) > 0:
-                pick = [pool[int(np.argmax(sims))]]
+                pick = [n for n, v in zip(pool, sims, strict=True) if v >= max(sims) - 1e-9]
                 break
         out.append(pick or list(goal or []))
     return out
