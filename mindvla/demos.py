@@ -30,7 +30,8 @@ HDF5 content: ``data/demo_i/{actions, states, rewards (1 at success), dones, obs
 eye_in_hand_rgb, ee_states, gripper_states, joint_states}}``; with ``with_depth_seg`` also
 ``obs/agentview_depth``, ``obs/agentview_seg`` and ``object_poses/<name>``; demo attrs (provenance)
 ``init_stream`` ("demo"), ``init_stream_seed``, ``init_index``, ``init_fingerprint`` (the first simulator
-state, ``SimEnv.fingerprint``), ``seed`` (and ``occluded_fraction``); data attrs ``problem_info``
+state, ``SimEnv.fingerprint``), ``seed``, ``scene_layout`` (the world bodies' poses the reset chose, which the
+flat states do not hold: ``mindvla.sims.replay``) (and ``occluded_fraction``); data attrs ``problem_info``
 (language), ``env_args`` (JSON: suite, task, image_size, cameras, ``render`` = the env's render settings,
 instance names, camera_K / camera_T_world, occlusion), ``bddl_file_content``
 (LIBERO), ``mindvla_attempts`` / ``mindvla_successes`` / ``mindvla_seed`` / ``mindvla_seconds`` (the
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass, field
@@ -55,6 +57,7 @@ from mindvla.formats.hdf5 import Demo, DemoFile, DemoFileError, DemoWriter
 from mindvla.runs import atomic_write_text, spawn_pool
 from mindvla.sims import make_env, make_expert, resolve_task, resolve_tasks
 from mindvla.sims.lod import default_meshes, parse_meshes, with_legacy_render
+from mindvla.sims.replay import env_model, root_body_poses
 from mindvla.sims.suites import get_suite
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "gripper_states", "joint_states")
@@ -136,12 +139,14 @@ def run_episode(env: Any, expert: Any, index: int, seed: int, record: bool, max_
     obs = env.reset_fresh(index, stream_seed=stream_seed, seed=seed)
     first = {k: obs[k] for k in ("camera_K", "camera_T_world") if k in obs}
     fingerprint = env.fingerprint()  # the fresh placement: what the held-out check compares
+    model = env_model(env)  # what the reset moved that no state holds (LIBERO's fixtures): the world bodies' poses
+    layout = root_body_poses(model) if model is not None else {}
     prelude_steps = 0
     if prelude is not None:
         reached, obs, prelude_steps = run_prelude(env, prelude, obs, seed)
         if not reached:
             return False, 0, None, {"contact": False, "occluded_fraction": None, "first_obs": first,
-                                    "fingerprint": fingerprint, "prelude_steps": prelude_steps}
+                                    "fingerprint": fingerprint, "prelude_steps": prelude_steps, "layout": layout}
     expert.reset(obs, seed=seed)
     cap = min(max_steps or env.max_steps, env.max_steps)
     frames: dict[str, list] = {}
@@ -168,7 +173,7 @@ def run_episode(env: Any, expert: Any, index: int, seed: int, record: bool, max_
         if success or getattr(expert, "failed", False):  # an expert may give up early (LIBERO)
             break
     ep_info = {"contact": contact, "occluded_fraction": obs.get("occluded_fraction"), "first_obs": first,
-               "fingerprint": fingerprint, "prelude_steps": prelude_steps}
+               "fingerprint": fingerprint, "prelude_steps": prelude_steps, "layout": layout}
     if not record:
         return success, len(actions), None, ep_info
     arrays = {"actions": np.stack(actions), "obs": {k: np.stack(v) for k, v in frames.items()},
@@ -319,6 +324,8 @@ def record_task(suite: str, task: str, per_task: int, out_dir: str | Path | None
                                         bddl=_bddl(env))
                 demo_attrs: dict[str, Any] = {"init_stream": "demo", "init_stream_seed": seed, "init_index": attempt,
                                               "init_fingerprint": info["fingerprint"], "seed": ep_seed}
+                if info["layout"]:
+                    demo_attrs["scene_layout"] = json.dumps(info["layout"])
                 if info["occluded_fraction"] is not None:
                     demo_attrs["occluded_fraction"] = float(info["occluded_fraction"])
                 if prelude is not None:

@@ -5,6 +5,7 @@
     mindvla demos --suite metaworld_mt10 --tasks all --per-task 10 --out results/mt10 --table-only
     mindvla demos export-lerobot demos/libero_goal --out lerobot/libero_goal     # LeRobot v3 dataset
     mindvla demos import-lerobot /data/lerobot/libero --out demos/lerobot_libero # one HDF5 per task string
+    mindvla demos add-depth /data/libero/libero_goal --out demos/libero_goal_rgbd  # depth from the states
 """
 
 from __future__ import annotations
@@ -15,13 +16,15 @@ import sys
 
 from mindvla.errors import UsageError
 
-ACTIONS = ("import-lerobot", "export-lerobot")
+ACTIONS = ("import-lerobot", "export-lerobot", "add-depth")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("action", nargs="*", metavar="import-lerobot|export-lerobot DIR",
-                   help="convert: 'import-lerobot DATASET' (LeRobot v3 -> <out>/<task>.hdf5) or "
-                        "'export-lerobot DEMO_DIR' (-> a LeRobot v3 dataset in <out>); omit to record demos")
+    p.add_argument("action", nargs="*", metavar="import-lerobot|export-lerobot|add-depth DIR",
+                   help="convert: 'import-lerobot DATASET' (LeRobot v3 -> <out>/<task>.hdf5), "
+                        "'export-lerobot DEMO_DIR' (-> a LeRobot v3 dataset in <out>) or 'add-depth DEMO_DIR' "
+                        "(depth, robot mask and camera matrices rendered from each demo's recorded states, e.g. "
+                        "for the official LIBERO files; -> <out>/<file>); omit to record demos")
     p.add_argument("--suite", help="metaworld_mt10, metaworld, libero_spatial, libero_object, "
                    "libero_goal, libero_10 or libero_90 (import: the suite name recorded in the files)")
     p.add_argument("--tasks", default="all", help="'all', indices (0,3) or task names (comma separated)")
@@ -46,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the suite's)")
     p.add_argument("--table-only", "--no-cameras", dest="table_only", action="store_true",
                    help="render nothing, write no HDF5: N attempts per task, expert table only")
+    p.add_argument("--wrist", action="store_true", help="add-depth: also the wrist camera's depth, robot mask and "
+                   "per-frame pose (reconstruction fuses it with the agentview's)")
     lr = p.add_argument_group("LeRobot conversion")
     lr.add_argument("--images", choices=["libero", "upright"], help="stored image orientation (default: "
                     "export 'libero' for LIBERO suites, else 'upright'; import: the dataset's own record, else "
@@ -76,10 +81,20 @@ def _command(args: argparse.Namespace) -> str:
 def _convert(args: argparse.Namespace) -> int:
     if args.action[0] not in ACTIONS or len(args.action) != 2:
         raise UsageError(f"unknown demos action {' '.join(args.action)!r}; valid: import-lerobot DATASET, "
-                         f"export-lerobot DEMO_DIR")
+                         f"export-lerobot DEMO_DIR, add-depth DEMO_DIR")
+    what, src = args.action
+    if what == "add-depth":
+        from mindvla.sims.rgbd import add_depth
+
+        rows = add_depth(src, args.out, meshes=args.meshes, workers=args.workers, wrist=args.wrist)
+        for r in rows:
+            c = r.get("rgb_check") or {}
+            diff = "" if c.get("mean_abs_diff") is None else (
+                f", RGB re-rendered vs recorded: mean |diff| {c['mean_abs_diff']:.1f}/255 on {c['frames']} frames")
+            print(f"{'kept' if r.get('skipped') else 'wrote'} {r['file']}{diff}")
+        return 0
     from mindvla.formats import lerobot
 
-    what, src = args.action
     if what == "export-lerobot":
         out = lerobot.export_lerobot(src, args.out, images=args.images, fps=args.fps)
         info = lerobot.read_info(out)

@@ -249,3 +249,48 @@ def test_a_continuation_demo_starts_where_its_prelude_left_the_scene(tmp_path):
         assert np.allclose(env.fingerprint(), attrs["init_fingerprint"])  # the fresh placement, for the check
     finally:
         env.close()
+
+
+def test_a_demo_replays_from_its_states_and_its_scene_layout(recorded):
+    """A reset moves the drawer's box by the model, not a joint: the flat states alone put it where the rebuilt
+    env's last reset did; with the demo's ``scene_layout`` the replay renders the recorded depth."""
+    import json
+
+    from mindvla.sims import make_env
+    from mindvla.sims.replay import layout_source, load_state, recorded_layout
+
+    out, _ = recorded
+    with DemoFile(task_path(out, TASK)) as f:
+        demos = list(f)
+    layouts = [json.loads(d.attrs["scene_layout"]) for d in demos]
+    assert not np.allclose(layouts[0]["drawer"], layouts[1]["drawer"])
+    d, k = demos[1], 5
+    env = make_env("metaworld_mt10", TASK, image_size=48, cameras=False, depth_seg=True)
+    env.reset_fresh(int(demos[0].attrs["init_index"]))  # the scene laid out as the other demo's
+    load_state(env, d.states[k])
+    without = np.abs(env.observe()["agentview_depth"] - d.obs["agentview_depth"][k]).max()
+    load_state(env, d.states[k], recorded_layout(d.attrs, env))
+    assert np.abs(env.observe()["agentview_depth"] - d.obs["agentview_depth"][k]).max() < 1e-4 < without
+    older = {a: v for a, v in d.attrs.items() if a != "scene_layout"}  # recorded before the attribute existed
+    assert layout_source(older) == "fresh placement"
+    redrawn = recorded_layout(older, env)
+    assert all(np.allclose(redrawn[n], p) for n, p in layouts[1].items())
+    env.close()
+
+
+def test_add_depth_on_a_recorded_file_renders_what_was_recorded(recorded, tmp_path):
+    """``mindvla demos add-depth`` on a file this tool recorded: same depth and masks, the file's own attributes
+    kept, its scene layout used."""
+    from mindvla.sims.rgbd import add_depth
+
+    out, _ = recorded
+    rows = add_depth(out, tmp_path / "rgbd", progress=False, wrist=True)
+    assert rows[0]["rgb_check"]["mean_abs_diff"] < 0.01 and rows[0]["rgb_check"]["layout"] == {"scene_layout": 2}
+    with DemoFile(task_path(out, TASK)) as a, DemoFile(tmp_path / "rgbd" / f"{TASK}.hdf5") as b:
+        assert b.attrs["mindvla_attempts"] == a.attrs["mindvla_attempts"]
+        for name in a.demo_names():
+            x, y = a.read(name), b.read(name)
+            assert np.abs(x.obs["agentview_depth"] - y.obs["agentview_depth"]).max() < 1e-4
+            assert np.array_equal(x.obs["agentview_seg"], y.obs["agentview_seg"])
+            assert y.obs["eye_in_hand_depth"].shape == x.obs["agentview_depth"].shape
+            assert y.attrs["init_index"] == x.attrs["init_index"]

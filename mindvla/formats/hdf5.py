@@ -170,6 +170,10 @@ class DemoFile:
             raise DemoFileError(f"{self.path}: data/{name} has no '{key}'")
         return g[key]
 
+    def demo_attrs(self, name: str) -> dict[str, Any]:
+        """``data/<name>`` attributes, decoded."""
+        return {k: _decode(v) for k, v in self.data[name].attrs.items()}
+
     def keys(self, name: str, group: str = "obs") -> list[str]:
         g = self.data[name]
         return list(g[group].keys()) if group in g else []
@@ -242,7 +246,7 @@ class DemoWriter:
         if bddl is not None:
             data.attrs["bddl_file_content"] = bddl
         for k, v in (attrs or {}).items():
-            data.attrs[k] = v if isinstance(v, str | int | float) else json.dumps(v)
+            data.attrs[k] = v if isinstance(v, str | int | float | np.generic) else json.dumps(v)
         self.data = data
         self.count = 0
         self.total = 0
@@ -263,7 +267,8 @@ class DemoWriter:
         T = len(demo)
         g.attrs["num_samples"] = T
         for k, v in demo.attrs.items():
-            g.attrs[k] = v if isinstance(v, str | int | float | np.ndarray) else json.dumps(v)
+            if k != "num_samples":  # a copied demo's own count (numpy scalars are kept as they are)
+                g.attrs[k] = v if isinstance(v, str | int | float | np.ndarray | np.generic) else json.dumps(v)
         g.create_dataset("actions", data=np.asarray(demo.actions, np.float64))
         g.create_dataset("states", data=np.asarray(demo.states if demo.states is not None else np.zeros((T, 0))))
         rewards = demo.rewards if demo.rewards is not None else np.zeros(T)

@@ -423,6 +423,17 @@ class LiberoEnv(SimEnv):
             raise SimError("robot_mask needs LiberoEnv(..., depth_seg=True) or cameras=True")
         return np.isin(self._renderer.geom_ids(self.sim.data._data, camera), self._robot_geoms)
 
+    def wrist_rgbd(self) -> dict[str, np.ndarray]:
+        """The wrist camera's depth (m), the robot's own body in it, its intrinsics and its pose (world -> camera,
+        OpenCV) from the arm's kinematics: what a wrist-mounted RGB-D camera and its calibration give."""
+        if self._renderer is None:
+            raise SimError("wrist_rgbd needs LiberoEnv(..., depth_seg=True) or cameras=True")
+        data, cam = self.sim.data._data, CAMERAS[1]
+        depth, geoms = self._renderer.depth_and_geom_ids(data, cam)
+        return {"eye_in_hand_depth": depth,
+                "eye_in_hand_robot_mask": np.isin(geoms, self._robot_geoms).astype(np.uint8),
+                "eye_in_hand_K": self._renderer.K(cam), "eye_in_hand_T_world": self._renderer.T_world(data, cam)}
+
     def segmentation(self, camera: str = "agentview") -> np.ndarray:
         """[H, W] int32 instance ids (see ``instance_names``) of ``camera``, upright."""
         if self._renderer is None:

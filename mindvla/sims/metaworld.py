@@ -324,6 +324,17 @@ class MetaworldEnv(SimEnv):
         """The observation of the current state (``reset`` and ``step`` return it too)."""
         return self._observe()
 
+    def wrist_rgbd(self) -> dict[str, np.ndarray]:
+        """The wrist camera's depth (m), the arm's own body in it, its intrinsics and pose (world -> camera)."""
+        r = self._renderer
+        if r is None:
+            raise SimError("wrist_rgbd needs MetaworldEnv(..., depth_seg=True) or cameras=True")
+        depth, geoms = r.depth_and_geom_ids(self.data, EYE_IN_HAND_CAMERA)
+        return {"eye_in_hand_depth": depth,
+                "eye_in_hand_robot_mask": (r.instances(geoms) == self._robot_root).astype(np.uint8),
+                "eye_in_hand_K": r.K(EYE_IN_HAND_CAMERA),
+                "eye_in_hand_T_world": r.T_world(self.data, EYE_IN_HAND_CAMERA)}
+
     def _observe(self) -> dict[str, Any]:
         s = self.sim_state
         ee = s[:3].astype(np.float32)
