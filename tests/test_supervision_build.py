@@ -325,8 +325,9 @@ def test_build_from_the_demonstration_alone_on_libero_goal(tmp_path: Path) -> No
     assert a["goal_match"] is None  # unnamed candidates are not compared by name
     assert a["oracle_targets"] == 1 and a["oracle_targets_ok"] == 1 and a["oracle_iou_median"] >= 0.5
     assert "no simulator labels" in audit["summary"]["candidates"]
-    mm, against = a["oracle_chamfer_mm"][0]  # the fused bowl against the simulator's bowl mesh
+    mm, against, acc, comp = a["oracle_chamfer_mm"][0]  # the fused bowl against the simulator's bowl mesh
     assert against == "akita_black_bowl_1" and 0 < mm < 40 and audit["summary"]["oracle_chamfer_targets"] == 1
+    assert mm == pytest.approx((acc + comp) / 2, abs=0.1) and audit["summary"]["oracle_accuracy_median_mm"] == acc
     assert "Chamfer" in (tmp_path / "sup" / "audit.md").read_text()
     from mindvla.formats.hdf5 import DemoFile
     from mindvla.supervision.oracle import contact_phases

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import trimesh
 
-from mindvla.supervision.oracle import chamfer_mm
+from mindvla.supervision.oracle import chamfer_mm, chamfer_parts_mm
 
 
 def test_chamfer_is_near_zero_for_the_same_surface_and_grows_with_the_error() -> None:
@@ -16,6 +16,16 @@ def test_chamfer_is_near_zero_for_the_same_surface_and_grows_with_the_error() ->
     assert abs(chamfer_mm(box, shifted) - chamfer_mm(shifted, box)) < 0.5  # symmetric
     solid = trimesh.creation.icosphere(radius=0.05)
     assert chamfer_mm(solid, trimesh.creation.icosphere(radius=0.04)) > 8.0  # 10 mm smaller all round
+
+
+def test_accuracy_and_completeness_split_a_partial_reconstruction() -> None:
+    """A reconstruction of one face only lies on the surface (accurate) but covers little of it (incomplete)."""
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    face = trimesh.Trimesh(vertices=[[-0.05, -0.05, 0.05], [0.05, -0.05, 0.05], [0.05, 0.05, 0.05],
+                                     [-0.05, 0.05, 0.05]], faces=[[0, 1, 2], [0, 2, 3]])
+    acc, comp = chamfer_parts_mm(face, box)
+    assert acc < 1.0 and comp > 20.0
+    assert chamfer_mm(face, box) == (acc + comp) / 2
 
 
 def test_oracle_m_follows_the_last_contact_of_each_target() -> None:

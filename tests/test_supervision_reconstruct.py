@@ -10,7 +10,14 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from mindvla.supervision.candidates import Candidate, DemoView
-from mindvla.supervision.reconstruct import NEAR_M, ReconstructError, TargetMesh, fusion_frames, rgbd_fusion
+from mindvla.supervision.reconstruct import (
+    NEAR_M,
+    STILL_M,
+    ReconstructError,
+    TargetMesh,
+    fusion_frames,
+    rgbd_fusion,
+)
 
 H = W = 64
 K = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])  # 100 px per metre at 1 m
@@ -37,6 +44,19 @@ def test_fusion_uses_only_frames_before_the_gripper_comes_near():
     ee[3:] = [0.0, 0.0, 1.0 - NEAR_M / 2]  # within reach of the target from step 3 on
     view, cand = _view(F, ee=ee)
     assert fusion_frames(view, cand) == [0, 1, 2]
+
+
+def test_a_frame_where_the_track_sits_on_another_object_is_left_out():
+    """Before contact the target stands still: a key frame whose candidate is elsewhere (the track switched to
+    another object) does not join the cloud; the anchor is the last frame before contact."""
+    F = 6
+    ee = np.tile([0.0, 0.0, 0.0], (F, 1))
+    ee[4:] = [0.0, 0.0, 1.0 - NEAR_M / 2]
+    view, cand = _view(F, ee=ee)
+    cand.position[0] = [0.2, 0.0, 1.0]  # frame 0: the track on a neighbour 20 cm away
+    assert fusion_frames(view, cand) == [1, 2, 3]
+    cand.position[3] = [0.0, 0.0, 1.0 + STILL_M / 2]  # within the tolerance
+    assert fusion_frames(view, cand) == [1, 2, 3]
 
 
 def test_fused_cloud_has_the_metric_size_and_colour_of_the_target():
@@ -66,3 +86,39 @@ def test_geometry_hash_ignores_pose_and_sees_shape():
     a = TargetMesh(v, f, colors, "sim-mesh").geometry_hash()
     assert a == TargetMesh(moved, f, colors, "sim-mesh").geometry_hash()
     assert a != TargetMesh(v * [1, 2, 1], f, colors, "sim-mesh").geometry_hash()
+
+
+def _down(height: float) -> np.ndarray:
+    """world -> camera (OpenCV) of a camera at (0, 0, height) looking straight down."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.0, 0.0, height]
+    return T
+
+
+def test_wrist_points_near_the_cloud_and_above_the_table_join_it():
+    """A 10 cm box on a table seen from above by the agentview (1 m) and the wrist (0.6 m): the wrist's view of the
+    box's rim beyond the agentview mask joins, a box 20 cm away and the table do not."""
+    F, H2 = 4, 64
+    Ka = np.array([[64.0, 0, 32], [0, 64.0, 32], [0, 0, 1]])  # 1 px = 1.56 cm at 1 m
+    da = np.ones((F, H2, H2), np.float32)
+    masks = np.zeros((F, H2, H2), bool)
+    masks[:, 30:35, 30:35] = True  # the box's top, 0.9 m from the agentview
+    da[masks] = 0.9
+    dw = np.full((F, H2, H2), 0.6, np.float32)
+    dw[:, 26:39, 26:39] = 0.5  # the same top, wider: the wrist sees 1-2 cm more of it
+    dw[:, 26:39, 55:64] = 0.5  # another box 20 cm away
+    ee = np.tile([0.0, 0.0, 0.4], (F, 1))  # 30 cm above the box: near enough to look, not in contact
+    view = DemoView(path=Path("demo.hdf5"), name="demo_0", T=F, frames=np.arange(F),
+                    rgb=np.zeros((F, H2, H2, 3), np.uint8), depth=da, seg=None, ee=ee, closed=np.zeros(F, bool),
+                    poses={}, K=Ka, T_world=_down(1.0), instance_names={}, wrist_depth=dw,
+                    wrist_robot=np.zeros((F, H2, H2), bool), wrist_rgb=None, wrist_K=Ka,
+                    wrist_T_world=np.stack([_down(0.6)] * F))
+    cand = Candidate(instance=1, name="box", masks=masks, seg_score=1.0, source="recorded",
+                     position=np.tile([0.0, 0.0, 0.1], (F, 1)), valid=np.ones(F, bool), world=True)
+    alone = rgbd_fusion(view, cand, wrist=False)
+    both = rgbd_fusion(view, cand)
+    assert alone.method == "rgbd-fusion" and both.method == "rgbd-fusion+wrist"
+    grown = np.ptp(both.points[:, :2], 0) - np.ptp(alone.points[:, :2], 0)
+    assert (grown > 0.01).all() and (np.ptp(both.points[:, :2], 0) < 0.12).all()  # the far box stayed out
+    assert np.abs(both.points[:, 2] - 0.1).max() < 0.01  # no table point

@@ -50,6 +50,7 @@ from mindvla.supervision.rank import rank
 from mindvla.supervision.reconstruct import (
     METHODS,
     SceneModels,
+    demo_layout,
     fusion_frames,
     match_scene_instance,
     rgbd_fusion,
@@ -242,7 +243,8 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         if reconstruct == "sim-mesh":
             label = cand.name if cand.source == "recorded" else match_scene_instance(
                 scenes, f.path, f.env_args, f.bddl, phrases[j])
-            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(f.require(src, "states")[0]), label)
+            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(f.require(src, "states")[0]), label,
+                          demo_layout(scenes, f, src))
         else:
             tm = rgbd_fusion(pd["view"], cand)
         mesh = tm.trimesh()
@@ -486,8 +488,9 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
     if agree:  # m_t against the simulator's contact phases, over the demos that supervise (phase check passed)
         audit["oracle_m_steps"] = [sum(a for a, _ in agree), sum(n for _, n in agree)]
     chamfer = [res["meshes"].get(n, {}).get("oracle_chamfer") if n else None for n in res["instances"]]
-    if any(c is not None for c in chamfer):  # per target: (mm, simulator object) of its reconstruction
-        audit["oracle_chamfer_mm"] = [None if c is None else [round(c[0], 1), c[1]] for c in chamfer]
+    if any(c is not None for c in chamfer):  # per target: [mm, simulator object, accuracy, completeness]
+        audit["oracle_chamfer_mm"] = [None if c is None else [round(c[0], 1), c[1], *(round(x, 1) for x in c[2:])]
+                                      for c in chamfer]
     info = {"language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
             "targets": [t for t in targets if t],
             "target_slots": targets, "demos": demos_info, "audit": audit, **res["env_args"]}
@@ -529,6 +532,10 @@ def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
     if chamfer:
         summary["oracle_chamfer_median_mm"] = round(float(np.median(chamfer)), 1)
         summary["oracle_chamfer_targets"] = len(chamfer)
+        parts = [c[2:4] for a in rows.values() for c in a.get("oracle_chamfer_mm") or [] if c and len(c) >= 4]
+        if parts:
+            summary["oracle_accuracy_median_mm"] = round(float(np.median([p[0] for p in parts])), 1)
+            summary["oracle_completeness_median_mm"] = round(float(np.median([p[1] for p in parts])), 1)
     audit = {"summary": summary, "tasks": rows}
     atomic_write_json(out / "audit.json", audit)
     atomic_write_text(out / "audit.md", audit_markdown(audit))
@@ -551,19 +558,24 @@ def audit_markdown(audit: dict[str, Any]) -> str:
     if s.get("oracle_chamfer_targets"):
         lines.append(f"- reconstruction error (symmetric Chamfer to the simulator's mesh of the oracle object, read "
                      f"only here): median {s['oracle_chamfer_median_mm']} mm over {s['oracle_chamfer_targets']} "
-                     "reconstructed targets")
+                     "reconstructed targets" + (
+                         f"; accuracy (reconstruction -> mesh) {s['oracle_accuracy_median_mm']} mm, completeness "
+                         f"(mesh -> reconstruction) {s['oracle_completeness_median_mm']} mm"
+                         if "oracle_accuracy_median_mm" in s else ""))
     if s.get("oracle_m_steps"):
         a, n = s["oracle_m_steps"]
         lines.append(f"- m_t equal to the simulator's contact phases (tasks with several targets, demos that passed "
                      f"the phase check): {a}/{n} steps ({100 * a / n:.1f}%); one-target tasks agree by construction")
-    lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU | Chamfer (mm) | m_t = contact "
+    lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU "
+              "| Chamfer (accuracy / completeness), mm | m_t = contact "
               "phases | phase ok |", "|---|---|---|---|---|---|---|---|---|"]
     for t, a in audit["tasks"].items():
         against = "; ".join("/".join(o) for o in a.get("oracle_objects", []))
         iou = (f"{a['oracle_iou_median']:.2f}, coverage {a['oracle_coverage_median']:.2f} "
                f"({a['oracle_targets_ok']}/{a['oracle_targets']}{' vs ' + against if against else ''})"
                ) if "oracle_iou_median" in a else "-"
-        cd = ", ".join("-" if c is None else f"{c[0]:.1f}" for c in a.get("oracle_chamfer_mm") or []) or "-"
+        cd = ", ".join("-" if c is None else f"{c[0]:.1f}" + (f" ({c[2]:.1f} / {c[3]:.1f})" if len(c) >= 4 else "")
+                       for c in a.get("oracle_chamfer_mm") or []) or "-"
         ms = a.get("oracle_m_steps")
         mt = f"{100 * ms[0] / ms[1]:.1f}% of {ms[1]} steps" if ms else "-"
         lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "

@@ -61,6 +61,11 @@ class DemoView:
     instance_names: dict[int, str]
     rgb_all: Any = None  # full-rate frames [T, H, W, 3] (upright) for tracking
     robot: np.ndarray | None = None  # [F, H, W] bool the robot's own body (obs/agentview_robot_mask)
+    wrist_depth: np.ndarray | None = None  # [F, H, W] float32 the wrist camera's z-depth (obs/eye_in_hand_depth)
+    wrist_robot: np.ndarray | None = None  # [F, H, W] bool the robot's own body in the wrist camera
+    wrist_rgb: np.ndarray | None = None  # [F, H, W, 3] uint8
+    wrist_K: np.ndarray | None = None  # [3, 3]
+    wrist_T_world: np.ndarray | None = None  # [F, 4, 4] world -> wrist camera (OpenCV), from the arm's kinematics
 
     @property
     def hw(self) -> tuple[int, int]:
@@ -148,8 +153,17 @@ def load_demo_view(f: DemoFile, name: str, need_seg: bool = True, key_frames: in
             names = {}
     if seg is not None and not names and need_seg:
         raise DemoFileError(f"{f.path}: data.env_args has no 'instance_names' (needed to name segmentation ids)")
+    wrist: dict[str, Any] = {}
+    wK = env_args.get("eye_in_hand_K")
+    if "eye_in_hand_depth" in obs and "eye_in_hand_T_world" in obs and wK is not None:
+        wrist = {"wrist_depth": f.frames(name, "eye_in_hand_depth", idx).astype(np.float32),
+                 "wrist_robot": (f.frames(name, "eye_in_hand_robot_mask", idx) > 0
+                                 if "eye_in_hand_robot_mask" in obs else None),
+                 "wrist_rgb": f.frames(name, "eye_in_hand_rgb", idx) if "eye_in_hand_rgb" in obs else None,
+                 "wrist_K": np.asarray(wK, float).reshape(3, 3),
+                 "wrist_T_world": np.asarray(obs["eye_in_hand_T_world"][idx], float)}  # poses: never flipped
     return DemoView(f.path, name, T, idx, rgb, depth, seg, ee, closed, poses, K, Tw, names,
-                    rgb_all=f.frames(name, "agentview_rgb"), robot=robot)
+                    rgb_all=f.frames(name, "agentview_rgb"), robot=robot, **wrist)
 
 
 # ---------------------------------------------------------------------------- candidates

@@ -13,7 +13,10 @@ segmentation have no oracle (None).
 nearest-neighbour distances from ``CHAMFER_POINTS`` points sampled on one surface to ten times as many on
 the other, which keeps the sampling's own gap under a millimetre at object sizes; mm) between the
 reconstructed mesh and the simulator's mesh of the oracle object, posed in the demo's state at the
-reconstruction's first frame. A wrong choice is measured against the right object too.
+reconstruction's first frame. A wrong choice is measured against the right object too. Its two directions are
+kept apart as well (multi-view stereo's accuracy and completeness): ``accuracy`` = reconstruction -> simulator
+mesh (is what was rebuilt on the object's surface), ``completeness`` = simulator mesh -> reconstruction (how much
+of the object it covers: the unseen back, a bowl's inside or a cabinet's inner drawer walls count here).
 
 ``contact_phases`` / ``oracle_m``: the simulator's own answer to "which target is active": the demo's recorded
 states replayed in the rebuilt scene, each step's contacts between the gripper's bodies and each target's
@@ -97,8 +100,8 @@ def assignment_agreement(built: Any, reference: Any) -> dict[str, dict[str, Any]
     return out
 
 
-def chamfer_mm(a: Any, b: Any, n: int = CHAMFER_POINTS, seed: int = 0) -> float:
-    """Symmetric Chamfer distance (mm) between two trimesh surfaces in the same (metric) frame."""
+def chamfer_parts_mm(a: Any, b: Any, n: int = CHAMFER_POINTS, seed: int = 0) -> tuple[float, float]:
+    """(a -> b, b -> a) mean nearest-neighbour distances (mm) between two trimesh surfaces in one metric frame."""
     import trimesh
     from scipy.spatial import cKDTree
 
@@ -107,26 +110,38 @@ def chamfer_mm(a: Any, b: Any, n: int = CHAMFER_POINTS, seed: int = 0) -> float:
 
     d_ab = cKDTree(pts(b, 10 * n, seed + 1)).query(pts(a, n, seed))[0].mean()
     d_ba = cKDTree(pts(a, 10 * n, seed + 2)).query(pts(b, n, seed + 3))[0].mean()
-    return float(500.0 * (d_ab + d_ba))  # mean of the two directions, m -> mm
+    return float(1000.0 * d_ab), float(1000.0 * d_ba)
+
+
+def chamfer_mm(a: Any, b: Any, n: int = CHAMFER_POINTS, seed: int = 0) -> float:
+    """Symmetric Chamfer distance (mm) between two trimesh surfaces in the same (metric) frame."""
+    return float(np.mean(chamfer_parts_mm(a, b, n, seed)))  # mean of the two directions
 
 
 def reconstruction_chamfer(scenes: Any, f: DemoFile, demo: str, step: int, mesh: Any,
-                           objects: list[str]) -> tuple[float, str] | None:
-    """(Chamfer mm, object) of a world-frame reconstruction ``mesh`` against the nearest of the simulator's
-    ``objects`` in demo ``demo``'s recorded state at ``step``; None where the scene cannot be rebuilt."""
-    from mindvla.supervision.reconstruct import ReconstructError, sim_mesh
+                           objects: list[str]) -> tuple[float, str, float, float] | None:
+    """(Chamfer mm, object, accuracy mm, completeness mm) of a world-frame reconstruction ``mesh`` against the
+    nearest of the simulator's ``objects`` in demo ``demo``'s recorded state at ``step``; None where the scene
+    cannot be rebuilt."""
+    from mindvla.supervision.reconstruct import ReconstructError, demo_layout, sim_mesh
 
     states = f.data[demo].get("states") if demo in f.data else None
     if states is None or not objects:
         return None
+    try:
+        layout = demo_layout(scenes, f, demo)
+    except ReconstructError:
+        return None
     best = None
     for name in objects:
         try:
-            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(states[min(step, len(states) - 1)]), name)
+            tm = sim_mesh(scenes, f.path, f.env_args, f.bddl, np.asarray(states[min(step, len(states) - 1)]), name,
+                          layout)
         except ReconstructError:
             continue
-        d = chamfer_mm(mesh, tm.trimesh().apply_transform(tm.to_world))
-        best = min(best, (d, name)) if best else (d, name)
+        acc, comp = chamfer_parts_mm(mesh, tm.trimesh().apply_transform(tm.to_world))
+        d = (acc + comp) / 2
+        best = min(best, (d, name, acc, comp)) if best else (d, name, acc, comp)
     return best
 
 
@@ -135,7 +150,7 @@ def contact_phases(scenes: Any, f: DemoFile, demo: str, objects: list[list[str]]
     body touches (-1: none; the later target where both are touched); None where the scene cannot be rebuilt."""
     import mujoco
 
-    from mindvla.supervision.reconstruct import ReconstructError, _set_state, instance_geoms
+    from mindvla.supervision.reconstruct import ReconstructError, _set_state, demo_layout, instance_geoms
 
     states = f.data[demo].get("states") if demo in f.data else None
     if states is None:
@@ -144,7 +159,7 @@ def contact_phases(scenes: Any, f: DemoFile, demo: str, objects: list[list[str]]
         env = scenes.env(f.path, f.env_args, f.bddl)
     except ReconstructError:
         return None
-    model, _ = _set_state(env, np.asarray(states[0]))
+    model, _ = _set_state(env, np.asarray(states[0]), demo_layout(scenes, f, demo))
     grip = {b for b in range(model.nbody)
             if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith("gripper0")}
     grip_geoms = {g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in grip}

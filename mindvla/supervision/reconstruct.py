@@ -11,11 +11,16 @@ carry no simulator name: they take the rebuilt scene's instance whose name match
 (``match_scene_instance``), which is how official LIBERO files (no depth, no segmentation) get meshes.
 
 ``rgbd-fusion``: the instance's masked depth on the key frames *before contact* (before the gripper
-first comes within ``NEAR_M`` of it, at most ``MAX_FUSION_FRAMES`` frames) is back-projected with the
+first comes within ``NEAR_M`` of it, at most ``MAX_FUSION_FRAMES`` frames; a frame whose candidate position is
+more than ``STILL_M`` from the last such frame's is left out: the object stands still before contact, so such a
+frame is a track that switched to another object) is back-projected with the
 camera matrices into a world-frame point cloud (mask eroded by one pixel against edge bleeding, 5 mm
 voxel filter, points farther than 3 median distances from the centroid dropped), then meshed as its
 convex hull with per-vertex colours of the nearest cloud point. From one static camera this sees one
-side only and the hull fills concavities (a bowl comes out solid): a coarse but pose-consistent shape.
+side only and the hull fills concavities (a bowl comes out solid): a coarse but pose-consistent shape. Demos
+with the wrist camera's depth and pose (``mindvla demos add-depth --wrist``) add its pre-contact frames (the
+end effector within ``WRIST_NEAR_M``, before ``NEAR_M``): wrist points within ``WRIST_GROW_M`` of the agentview
+cloud and above the table plane, the robot's own body masked by its kinematics ("rgbd-fusion+wrist").
 
 SAM 3D Objects (image-to-3D) is not available here (no weights, no network); it is not implemented.
 """
@@ -37,6 +42,10 @@ from mindvla.supervision.rank import lexical_similarity
 
 NEAR_M = 0.12
 MAX_FUSION_FRAMES = 8
+STILL_M = 0.03  # a pre-contact frame whose candidate position is this far from the last one's is left out (m)
+WRIST_NEAR_M = 0.35  # the wrist camera's frames count once the end effector is this close to the candidate (m)
+WRIST_GROW_M = 0.015  # a wrist point joins the cloud within this distance of the agentview's points (m)
+WRIST_ABOVE_TABLE_M = 0.004  # and this far above the fitted table plane (m)
 METHODS = ("sim-mesh", "rgbd-fusion")
 
 
@@ -219,10 +228,15 @@ def _official_libero_task(path: Any, env_args: dict, bddl: str | None) -> tuple[
                            "cannot rebuild the scene for sim-mesh (use --reconstruct rgbd-fusion)")
 
 
-def _set_state(env: Any, state: np.ndarray) -> tuple[Any, Any]:
-    """Put the rebuilt env in a recorded flat state; returns (mj model, mj data)."""
+def _set_state(env: Any, state: np.ndarray, layout: dict | None = None) -> tuple[Any, Any]:
+    """Put the rebuilt env in a recorded flat state (its world bodies first where ``layout`` puts them,
+    ``mindvla.sims.replay``); returns (mj model, mj data)."""
     import mujoco
 
+    from mindvla.sims.replay import env_model, set_root_body_poses
+
+    if layout:
+        set_root_body_poses(env_model(env), layout)
     if hasattr(env, "set_state") and hasattr(env, "sim"):  # LIBERO
         env.set_state(state)
         return env.sim.model._model, env.sim.data._data
@@ -287,11 +301,19 @@ def match_scene_instance(scenes: SceneModels, path: Any, env_args: dict, bddl: s
     return names[int(np.argmax(scores))]
 
 
+def demo_layout(scenes: SceneModels, f: Any, demo: str) -> dict | None:
+    """The scene layout of demo ``demo`` of DemoFile ``f`` (``mindvla.sims.replay.recorded_layout``)."""
+    from mindvla.sims.replay import recorded_layout
+
+    return recorded_layout(f.demo_attrs(demo), scenes.env(f.path, f.env_args, f.bddl))
+
+
 def sim_mesh(scenes: SceneModels, path: Any, env_args: dict, bddl: str | None, state: np.ndarray,
-             name: str) -> TargetMesh:
-    """The instance ``name``'s geoms in recorded state ``state``, in its root-body frame."""
+             name: str, layout: dict | None = None) -> TargetMesh:
+    """The instance ``name``'s geoms in recorded state ``state`` (the world bodies where ``layout`` puts them:
+    ``demo_layout``), in its root-body frame."""
     env = scenes.env(path, env_args, bddl)
-    model, data = _set_state(env, state)
+    model, data = _set_state(env, state, layout)
     geoms, body = instance_geoms(env, name)
     geoms = _visual_first(model, geoms)
     if not geoms:
@@ -304,23 +326,37 @@ def sim_mesh(scenes: SceneModels, path: Any, env_args: dict, bddl: str | None, s
 
 
 # ---------------------------------------------------------------------------- rgbd fusion
+def _ee_distance(view: Any, cand: Any) -> tuple[np.ndarray, int]:
+    """Per key frame, the end effector's distance to the candidate (m; inf without positions), and the first key
+    frame where it comes within ``NEAR_M`` (the number of frames where it never does)."""
+    F = len(view.frames)
+    if view.ee is None or not cand.world:
+        return np.full(F, np.inf), F
+    d = np.linalg.norm(view.ee[view.frames] - cand.position, axis=1)
+    near = np.nonzero((d < NEAR_M) & cand.valid)[0]
+    return d, int(near[0]) if len(near) else F
+
+
 def fusion_frames(view: Any, cand: Any) -> list[int]:
     """Key frames before the end effector first comes near the candidate (at most MAX_FUSION_FRAMES)."""
     F = len(view.frames)
-    stop = F
-    if view.ee is not None and cand.world:
-        d = np.linalg.norm(view.ee[view.frames] - cand.position, axis=1)
-        near = np.nonzero((d < NEAR_M) & cand.valid)[0]
-        stop = int(near[0]) if len(near) else F
+    _, stop = _ee_distance(view, cand)
     keep = [k for k in range(max(stop, 1)) if cand.masks[k].sum() >= 4]
+    if cand.world and len(keep) >= 2:  # before contact the object stands still: a frame whose mask sits elsewhere
+        pos = np.asarray(cand.position)  # is a track that followed another object there (an identity switch)
+        ok = [k for k in keep if cand.valid[k]]
+        if ok:  # the anchor: the last frame before contact, next to the interaction that identified the object
+            ref = pos[ok[-1]]
+            keep = [k for k in keep if not cand.valid[k] or np.linalg.norm(pos[k] - ref) <= STILL_M] or keep
     if not keep:
         keep = [int(np.argmax(cand.masks.reshape(F, -1).sum(1)))]
     idx = np.unique(np.linspace(0, len(keep) - 1, min(MAX_FUSION_FRAMES, len(keep))).round().astype(int))
     return [keep[i] for i in idx]
 
 
-def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005) -> TargetMesh:
-    """Convex hull of the candidate's fused, pre-contact, world-frame point cloud (see module docstring)."""
+def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005, wrist: bool = True) -> TargetMesh:
+    """Convex hull of the candidate's fused, pre-contact, world-frame point cloud (see module docstring); with
+    ``wrist`` and a wrist depth in the demo, its pre-contact wrist points near the cloud join it."""
     import cv2
     import trimesh
 
@@ -348,6 +384,14 @@ def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005) -> TargetMesh:
     d = np.linalg.norm(P - np.median(P, 0), axis=1)
     ok = d <= 3 * max(np.median(d), 1e-4)
     P, C = P[ok], C[ok]
+    method = "rgbd-fusion"
+    if wrist and view.wrist_depth is not None:
+        Pw, Cw = wrist_points(view, cand, P)
+        if len(Pw):
+            P, C = np.concatenate([P, Pw]), np.concatenate([C, Cw])
+            _, keep = np.unique(np.floor(P / voxel).astype(np.int64), axis=0, return_index=True)
+            P, C = P[keep], C[keep]
+            method = "rgbd-fusion+wrist"
     try:
         hull = trimesh.convex.convex_hull(P)
     except Exception as e:  # noqa: BLE001 - qhull fails on degenerate (planar) clouds
@@ -357,5 +401,48 @@ def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005) -> TargetMesh:
         except Exception:  # noqa: BLE001
             raise ReconstructError(f"{view.path}: {cand.name}: cannot mesh the fused cloud ({e})") from None
     _, nn = cKDTree(P).query(hull.vertices)
-    return TargetMesh(np.asarray(hull.vertices), np.asarray(hull.faces), C[nn].astype(np.uint8), "rgbd-fusion",
+    return TargetMesh(np.asarray(hull.vertices), np.asarray(hull.faces), C[nn].astype(np.uint8), method,
                       np.eye(4), points=P)
+
+
+def wrist_frames(view: Any, cand: Any) -> list[int]:
+    """Key frames before contact in which the end effector is within ``WRIST_NEAR_M`` of the candidate (at most
+    ``MAX_FUSION_FRAMES``, the latest ones: the closest views)."""
+    if view.ee is None or not cand.world or view.wrist_depth is None:
+        return []
+    d, stop = _ee_distance(view, cand)
+    keep = [k for k in range(stop) if cand.valid[k] and d[k] < WRIST_NEAR_M]
+    return keep[-MAX_FUSION_FRAMES:]
+
+
+def wrist_points(view: Any, cand: Any, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points [N, 3] and colours of the wrist camera's pre-contact frames (``wrist_frames``) that lie within
+    ``WRIST_GROW_M`` of the agentview's fused cloud ``seed`` and above the table: the sides and top the static
+    camera does not see (no segmentation in the wrist view; the robot's own body is masked by its kinematics)."""
+    from mindvla.supervision.objects3d import back_project, fit_table
+
+    frames = wrist_frames(view, cand)
+    if not frames or len(seed) < 4 or view.wrist_K is None or view.wrist_T_world is None:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    tree = cKDTree(seed)
+    try:
+        table = back_project(view.depth[0], view.K, view.T_world).reshape(-1, 3)
+        plane = fit_table(table[np.isfinite(table).all(1)])
+    except ValueError:
+        plane = None
+    pts, cols = [], []
+    for k in frames:
+        p = back_project(view.wrist_depth[k], view.wrist_K, view.wrist_T_world[k])
+        ok = np.isfinite(p).all(-1)
+        if view.wrist_robot is not None:
+            ok &= ~view.wrist_robot[k]
+        q = p[ok]
+        keep = tree.query(q, distance_upper_bound=WRIST_GROW_M)[0] < WRIST_GROW_M
+        if plane is not None:
+            keep &= plane.height(q) > WRIST_ABOVE_TABLE_M
+        pts.append(q[keep])
+        if view.wrist_rgb is not None:
+            cols.append(view.wrist_rgb[k][ok][keep])
+        else:
+            cols.append(np.full((int(keep.sum()), 3), 128, np.uint8))
+    return np.concatenate(pts), np.concatenate(cols).astype(np.uint8)
