@@ -220,6 +220,25 @@ def test_depth_and_masks_of_one_pass_equal_the_separate_passes(obj_env):
     assert np.array_equal(obs["agentview_robot_mask"].astype(bool), obj_env.robot_mask("agentview"))
 
 
+def test_depth_sees_no_invisible_site(obj_env):
+    # robosuite's grip-site cylinder is transparent: nothing in RGB, but drawn it writes the depth buffer
+    import mujoco
+
+    obj_env.reset(0)
+    r, data = obj_env._renderer, obj_env.sim.data._data
+    raw = r._render(data, "agentview", "seg")
+    drawn = raw[..., 1] >= 0  # something was drawn there (-1: nothing)
+    assert (raw[drawn, 1] == int(mujoco.mjtObj.mjOBJ_GEOM)).all()  # geoms only: the sensor passes draw no site
+    rgb = r.rgb(data, "agentview")
+    r._sensor_opt.sitegroup[:] = r._opt.sitegroup  # the sites drawn, as before the fix
+    try:
+        with_sites = r._render(data, "agentview", "seg")
+        assert (with_sites[..., 1] == int(mujoco.mjtObj.mjOBJ_SITE)).any()  # they would show in depth ...
+    finally:
+        r._sensor_opt.sitegroup[:] = 0
+    assert np.array_equal(rgb, r.rgb(data, "agentview"))  # ... and not in the image
+
+
 def test_an_episode_in_a_reused_env_is_the_episode_of_a_fresh_env(goal_env):
     """A soft reset keeps robosuite's integrated gripper command; the env resets it, so what ran before (here:
     another episode ending on a closed gripper) does not change an episode."""

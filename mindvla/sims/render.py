@@ -105,6 +105,9 @@ class CameraRenderer:
     ``hidden_groups``: geom groups not drawn (robosuite hides its collision geoms, group 0).
     ``render_model``: a ``mindvla.sims.lod.RenderModel`` (decimated visual meshes) to draw instead of
     ``model``; the physics state is copied into it before each frame.
+    Depth and segmentation passes draw no sites: a transparent site adds nothing to the RGB image but writes
+    the depth buffer (robosuite's invisible grip-site cylinder, a 15-pixel line of depth under the open
+    gripper at 64²), which no RGB-D sensor would see.
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, flip_cameras: tuple[str, ...] = (),
@@ -124,6 +127,9 @@ class CameraRenderer:
         self._opt = mujoco.MjvOption()
         for g in hidden_groups:
             self._opt.geomgroup[g] = 0
+        self._sensor_opt = mujoco.MjvOption()  # depth / segmentation: the same geoms, no sites
+        self._sensor_opt.geomgroup[:] = self._opt.geomgroup
+        self._sensor_opt.sitegroup[:] = 0
         self._mode = "rgb"
 
     def _set_mode(self, mode: str) -> None:
@@ -141,7 +147,7 @@ class CameraRenderer:
         self._set_mode(mode)
         if self.render_model is not None:
             data = self.render_model.sync(self.model, data)
-        self._r.update_scene(data, camera=camera, scene_option=self._opt)
+        self._r.update_scene(data, camera=camera, scene_option=self._opt if mode == "rgb" else self._sensor_opt)
         img = self._r.render()
         if camera in self.flip_cameras:
             img = img[::-1, ::-1]
