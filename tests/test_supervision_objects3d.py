@@ -151,3 +151,22 @@ def test_a_part_cut_off_by_a_gap_in_depth_is_joined_to_its_rigid_body_not_to_a_n
     knob, body, box = (tracks[size.index(n)] for n in (4, 64, 16))
     assert O.rigid_parts(depth, K, T_WORLD, knob, [box, body]) == [1]
     assert O.rigid_parts(depth, K, T_WORLD, box, [knob, body]) == []
+
+
+def test_an_object_grasped_under_the_fingers_and_seen_again_lifted_continues_its_track():
+    # frames 0-1: a box on the table, the open hand 7 cm above it (not touching); frame 2: the hand closes on it
+    # and hides it; frame 3: the box is 12 cm up and 10 cm over, in the closed hand: no overlap, no touch before
+    depth = np.ones((4, H, W), np.float32)
+    robot = np.zeros((4, H, W), bool)
+    r, c = _pix(0.1, -0.15)
+    depth[:2, r:r + 6, c:c + 6] = 0.95
+    depth[2, r - 2:r + 8, c - 2:c + 8], robot[2, r - 2:r + 8, c - 2:c + 8] = 0.7, True
+    r2, c2 = _pix(0.2, -0.15)
+    depth[3, r2:r2 + 6, c2:c2 + 6] = 0.83
+    ee = np.array([[0.14, -0.12, 0.12], [0.14, -0.12, 0.12], [0.14, -0.12, 0.06], [0.24, -0.12, 0.17]])
+    closed = np.array([False, False, True, True])
+    tracks = O.track_objects(depth, robot, K, T_WORLD, ee=ee, closed=closed)[0]
+    seen = [tuple(int(t[k].any()) for k in range(4)) for t in tracks]
+    assert seen == [(1, 1, 0, 1)]  # one object: lost under the fingers, then lifted
+    assert sorted(tuple(int(t[k].any()) for k in range(4)) for t in O.track_objects(
+        depth, robot, K, T_WORLD, ee=ee, closed=np.zeros(4, bool))[0]) == [(0, 0, 0, 1), (1, 1, 0, 0)]  # open: two

@@ -18,7 +18,10 @@ No instance id, object name, pose or mesh of the simulator is read. Per demo:
    either key frame (a grasp, a carry, a release), however far the visible centroid moved (a tall bottle
    lifted by its neck, half hidden by the fingers). Then a track that never shares a key frame with an
    earlier one and starts, within ``STITCH_GAP`` key frames of a sighting of it, mostly inside that sighting's
-   mask is joined to it (an object lost behind the arm for a moment, seen again only in part). A track is a
+   mask is joined to it (an object lost behind the arm for a moment, seen again only in part). A track born
+   while the gripper is closed, touched by the hand at birth, continues the track nearest the end effector
+   (centroid within ``HOLD_M``) when that closed spell began (``_regrasp``): the object the hand grasped, lost
+   under the fingers and seen again lifted (a bowl picked up a second time). A track is a
    candidate: its masks per key frame (empty where it was not seen), named ``object#<j>``; its segmentation
    score is the share of key frames it was seen in.
 
@@ -175,7 +178,7 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
             if c not in taken:
                 tracks.append({"masks": {k: m}, "last": m, "centroid": cen, "seen": k, "touched": grip[c]})
     out = []
-    for t in _stitch(tracks):
+    for t in _regrasp(_stitch(tracks), points, ee, closed):
         masks = np.zeros((F, H, W), bool)
         for k, m in t["masks"].items():
             masks[k] = m
@@ -219,6 +222,39 @@ def _stitch(tracks: list[dict]) -> list[dict]:
             best["masks"].update(b["masks"])
         else:
             out.append(b)
+    return out
+
+
+def _regrasp(tracks: list[dict], points: list[np.ndarray], ee: np.ndarray | None, closed: np.ndarray | None
+             ) -> list[dict]:
+    """Join a track born in a closed-gripper spell and touched by the hand at birth to the track whose centroid
+    was nearest the end effector (within ``HOLD_M``) in the spell's first key frame (its last sighting at or before
+    it, at most ``STITCH_GAP`` key frames earlier): the object grasped there, lost under the fingers and seen again
+    lifted. Masks of a key frame both show are united."""
+    if ee is None or closed is None:
+        return tracks
+    out: list[dict] = []
+    for b in sorted(tracks, key=lambda t: min(t["masks"])):
+        s = min(b["masks"])
+        a0 = s
+        while a0 > 0 and closed[a0 - 1]:
+            a0 -= 1
+        touched = closed[s] and np.nanmin(np.linalg.norm(points[s][b["masks"][s]] - ee[s], axis=1)) < GRIP_M
+        best, dist = None, HOLD_M
+        if touched and s > 0:
+            for a in out:
+                seen = [k for k in a["masks"] if a0 - STITCH_GAP <= k <= a0 and k < s]
+                if not seen:
+                    continue
+                c = _centroid(points[max(seen)], a["masks"][max(seen)])
+                d = float(np.linalg.norm(c - ee[a0]))
+                if d < dist:
+                    best, dist = a, d
+        if best is None:
+            out.append(b)
+            continue
+        for k, m in b["masks"].items():
+            best["masks"][k] = best["masks"][k] | m if k in best["masks"] else m
     return out
 
 
