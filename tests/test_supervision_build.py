@@ -155,6 +155,8 @@ def test_build_two_target_fixture(fixture_dir: Path, tmp_path: Path) -> None:
     assert store.tri_latent(tids[0]).shape[0] == 3 and store.geo_canonical(tids[1]).shape == (4, 2048)
     md = (out / "audit.md").read_text()
     assert "akita_black_bowl_2" in md and "phase consistency: 1/1" in md
+    assert 0 < a["seconds"] and 0 <= a["oracle_seconds"] and s["seconds_tasks"] == 1  # the one-core time floor
+    assert f"max {a['seconds']} s over 1 tasks" in md
     assert (out / "supervision.rrd").stat().st_size > 1000
     # resume: a rerun skips the finished task and rewrites nothing
     before = (out / "assignment" / "two_bowls_task.safetensors").stat().st_mtime_ns

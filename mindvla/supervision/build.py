@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -197,7 +198,10 @@ def analyse_task(path: str, reconstruct: str = "rgbd-fusion", teachers: Any = No
     scenes = scenes or SceneModels()
     try:
         with DemoFile(path) as f:
-            return _analyse(f, reconstruct, sam3, clip, parser, key_frames, max_demos, scenes, candidates)
+            t0 = time.perf_counter()
+            res = _analyse(f, reconstruct, sam3, clip, parser, key_frames, max_demos, scenes, candidates)
+            res["seconds"] = {"analyse": time.perf_counter() - t0, "oracle": res.pop("oracle_seconds")}
+            return res
     finally:
         if own_scenes:
             scenes.close()
@@ -214,6 +218,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
     if not demos:
         raise DemoFileError(f"{f.path}: no demo_* groups in data")
     per_demo: dict[str, dict[str, Any]] = {}
+    oracle_s = 0.0  # seconds spent on the oracle's checks (audit only, not part of the supervision)
     votes: list[Counter] = [Counter() for _ in phrases]
     first_ranking: list[dict] = []
     for name in demos:
@@ -251,7 +256,9 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         chamfer = None
         if not named and reconstruct == "rgbd-fusion" and oracle_goal[j]:  # the simulator's mesh as the oracle
             step = int(pd["view"].frames[fusion_frames(pd["view"], cand)[0]])
+            t1 = time.perf_counter()
             chamfer = oracle_mod.reconstruction_chamfer(scenes, f, src, step, mesh, oracle_goal[j])
+            oracle_s += time.perf_counter() - t1
         views, frame = canonical_views(mesh)
         world = tm.vertices @ tm.to_world[:3, :3].T + tm.to_world[:3, 3]
         meshes[inst_name] = {"hash": tm.geometry_hash(), "views": {"rgb": views["rgb"], "depth": views["depth"],
@@ -286,6 +293,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
         gk = np.unique(np.linspace(0, len(view.frames) - 1, min(GEO_FRAMES, len(view.frames))).round().astype(int))
         steps = view.frames[gk]
         crops, crop_masks, crop_ok = _target_crops(view, gk, a.m[steps], chosen)
+        t1 = time.perf_counter()
         oracle = None if named else [oracle_mod.target_iou(f, name, view.frames, c.masks if c else None, g)
                                      for c, g in zip(chosen, oracle_goal, strict=True)]
         m_agree = None  # one target: m_t is 0 throughout in both, nothing to audit
@@ -293,6 +301,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
             touch = oracle_mod.contact_phases(scenes, f, name, oracle_goal)
             if touch is not None and len(touch) == view.T:
                 m_agree = int((oracle_mod.oracle_m(touch, len(oracle_goal)) == a.m).sum())
+        oracle_s += time.perf_counter() - t1
         demos_out[name] = {
             "m": a.m, "dyn": dyn, "summary": dict(a.summary(), chosen=[c.name if c else None for c in chosen],
                                                   oracle_iou=oracle, oracle_m_steps=m_agree),
@@ -308,7 +317,7 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
             "votes": [dict(v) for v in votes], "instances": task_names, "meshes": meshes, "demos": demos_out,
             "goal_objects": goal, "named": named, "oracle_objects": oracle_goal,
             "env_args": {k: v for k, v in f.env_args.items() if k in ("suite", "task")},
-            "rrd": rrd}
+            "rrd": rrd, "oracle_seconds": oracle_s}
 
 
 def _target_crops(view: cand_mod.DemoView, gk: np.ndarray, m: np.ndarray, chosen: list
@@ -432,6 +441,7 @@ def build_supervision(demos_dir: str | Path, out_dir: str | Path, teachers: Any 
 
 def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recorder: Any) -> None:
     """Encode new geometries, compute frame features, write the task, log it to the recording."""
+    t0 = time.perf_counter()
     task = res["task"]
     tids: dict[str, str] = {}
     for inst, mesh in res["meshes"].items():
@@ -464,7 +474,11 @@ def _finish(res: dict[str, Any], writer: SupervisionWriter, teachers: Any, recor
         demos_info[name]["stages"] = d["summary"]["stages"]
     goal = res["goal_objects"] if res.get("named", True) else None  # unnamed candidates: the oracle audits them
     chosen = [n for n in res["instances"] if n]
+    sec = res.get("seconds")  # one process: analysis (oracle checks apart) + features; a resumed task has none
+    timing = {} if not sec else {"seconds": round(sec["analyse"] - sec["oracle"] + time.perf_counter() - t0, 1),
+                                 "oracle_seconds": round(sec["oracle"], 1)}
     audit = {
+        **timing,
         "language": res["language"], "phrases": res["phrases"], "destinations": res["destinations"],
         "verbs": res["verbs"], "entities": res["entities"],
         "ranking": res["ranking"], "votes": res["votes"], "instances": res["instances"],
@@ -525,6 +539,11 @@ def _write_audit(out: Path, writer: SupervisionWriter) -> dict[str, Any]:
                "candidates": candidates_label(writer.index["teachers"], writer.index.get("candidates", "recorded")),
                "oracle_targets": sum(a.get("oracle_targets", 0) for a in rows.values()),
                "oracle_targets_ok": sum(a.get("oracle_targets_ok", 0) for a in rows.values())}
+    secs = [a["seconds"] for a in rows.values() if "seconds" in a]
+    if secs:  # per task, one process (CPU), the oracle's checks apart
+        summary["seconds_per_task_median"] = round(float(np.median(secs)), 1)
+        summary["seconds_per_task_max"] = round(float(max(secs)), 1)
+        summary["seconds_tasks"] = len(secs)
     steps = [a["oracle_m_steps"] for a in rows.values() if a.get("oracle_m_steps")]
     if steps:
         summary["oracle_m_steps"] = [sum(a for a, _ in steps), sum(n for _, n in steps)]
@@ -566,9 +585,13 @@ def audit_markdown(audit: dict[str, Any]) -> str:
         a, n = s["oracle_m_steps"]
         lines.append(f"- m_t equal to the simulator's contact phases (tasks with several targets, demos that passed "
                      f"the phase check): {a}/{n} steps ({100 * a / n:.1f}%); one-target tasks agree by construction")
+    if s.get("seconds_tasks"):
+        lines.append(f"- time per task (one process, CPU; candidates, ranking, reconstruction, views, assignment and "
+                     f"features, the oracle's checks apart): median {s['seconds_per_task_median']} s, max "
+                     f"{s['seconds_per_task_max']} s over {s['seconds_tasks']} tasks")
     lines += ["", "| task | phrases | instances | goal objects | match | oracle IoU "
               "| Chamfer (accuracy / completeness), mm | m_t = contact "
-              "phases | phase ok |", "|---|---|---|---|---|---|---|---|---|"]
+              "phases | phase ok | s |", "|---|---|---|---|---|---|---|---|---|---|"]
     for t, a in audit["tasks"].items():
         against = "; ".join("/".join(o) for o in a.get("oracle_objects", []))
         iou = (f"{a['oracle_iou_median']:.2f}, coverage {a['oracle_coverage_median']:.2f} "
@@ -581,7 +604,7 @@ def audit_markdown(audit: dict[str, Any]) -> str:
         lines.append(f"| {t} | {', '.join(a.get('phrases', []))} | {', '.join(str(x) for x in a.get('instances', []))} "
                      f"| {', '.join(a.get('goal_objects') or []) or '-'} | "
                      f"{'-' if a.get('goal_match') is None else ('yes' if a['goal_match'] else 'NO')} | {iou} | {cd} | "
-                     f"{mt} | {a.get('phase_ok', 0)}/{a.get('demos', 0)} |")
+                     f"{mt} | {a.get('phase_ok', 0)}/{a.get('demos', 0)} | {a.get('seconds', '-')} |")
     lines.append("")
     for t, a in audit["tasks"].items():
         lines += [f"## {t}", "", f"instruction: {a.get('language', '')}", ""]
