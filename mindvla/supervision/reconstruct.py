@@ -229,29 +229,14 @@ def _official_libero_task(path: Any, env_args: dict, bddl: str | None) -> tuple[
 
 
 def _set_state(env: Any, state: np.ndarray, layout: dict | None = None) -> tuple[Any, Any]:
-    """Put the rebuilt env in a recorded flat state (its world bodies first where ``layout`` puts them,
-    ``mindvla.sims.replay``); returns (mj model, mj data)."""
-    import mujoco
+    """Put the rebuilt env in a recorded flat state (its world bodies first where ``layout`` puts them:
+    ``mindvla.sims.replay.load_state``); returns (mj model, mj data)."""
+    from mindvla.sims.replay import load_state
 
-    from mindvla.sims.replay import env_model, set_root_body_poses
-
-    if layout:
-        set_root_body_poses(env_model(env), layout)
-    if hasattr(env, "set_state") and hasattr(env, "sim"):  # LIBERO
-        env.set_state(state)
+    load_state(env, state, layout)
+    if hasattr(env, "sim"):  # LIBERO
         return env.sim.model._model, env.sim.data._data
-    m, d = env.model, env.data  # metaworld: [time, qpos, qvel, mocap_pos, mocap_quat]
-    s = np.asarray(state, float)
-    i = 1
-    d.qpos[:] = s[i:i + m.nq]
-    i += m.nq
-    d.qvel[:] = s[i:i + m.nv]
-    i += m.nv
-    if m.nmocap and len(s) >= i + 7 * m.nmocap:
-        d.mocap_pos[:] = s[i:i + 3 * m.nmocap].reshape(-1, 3)
-        d.mocap_quat[:] = s[i + 3 * m.nmocap:i + 7 * m.nmocap].reshape(-1, 4)
-    mujoco.mj_forward(m, d)
-    return m, d
+    return env.model, env.data  # metaworld
 
 
 def instance_geoms(env: Any, name: str) -> tuple[list[int], int]:
