@@ -298,7 +298,9 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
                                      for c, g in zip(chosen, oracle_goal, strict=True)]
         m_agree = None  # one target: m_t is 0 throughout in both, nothing to audit
         if not named and len(set(entities)) > 1 and all(oracle_goal):
-            touch = oracle_mod.contact_phases(scenes, f, name, oracle_goal)
+            objs = oracle_mod.resolve_objects(f, name, view.frames, [c.masks if c else None for c in chosen],
+                                              oracle_goal)
+            touch = oracle_mod.contact_phases(scenes, f, name, objs)
             if touch is not None and len(touch) == view.T:
                 m_agree = int((oracle_mod.oracle_m(touch, len(oracle_goal)) == a.m).sum())
         oracle_s += time.perf_counter() - t1

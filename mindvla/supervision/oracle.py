@@ -21,7 +21,9 @@ of the object it covers: the unseen back, a bowl's inside or a cabinet's inner d
 ``contact_phases`` / ``oracle_m``: the simulator's own answer to "which target is active": the demo's recorded
 states replayed in the rebuilt scene, each step's contacts between the gripper's bodies and each target's
 oracle object, and m_t from them as ``assign`` defines it (target k from the step after target k-1's last
-contact through its own last one). The audit reports the share of steps where the built m_t equals it.
+contact through its own last one). The audit reports the share of steps where the built m_t equals it. A
+target whose phrase names several objects equally well is audited against the one its chosen masks match
+(``resolve_objects``): with both moka pots owning both targets, every contact counted as the second's.
 """
 
 from __future__ import annotations
@@ -116,6 +118,25 @@ def chamfer_parts_mm(a: Any, b: Any, n: int = CHAMFER_POINTS, seed: int = 0) -> 
 def chamfer_mm(a: Any, b: Any, n: int = CHAMFER_POINTS, seed: int = 0) -> float:
     """Symmetric Chamfer distance (mm) between two trimesh surfaces in the same (metric) frame."""
     return float(np.mean(chamfer_parts_mm(a, b, n, seed)))  # mean of the two directions
+
+
+def resolve_objects(f: DemoFile, demo: str, frames: np.ndarray, masks: list[np.ndarray | None],
+                    objects: list[list[str]]) -> list[list[str]]:
+    """Per target, the one oracle object its chosen masks match best (IoU, ``target_iou``) where its phrase names
+    several equally well ("moka pot" of two moka pots), so that two targets are not audited against the same
+    object's contacts; a later target whose best match an earlier one took gets the next best still free."""
+    out: list[list[str]] = []
+    taken: set[str] = set()
+    for m, objs in zip(masks, objects, strict=True):
+        if len(objs) < 2:
+            out.append(list(objs))
+            continue
+        scores = [(target_iou(f, demo, frames, m, [o]) or (0.0, 0.0))[0] if m is not None else 0.0 for o in objs]
+        order = [o for _, o in sorted(zip(scores, objs, strict=True), key=lambda x: -x[0])]
+        pick = next((o for o in order if o not in taken), order[0])
+        taken.add(pick)
+        out.append([pick])
+    return out
 
 
 def reconstruction_chamfer(scenes: Any, f: DemoFile, demo: str, step: int, mesh: Any,
