@@ -116,9 +116,44 @@ def test_wrist_points_near_the_cloud_and_above_the_table_join_it():
                     wrist_T_world=np.stack([_down(0.6)] * F))
     cand = Candidate(instance=1, name="box", masks=masks, seg_score=1.0, source="recorded",
                      position=np.tile([0.0, 0.0, 0.1], (F, 1)), valid=np.ones(F, bool), world=True)
-    alone = rgbd_fusion(view, cand, wrist=False)
-    both = rgbd_fusion(view, cand)
+    alone = rgbd_fusion(view, cand, wrist=False, mirror=False)
+    both = rgbd_fusion(view, cand, mirror=False)
     assert alone.method == "rgbd-fusion" and both.method == "rgbd-fusion+wrist"
+    assert rgbd_fusion(view, cand).method == "rgbd-fusion+mirror+wrist"  # the default: a 10 cm box is mirrored
     grown = np.ptp(both.points[:, :2], 0) - np.ptp(alone.points[:, :2], 0)
     assert (grown > 0.01).all() and (np.ptp(both.points[:, :2], 0) < 0.12).all()  # the far box stayed out
     assert np.abs(both.points[:, 2] - 0.1).max() < 0.01  # no table point
+
+
+def _cylinder_view(far_right: bool = False):
+    """A camera 1 m in front of a vertical cylinder (radius 5 cm, 10 cm tall, world z up) looking along +y; the
+    cloud is the half it sees. ``far_right``: the depth image shows far background right of the image centre."""
+    from types import SimpleNamespace
+
+    T = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 1], [0, 0, 0, 1]])  # world -> camera
+    a, z = np.meshgrid(np.linspace(np.pi * 1.05, np.pi * 1.95, 40), np.linspace(0.0, 0.1, 10))
+    P = np.stack([0.05 * np.cos(a), 0.05 * np.sin(a), z], -1).reshape(-1, 3)  # y < 0: the camera side
+    depth = np.full((H, W), 2.0, np.float32)
+    cam = P @ T[:3, :3].T + T[:3, 3]
+    u = np.floor(K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]).astype(int)
+    v = np.floor(K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]).astype(int)
+    for uu, vv, d in zip(u, v, cam[:, 2], strict=True):
+        depth[vv, uu] = min(depth[vv, uu], d) if depth[vv, uu] < 2 else d
+    if far_right:
+        depth[:, 33:] = 2.0
+    return SimpleNamespace(K=K, T_world=T, depth=depth[None]), P
+
+
+def test_mirror_completes_the_unseen_back_of_a_round_object_where_the_image_allows():
+    from mindvla.supervision.reconstruct import mirror_points
+
+    view, P = _cylinder_view()
+    Q = mirror_points(view, P, 0)
+    assert len(Q) >= 0.9 * len(P) and (Q[:, 1] > 0).all()  # the back, hidden behind the front (silhouette pixels
+    # whose nearest cloud point projected elsewhere show the 2 m background: those few are dropped)
+    both = np.concatenate([P, Q])
+    assert np.abs(both[:, :2].mean(0)).max() < 0.005  # centred on the axis
+    assert np.allclose(np.linalg.norm(Q[:, :2], axis=1), 0.05, atol=0.002)
+    view, P = _cylinder_view(far_right=True)  # right of centre the camera sees 2 m away: free space
+    Q = mirror_points(view, P, 0)
+    assert 0.3 * len(P) < len(Q) < 0.6 * len(P) and (Q[:, 0] < 0.01).all()
