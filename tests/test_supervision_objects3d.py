@@ -170,3 +170,22 @@ def test_an_object_grasped_under_the_fingers_and_seen_again_lifted_continues_its
     assert seen == [(1, 1, 0, 1)]  # one object: lost under the fingers, then lifted
     assert sorted(tuple(int(t[k].any()) for k in range(4)) for t in O.track_objects(
         depth, robot, K, T_WORLD, ee=ee, closed=np.zeros(4, bool))[0]) == [(0, 0, 0, 1), (1, 1, 0, 0)]  # open: two
+
+
+def test_an_object_set_against_a_larger_one_stays_its_own_track_and_leaves_the_other_whole():
+    # a 6 x 6 px mug picked up, carried and set down touching an 8 x 8 px microwave: one cluster in depth
+    depth = np.ones((3, H, W), np.float32)
+    robot = np.zeros((3, H, W), bool)
+    r, c = _pix(0.0, 0.1)
+    depth[:, r:r + 8, c:c + 8] = 0.94  # the microwave, 6 cm tall, never moves
+    rm, cm = _pix(0.3, -0.1)
+    depth[0, rm:rm + 6, cm:cm + 6] = 0.95  # the mug on the table
+    depth[1, r + 1:r + 7, c + 12:c + 18] = 0.85  # lifted 10 cm beside the microwave
+    depth[2, r + 1:r + 7, c + 8:c + 14] = 0.95  # set down against it
+    ee = np.array([[0.35, -0.14, 0.07], [0.24, 0.06, 0.17], [0.17, 0.06, 0.07]])
+    closed = np.array([True, True, True])
+    tracks = O.track_objects(depth, robot, K, T_WORLD, ee=ee, closed=closed)[0]
+    oven = [t for t in tracks if t[0, r + 4, c + 4]]
+    assert len(oven) == 1 and oven[0][2].sum() == 64 and not oven[0][2, r + 4, c + 11]  # whole, without the mug
+    mug = [t for t in tracks if t[0, rm + 3, cm + 3]]
+    assert len(mug) == 1 and mug[0][2, r + 4, c + 11] and mug[0][2].sum() == 36

@@ -21,8 +21,10 @@ No instance id, object name, pose or mesh of the simulator is read. Per demo:
    mask is joined to it (an object lost behind the arm for a moment, seen again only in part). A track born
    while the gripper is closed, touched by the hand at birth, continues the track nearest the end effector
    (centroid within ``HOLD_M``) when that closed spell began (``_regrasp``): the object the hand grasped, lost
-   under the fingers and seen again lifted (a bowl picked up a second time). A track is a
-   candidate: its masks per key frame (empty where it was not seen), named ``object#<j>``; its segmentation
+   under the fingers and seen again lifted (a bowl picked up a second time). A cluster the closed hand touches
+   that also holds most of another track's last sighting, unmoved, is split first (``_separate_merged``): that
+   track's unmoved surface goes back to it, the rest is the held object (a mug set into the microwave). A
+   track is a candidate: its masks per key frame (empty where it was not seen), named ``object#<j>``; its segmentation
    score is the share of key frames it was seen in.
 
 4. **Positions that occlusion does not move**: a track's position in key frame k is its reference centroid
@@ -55,6 +57,8 @@ STITCH_PX = 2  # pixels of slack around where the other was last seen
 HOLD_M = 0.08  # m: a track this close to the closed gripper's end effector moves with it when linking
 ATTACH_M = 0.045  # m: two tracks this close in every key frame both are seen in ...
 RIGID_M = 0.02  # m: ... whose centroid offset varies less than this are parts of one rigid body
+LIFT_M = 0.04  # m: a held track raised this far above its first sighting was picked up (a drawer front is not)
+SAME_M = 0.015  # m: a pixel whose world point moved less than this between two key frames shows the same surface
 MOVING_SHARE = 0.2  # a track's motion is the mean offset of its points that moved most (this share)
 
 
@@ -160,9 +164,10 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
     tracks: list[dict] = []  # {"masks": {k: mask}, "last": mask, "centroid": xyz, "seen": k, "touched": bool}
     for k in range(F):
         clusters = frame_clusters(points[k], robot[k], plane, None if rgb is None else rgb[k], colour_m)
+        alive = [t for t in tracks if k - t["seen"] <= 3]
+        clusters = _separate_merged(clusters, alive, points, k, ee, closed, plane)
         cents = [_centroid(points[k], m) for m in clusters]
         grip = _gripped(points[k], clusters, ee, closed, k)
-        alive = [t for t in tracks if k - t["seen"] <= 3]
         taken = set()
         if alive and clusters:
             cost = np.array([[_link_cost(t, m, c, g, ee, closed, k) for m, c, g in zip(clusters, cents, grip)]
@@ -184,6 +189,43 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
             masks[k] = m
         out.append(masks)
     return out, plane
+
+
+def _separate_merged(clusters: list[np.ndarray], alive: list[dict], points: list[np.ndarray], k: int,
+                     ee: np.ndarray | None, closed: np.ndarray | None, plane: Plane) -> list[np.ndarray]:
+    """Split a cluster the closed hand touches that also holds most of the last sighting of another track larger
+    than the one the hand carries (held, and lifted ``LIFT_M`` above its first sighting): the carried object set into
+    or onto another (a mug into the microwave, a bowl onto the plate) clusters with it in depth. The pixels
+    showing that track's surface where it was (world point within ``SAME_M`` of its last sighting's at the
+    same pixel) go back to it, the rest stays the carried object's."""
+    if ee is None or closed is None or not closed[k] or not alive:
+        return clusters
+    def carried(t: dict) -> bool:  # held now, and lifted off where it stood since (not a static or sliding part)
+        if not (t["touched"] and closed[t["seen"]]):
+            return False
+        z = [plane.height(_centroid(points[j], m)[None])[0] for j, m in sorted(t["masks"].items())]
+        return bool(max(z) - z[0] > LIFT_M)
+
+    held = [t for t in alive if carried(t)]
+    if not held:
+        return clusters
+    out = []
+    for m in clusters:
+        if not np.nanmin(np.linalg.norm(points[k][m] - ee[k], axis=1)) < GRIP_M:
+            out.append(m)
+            continue
+        split = None
+        for t in alive:
+            last = t["last"]
+            if any(t is h for h in held) or last.sum() <= max(h["last"].sum() for h in held):
+                continue  # only what the held object is set into or onto: larger than it
+            moved = np.linalg.norm(np.nan_to_num(points[k] - points[t["seen"]], nan=1e6), axis=-1)
+            same = m & last & (moved < SAME_M)
+            if same.sum() >= 0.5 * last.sum() and (m & ~same).sum() >= MIN_POINTS:
+                split = (same, m & ~same)
+                break
+        out.extend(split if split is not None else [m])
+    return out
 
 
 def _link_cost(t: dict, m: np.ndarray, c: np.ndarray, gripped: bool, ee: np.ndarray | None,
