@@ -200,6 +200,7 @@ def _separate_merged(clusters: list[np.ndarray], alive: list[dict], points: list
     same pixel) go back to it, the rest stays the carried object's."""
     if ee is None or closed is None or not closed[k] or not alive:
         return clusters
+
     def carried(t: dict) -> bool:  # held now, and lifted off where it stood since (not a static or sliding part)
         if not (t["touched"] and closed[t["seen"]]):
             return False
@@ -210,8 +211,8 @@ def _separate_merged(clusters: list[np.ndarray], alive: list[dict], points: list
     if not held:
         return clusters
     out = []
-    for m in clusters:
-        if not np.nanmin(np.linalg.norm(points[k][m] - ee[k], axis=1)) < GRIP_M:
+    for m, touched in zip(clusters, _gripped(points[k], clusters, ee, closed, k), strict=True):
+        if not touched:
             out.append(m)
             continue
         split = None
@@ -281,7 +282,7 @@ def _regrasp(tracks: list[dict], points: list[np.ndarray], ee: np.ndarray | None
         a0 = s
         while a0 > 0 and closed[a0 - 1]:
             a0 -= 1
-        touched = closed[s] and np.nanmin(np.linalg.norm(points[s][b["masks"][s]] - ee[s], axis=1)) < GRIP_M
+        touched = closed[s] and _gripped(points[s], [b["masks"][s]], ee, closed, s)[0]
         best, dist = None, HOLD_M
         if touched and s > 0:
             for a in out:

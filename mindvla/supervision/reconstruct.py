@@ -392,7 +392,8 @@ def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005, wrist: bool = True, 
             raise ReconstructError(f"{view.path}: {where} has no '{key}' (rgbd-fusion needs depth and camera "
                                    "matrices)")
     pts, cols = [], []
-    for k in fusion_frames(view, cand):
+    frames = fusion_frames(view, cand)
+    for k in frames:
         m = cv2.erode(cand.masks[k].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         if m.sum() < 8:
             m = cand.masks[k]
@@ -412,7 +413,7 @@ def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005, wrist: bool = True, 
     P, C = P[ok], C[ok]
     method = "rgbd-fusion"
     if mirror and np.ptp(P[:, :2], axis=0).max() <= MIRROR_MAX_M:  # what a hand holds, not a cabinet or a stove
-        Q = mirror_points(view, P, fusion_frames(view, cand)[0])
+        Q = mirror_points(view, P, frames[0])
         if len(Q):
             _, nn = cKDTree(P).query(Q)
             P, C = np.concatenate([P, Q]), np.concatenate([C, C[nn]])
