@@ -189,3 +189,26 @@ def test_an_object_set_against_a_larger_one_stays_its_own_track_and_leaves_the_o
     assert len(oven) == 1 and oven[0][2].sum() == 64 and not oven[0][2, r + 4, c + 11]  # whole, without the mug
     mug = [t for t in tracks if t[0, rm + 3, cm + 3]]
     assert len(mug) == 1 and mug[0][2, r + 4, c + 11] and mug[0][2].sum() == 36
+
+
+def test_an_object_set_down_on_another_stays_its_own_track_after_the_hand_lets_go():
+    # a 6 x 6 px pot picked up, carried and set down half over an 8 x 8 px stove; the hand opens and leaves:
+    # pot and stove are one cluster in depth in every key frame after, and stay two tracks
+    F = 5
+    depth = np.ones((F, H, W), np.float32)
+    robot = np.zeros((F, H, W), bool)
+    r, c = _pix(0.0, 0.1)
+    depth[:, r:r + 8, c:c + 8] = 0.98  # the stove, 2 cm tall, never moves
+    rp, cp = _pix(0.3, -0.1)
+    depth[0, rp:rp + 6, cp:cp + 6] = 0.95  # the pot on the table
+    depth[1, r + 1:r + 7, c + 12:c + 18] = 0.85  # lifted 10 cm beside the stove
+    depth[2:, r + 1:r + 7, c + 5:c + 11] = 0.96  # set down over the stove's right edge
+    ee = np.array([[0.35, -0.14, 0.07], [0.24, 0.06, 0.17], [0.17, 0.06, 0.06], [0.17, 0.06, 0.2],
+                   [0.17, 0.3, 0.3]])
+    closed = np.array([True, True, True, False, False])
+    tracks = O.track_objects(depth, robot, K, T_WORLD, ee=ee, closed=closed)[0]
+    pot = [t for t in tracks if t[0, rp + 3, cp + 3]]
+    assert len(pot) == 1 and all(pot[0][k].sum() == 36 and pot[0][k, r + 4, c + 8] for k in (2, 3, 4))
+    stove = [t for t in tracks if t[0, r + 4, c + 2]]
+    assert len(stove) == 1 and all(stove[0][k].sum() == 64 - 18 and not stove[0][k, r + 4, c + 8]
+                                   for k in (2, 3, 4))

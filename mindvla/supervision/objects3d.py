@@ -24,8 +24,10 @@ No instance id, object name, pose or mesh of the simulator is read. Per demo:
    under the fingers and seen again lifted (a bowl picked up a second time). A cluster the closed hand touches
    that also holds most of another track's last sighting, unmoved, is split first (``_separate_merged``): that
    track's unmoved surface goes back to it, the rest is the held object (a mug set into the microwave). A
-   track is a candidate: its masks per key frame (empty where it was not seen), named ``object#<j>``; its segmentation
-   score is the share of key frames it was seen in.
+   cluster in which two tracks are seen again, one of them an object the hand picked up, is split between them
+   (``_split_shared``: what never moved keeps its unmoved surface): a moka pot set down on the stove stays its
+   own track after the hand let go. A track is a candidate: its masks per key frame (empty where it was not
+   seen), named ``object#<j>``; its segmentation score is the share of key frames it was seen in.
 
 4. **Positions that occlusion does not move**: a track's position in key frame k is its reference centroid
    (the frame where it shows most pixels, among the first quarter) plus the mean offset of the 20% of its
@@ -166,6 +168,7 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
         clusters = frame_clusters(points[k], robot[k], plane, None if rgb is None else rgb[k], colour_m)
         alive = [t for t in tracks if k - t["seen"] <= 3]
         clusters = _separate_merged(clusters, alive, points, k, ee, closed, plane)
+        clusters = _split_shared(clusters, alive, points, k, ee, closed, plane)
         cents = [_centroid(points[k], m) for m in clusters]
         grip = _gripped(points[k], clusters, ee, closed, k)
         taken = set()
@@ -226,6 +229,64 @@ def _separate_merged(clusters: list[np.ndarray], alive: list[dict], points: list
                 split = (same, m & ~same)
                 break
         out.extend(split if split is not None else [m])
+    return out
+
+
+def _lifted(t: dict, points: list[np.ndarray], closed: np.ndarray, plane: Plane) -> bool:
+    """The hand picked ``t`` up at some point: touched with the gripper closed, its centroid ``LIFT_M`` above its
+    first sighting (cached on the track once true)."""
+    if not t.get("lifted") and t["touched"] and closed[t["seen"]]:
+        z = [plane.height(_centroid(points[j], m)[None])[0] for j, m in sorted(t["masks"].items())]
+        t["lifted"] = bool(np.nanmax(z) - z[0] > LIFT_M)
+    return bool(t.get("lifted"))
+
+
+def _split_shared(clusters: list[np.ndarray], alive: list[dict], points: list[np.ndarray], k: int,
+                  ee: np.ndarray | None, closed: np.ndarray | None, plane: Plane) -> list[np.ndarray]:
+    """Split a cluster in which two or more tracks are seen again, one of them an object the hand picked up
+    (``_lifted``), none of them held by the closed hand (``_separate_merged``'s case): a track is seen again in a
+    cluster when half its last sighting's points lie within ``SAME_M`` of the cluster's. A track never picked
+    up keeps its unmoved surface (a pixel whose world point is within ``SAME_M`` of its last sighting's at that
+    pixel); the rest goes to the picked-up track with the nearest point. A moka pot set down on the stove stays
+    its own track after the hand let go, the stove keeps what is still the stove."""
+    from scipy.spatial import cKDTree
+
+    if ee is None or closed is None or len(alive) < 2 or not any(_lifted(t, points, closed, plane) for t in alive):
+        return clusters
+    clouds = []
+    for t in alive:
+        p = points[t["seen"]][t["last"]]
+        clouds.append(p[np.isfinite(p).all(1)])
+    out = []
+    for m in clusters:
+        q = points[k][m]
+        tree = cKDTree(q)
+        claim = [j for j, c in enumerate(clouds) if len(c) and (tree.query(c)[0] < SAME_M).mean() >= 0.5]
+        picked = [j for j in claim if alive[j].get("lifted")]
+        held = closed[k] and any(alive[j]["touched"] and closed[alive[j]["seen"]] for j in claim)
+        if len(claim) < 2 or not picked or held:
+            out.append(m)
+            continue
+        parts = []
+        rest = m.copy()
+        for j in claim:
+            if j in picked:
+                continue
+            t = alive[j]
+            moved = np.linalg.norm(np.nan_to_num(points[k] - points[t["seen"]], nan=1e6), axis=-1)
+            same = rest & t["last"] & (moved < SAME_M)
+            if same.sum() >= MIN_POINTS:
+                parts.append(same)
+                rest &= ~same
+        idx = np.flatnonzero(rest.reshape(-1))
+        if len(idx):
+            lab = np.stack([cKDTree(clouds[j]).query(points[k].reshape(-1, 3)[idx])[0] for j in picked]).argmin(0)
+            for i in range(len(picked)):
+                part = np.zeros(m.size, bool)
+                part[idx[lab == i]] = True
+                if part.sum() >= MIN_POINTS:
+                    parts.append(part.reshape(m.shape))
+        out.extend(parts if len(parts) >= 2 else [m])
     return out
 
 
