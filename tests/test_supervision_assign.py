@@ -126,3 +126,21 @@ def test_settling_after_release_extends_the_grasp() -> None:
     a = assign(100, [7, 9], closed, pos, ee)
     assert a.phase_ok, a.reasons
     assert len(a.stages) == 2 and a.stages[0].end == 36 and a.m[36] == 0 and a.m[37] == 1
+
+
+def test_a_stage_that_moves_the_next_target_too_is_the_next_targets() -> None:
+    """A mug carried into the microwave (10-30), then the door closed (50-75): the mug's track, hidden behind
+    the door, is a few door pixels that swing 25 cm with it, farther than the door's own position moves (20 cm):
+    the second stage is still the microwave's. A regrasp of the mug that bumps the microwave stays the mug's."""
+    closed, pos, ee = _two_target_demo()
+    pos[7][50:76] = pos[7][30] + np.linspace((0, 0, 0), (0.25, 0, 0), 26)
+    pos[7][76:] = pos[7][75]
+    pos[9][50:76] = pos[9][50] + np.linspace((0, 0, 0), (0.2, 0, 0), 26)
+    pos[9][76:] = pos[9][75]
+    a = assign(100, [7, 9], closed, pos, ee)
+    assert a.phase_ok, a.reasons
+    assert [s.target for s in a.stages] == [0, 1] and (a.m[31:] == 1).all()
+    pos[9][50:76] = pos[9][50] + np.linspace((0, 0, 0), (0.04, 0, 0), 26)  # bumped 4 cm: not what was moved
+    pos[9][76:] = pos[9][75]
+    a = assign(100, [7, 9], closed, pos, ee)
+    assert [s.target for s in a.stages] == [0, 0] and not a.phase_ok

@@ -7,7 +7,10 @@
    heights/step without depth) while the end effector is near it. A push of the object just released
    (within ``SETTLE`` steps) is that grasp's object settling and extends the grasp stage.
 3. Each stage's **mover** is the chosen instance that travelled farthest during it (None if none moved
-   more than ``MOVE_MIN``).
+   more than ``MOVE_MIN``). A stage right after one that moved the current target, whose farthest mover is that
+   target again while the next target moved at least ``NEXT_SHARE`` as far, is the next target's (the
+   microwave's door closed in front of the mug set inside: the mug's few visible pixels are then the moving
+   door's; a bowl bumped 2 cm while its drawer is pulled 15 cm does not count).
 4. Stages are **matched in order** to the targets: a stage whose mover is the current target's instance
    stays with it; one whose mover is a later target's instance advances to that target, unless the current
    target is still handled afterwards (the later one was moved out of its way first: the bowl before the
@@ -31,6 +34,7 @@ MAX_GAP = 2  # open steps bridged inside one grasp
 PUSH_SPEED = 0.004  # m/step (~8 cm/s at 20 Hz)
 MOVE_MIN = 0.02  # m: an instance "moved" during a stage
 NEAR_M = 0.15
+NEXT_SHARE = 0.5  # a stage right after target k's that moves target k + 1 this much as far as k is k + 1's
 SETTLE = 10  # steps: an object still moving this soon after its release is settling, not a new stage
 
 
@@ -94,6 +98,15 @@ def push_stages(closed: np.ndarray, positions: dict[int, np.ndarray], ee: np.nda
     return out
 
 
+def _travel(stage: Stage, positions: dict[int, np.ndarray]) -> dict[int, float]:
+    """How far each chosen instance travelled during ``stage`` (m, farthest from where it started)."""
+    out = {}
+    for inst, pos in positions.items():
+        seg = pos[stage.start:stage.end + 2]
+        out[inst] = float(np.linalg.norm(seg - seg[0], axis=1).max()) if len(seg) else 0.0
+    return out
+
+
 def _mover(stage: Stage, positions: dict[int, np.ndarray], move_min: float) -> int | None:
     best, far = None, move_min
     for inst, pos in positions.items():
@@ -141,6 +154,10 @@ def assign(T: int, target_instances: list[int | None], closed: np.ndarray,
     k = 0
     for i, s in enumerate(stages):
         advance = i > 0 and k + 1 < n and stages[i - 1].target == k
+        if advance and s.mover is not None and s.mover == target_instances[k] == stages[i - 1].mover:
+            d = _travel(s, positions)
+            if d.get(target_instances[k + 1], 0.0) >= max(move_min, NEXT_SHARE * d[s.mover]):
+                s.mover = target_instances[k + 1]  # the next target moved as much: it is what the hand moved
         if s.mover is not None:
             later = [j for j in range(k, n) if target_instances[j] == s.mover]
             if (later and later[0] > k and target_instances[k] not in target_instances[later[0]:]
