@@ -157,3 +157,23 @@ def test_mirror_completes_the_unseen_back_of_a_round_object_where_the_image_allo
     view, P = _cylinder_view(far_right=True)  # right of centre the camera sees 2 m away: free space
     Q = mirror_points(view, P, 0)
     assert 0.3 * len(P) < len(Q) < 0.6 * len(P) and (Q[:, 0] < 0.01).all()
+
+
+def test_a_hand_sized_object_standing_on_the_table_reaches_down_to_it():
+    """Seen from straight above, a 6 cm box 4 cm tall shows its top face only: the table plane under it (fitted to
+    the same depth) closes its hull at the table, 4 cm below; a box on a 10 cm stand is left as seen."""
+    from types import SimpleNamespace
+
+    from mindvla.supervision.reconstruct import SUPPORT_MAX_M, support_points
+
+    Kt = np.array([[64.0, 0, 32], [0, 64.0, 32], [0, 0, 1]])
+    T = np.eye(4)  # world -> camera: 1 m above the table (z = 0), looking straight down
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = -T[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    depth = np.ones((1, H, W), np.float32)
+    view = SimpleNamespace(K=Kt, T_world=T, depth=depth, robot=np.zeros((1, H, W), bool))
+    xy = np.stack(np.meshgrid(np.linspace(-0.03, 0.03, 5), np.linspace(-0.03, 0.03, 5)), -1).reshape(-1, 2)
+    top = np.column_stack([xy, np.full(len(xy), 0.04)])
+    Q = support_points(view, top)
+    assert len(Q) == len(top) and np.allclose(Q[:, :2], top[:, :2]) and np.allclose(Q[:, 2], 0.0, atol=1e-3)
+    assert SUPPORT_MAX_M < 0.1 and len(support_points(view, top + (0, 0, 0.1))) == 0

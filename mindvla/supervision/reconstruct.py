@@ -25,7 +25,10 @@ The unseen back of an object a hand can hold (cloud at most ``MIRROR_MAX_M`` wid
 symmetry (``mirror_points``, after Bohg et al. 2011): the cloud reflected through the vertical axis of the circle
 fitted to its table projection, reflected points that the image shows as free space dropped ("+mirror"). Chosen
 on LIBERO-Goal demos (22 reconstructions: bowls and bottles 1-8 mm better, cabinets and the stove worse by up
-to 5 mm, hence the width rule), checked on LIBERO-10 (38: 31 better, none worse).
+to 5 mm, hence the width rule), checked on LIBERO-10 (38: 31 better, none worse). Such an object standing on
+the table (its lowest point within ``SUPPORT_MAX_M`` of the table plane) reaches down to it: its lowest ring of
+points is projected onto the plane (``support_points``, "+support"), what the camera never sees where the object
+meets the table.
 
 SAM 3D Objects (image-to-3D) is not available here (no weights, no network); it is not implemented.
 """
@@ -53,6 +56,8 @@ WRIST_GROW_M = 0.015  # a wrist point joins the cloud within this distance of th
 WRIST_ABOVE_TABLE_M = 0.004  # and this far above the fitted table plane (m)
 MIRROR_MAX_M = 0.15  # clouds wider than this (m, on the table) are fixtures: not mirrored
 MIRROR_FREE_M = 0.01  # a mirrored point this much nearer the camera than the observed depth lies in free space (m)
+SUPPORT_MAX_M = 0.06  # m: a hand-sized cloud whose lowest point is this close above the table stands on it
+SUPPORT_RING_M = 0.02  # m: ... and its points this close above its lowest are projected down onto the table
 METHODS = ("sim-mesh", "rgbd-fusion")
 
 
@@ -379,8 +384,31 @@ def mirror_points(view: Any, P: np.ndarray, frame: int) -> np.ndarray:
     return Q[~free]
 
 
-def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005, wrist: bool = True, mirror: bool = True
-                ) -> TargetMesh:
+def support_points(view: Any, P: np.ndarray) -> np.ndarray:
+    """The table under a cloud that stands on it: the points of ``P`` [N, 3] (world) within ``SUPPORT_RING_M`` of
+    its lowest, projected onto the table plane (RANSAC over the first frame's depth, the robot excluded), when that
+    lowest point is within ``SUPPORT_MAX_M`` of the table (an object resting on it; the camera never sees where it
+    touches: the lowest pixels of its sides are hidden by the object itself or cut by the clustering's height)."""
+    from mindvla.supervision.objects3d import back_project, fit_table
+
+    table = back_project(view.depth[0], view.K, view.T_world)
+    ok = np.isfinite(table).all(-1)
+    if view.robot is not None:
+        ok &= ~view.robot[0]
+    try:
+        plane = fit_table(table[ok])
+    except ValueError:
+        return np.zeros((0, 3))
+    h = plane.height(P)
+    if not len(P) or h.min() > SUPPORT_MAX_M or h.min() < -SUPPORT_MAX_M:
+        return np.zeros((0, 3))
+    Q = P[h <= h.min() + SUPPORT_RING_M].copy()
+    Q[:, 2] = plane.a * Q[:, 0] + plane.b * Q[:, 1] + plane.c
+    return Q
+
+
+def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005, wrist: bool = True, mirror: bool = True,
+                support: bool = True) -> TargetMesh:
     """Convex hull of the candidate's fused, pre-contact, world-frame point cloud (see module docstring); with
     ``wrist`` and a wrist depth in the demo, its pre-contact wrist points near the cloud join it."""
     import cv2
@@ -425,6 +453,12 @@ def rgbd_fusion(view: Any, cand: Any, voxel: float = 0.005, wrist: bool = True, 
             _, keep = np.unique(np.floor(P / voxel).astype(np.int64), axis=0, return_index=True)
             P, C = P[keep], C[keep]
             method += "+wrist"
+    if support and np.ptp(P[:, :2], axis=0).max() <= MIRROR_MAX_M:  # not a fixture (a stove: its base is no ring)
+        Q = support_points(view, P)
+        if len(Q):
+            _, nn = cKDTree(P).query(Q)
+            P, C = np.concatenate([P, Q]), np.concatenate([C, C[nn]])
+            method += "+support"
     try:
         hull = trimesh.convex.convex_hull(P)
     except Exception as e:  # noqa: BLE001 - qhull fails on degenerate (planar) clouds
