@@ -212,3 +212,27 @@ def test_an_object_set_down_on_another_stays_its_own_track_after_the_hand_lets_g
     stove = [t for t in tracks if t[0, r + 4, c + 2]]
     assert len(stove) == 1 and all(stove[0][k].sum() == 64 - 18 and not stove[0][k, r + 4, c + 8]
                                    for k in (2, 3, 4))
+
+
+def test_the_second_object_picked_up_and_set_down_stays_its_own_track_too():
+    # a box picked up and put back first (an earlier track, lifted), then the pot of the test above
+    F = 8
+    depth = np.ones((F, H, W), np.float32)
+    robot = np.zeros((F, H, W), bool)
+    r, c = _pix(0.0, 0.1)
+    depth[:, r:r + 8, c:c + 8] = 0.98  # the stove
+    rb, cb = _pix(-0.3, 0.35)
+    depth[:, rb:rb + 5, cb:cb + 5] = 0.95  # the box, first in the image, on the table ...
+    depth[1, rb:rb + 5, cb:cb + 5] = 0.85  # ... lifted 10 cm in key frame 1, put back
+    rp, cp = _pix(0.3, -0.1)
+    depth[:4, rp:rp + 6, cp:cp + 6] = 0.95  # the pot on the table, grasped in key frame 3
+    depth[4, r + 1:r + 7, c + 12:c + 18] = 0.85  # lifted beside the stove
+    depth[5:, r + 1:r + 7, c + 5:c + 11] = 0.96  # set down over the stove's right edge
+    box, pot = [-0.27, 0.32], [0.35, -0.14]
+    ee = np.array([[*box, 0.07], [*box, 0.17], [*box, 0.07], [*pot, 0.07], [0.24, 0.06, 0.17], [0.17, 0.06, 0.06],
+                   [0.17, 0.06, 0.2], [0.17, 0.3, 0.3]])
+    closed = np.array([True, True, False, True, True, True, False, False])
+    tracks = O.track_objects(depth, robot, K, T_WORLD, ee=ee, closed=closed)[0]
+    pot_track = [t for t in tracks if t[0, rp + 3, cp + 3]]
+    assert len(pot_track) == 1 and all(pot_track[0][k].sum() == 36 and pot_track[0][k, r + 4, c + 8]
+                                       for k in (5, 6, 7))

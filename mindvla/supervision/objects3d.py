@@ -251,7 +251,10 @@ def _split_shared(clusters: list[np.ndarray], alive: list[dict], points: list[np
     its own track after the hand let go, the stove keeps what is still the stove."""
     from scipy.spatial import cKDTree
 
-    if ee is None or closed is None or len(alive) < 2 or not any(_lifted(t, points, closed, plane) for t in alive):
+    if ee is None or closed is None or len(alive) < 2:
+        return clusters
+    lifted = [_lifted(t, points, closed, plane) for t in alive]  # every track's flag, not the first one's
+    if not any(lifted):
         return clusters
     clouds = []
     for t in alive:
@@ -262,7 +265,7 @@ def _split_shared(clusters: list[np.ndarray], alive: list[dict], points: list[np
         q = points[k][m]
         tree = cKDTree(q)
         claim = [j for j, c in enumerate(clouds) if len(c) and (tree.query(c)[0] < SAME_M).mean() >= 0.5]
-        picked = [j for j in claim if alive[j].get("lifted")]
+        picked = [j for j in claim if lifted[j]]
         held = closed[k] and any(alive[j]["touched"] and closed[alive[j]["seen"]] for j in claim)
         if len(claim) < 2 or not picked or held:
             out.append(m)
