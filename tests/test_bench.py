@@ -205,14 +205,19 @@ def test_stopwatch_keeps_the_time_of_a_stage_that_failed_or_is_still_running(tmp
     clock = bench.Stopwatch(tmp_path / "timings.json", beat_s=0.05)
     seen = []
 
-    def slow() -> None:
-        time.sleep(0.3)
-        seen.append(json.loads((tmp_path / "timings.json").read_text()).get("train", 0.0))  # written while running
+    def slow() -> None:  # runs until the beat has written at least 0.2 s of it (or 10 s: a beat that never came)
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 10:
+            time.sleep(0.05)
+            path = tmp_path / "timings.json"
+            seen[:] = [json.loads(path.read_text()).get("train", 0.0) if path.exists() else 0.0]
+            if seen[0] >= 0.2 and time.perf_counter() - t0 >= 0.3:
+                break
         raise RuntimeError("worker died")
 
     with pytest.raises(RuntimeError):
         clock.run("train", slow)
-    assert seen[0] >= 0.2  # the beat wrote the running stage's time (every 0.05 s, 0.3 s in)
+    assert seen[0] >= 0.2  # the beat wrote the running stage's time while it ran (every 0.05 s)
     assert (tmp_path / "timings.json").exists() and "train" in json.loads((tmp_path / "timings.json").read_text())
     resumed = bench.Stopwatch(tmp_path / "timings.json", beat_s=0.05)
     resumed.run("train", lambda: time.sleep(0.2))
