@@ -204,13 +204,8 @@ def _separate_merged(clusters: list[np.ndarray], alive: list[dict], points: list
     if ee is None or closed is None or not closed[k] or not alive:
         return clusters
 
-    def carried(t: dict) -> bool:  # held now, and lifted off where it stood since (not a static or sliding part)
-        if not (t["touched"] and closed[t["seen"]]):
-            return False
-        z = [plane.height(_centroid(points[j], m)[None])[0] for j, m in sorted(t["masks"].items())]
-        return bool(max(z) - z[0] > LIFT_M)
-
-    held = [t for t in alive if carried(t)]
+    # held now, and lifted off where it stood since (not a static or sliding part)
+    held = [t for t in alive if t["touched"] and closed[t["seen"]] and _lifted(t, points, closed, plane)]
     if not held:
         return clusters
     out = []
@@ -223,13 +218,19 @@ def _separate_merged(clusters: list[np.ndarray], alive: list[dict], points: list
             last = t["last"]
             if any(t is h for h in held) or last.sum() <= max(h["last"].sum() for h in held):
                 continue  # only what the held object is set into or onto: larger than it
-            moved = np.linalg.norm(np.nan_to_num(points[k] - points[t["seen"]], nan=1e6), axis=-1)
-            same = m & last & (moved < SAME_M)
+            same = m & _unmoved(t, points, k)
             if same.sum() >= 0.5 * last.sum() and (m & ~same).sum() >= MIN_POINTS:
                 split = (same, m & ~same)
                 break
         out.extend(split if split is not None else [m])
     return out
+
+
+def _unmoved(t: dict, points: list[np.ndarray], k: int) -> np.ndarray:
+    """[H, W] bool: the pixels of ``t``'s last sighting whose world point in key frame ``k`` is within ``SAME_M`` of
+    the one there then (the same surface, unmoved)."""
+    moved = np.linalg.norm(np.nan_to_num(points[k] - points[t["seen"]], nan=1e6), axis=-1)
+    return t["last"] & (moved < SAME_M)
 
 
 def _lifted(t: dict, points: list[np.ndarray], closed: np.ndarray, plane: Plane) -> bool:
@@ -275,9 +276,7 @@ def _split_shared(clusters: list[np.ndarray], alive: list[dict], points: list[np
         for j in claim:
             if j in picked:
                 continue
-            t = alive[j]
-            moved = np.linalg.norm(np.nan_to_num(points[k] - points[t["seen"]], nan=1e6), axis=-1)
-            same = rest & t["last"] & (moved < SAME_M)
+            same = rest & _unmoved(alive[j], points, k)
             if same.sum() >= MIN_POINTS:
                 parts.append(same)
                 rest &= ~same
