@@ -86,6 +86,24 @@ def test_push_stage_without_grasp() -> None:
     assert (a.m == 0).all()
 
 
+def test_push_stages_read_point_tracks_where_known() -> None:
+    """Key-frame positions that miss a push (the drawer static between key frames) and tracks that see it;
+    jitter in the tracks that goes back and forth is no push."""
+    T = 60
+    closed = np.zeros(T, bool)
+    still = np.zeros((T, 3))
+    ee = np.zeros((T, 3)) + (0, 0.05, 0)
+    steps = np.full((T, 3), np.nan)
+    steps[20:40] = (0, -0.0075, 0)  # 15 cm over 20 steps
+    a = assign(T, [3], closed, {3: still}, ee, tracks={3: steps})
+    assert a.phase_ok and [(s.kind, s.start, s.end) for s in a.stages] == [("push", 20, 39)]
+    assert assign(T, [3], closed, {3: still}, ee).stages == []  # without tracks: nothing moved
+    jitter = np.full((T, 3), np.nan)
+    jitter[20:40] = (0, 0.006, 0)
+    jitter[21:40:2] = (0, -0.006, 0)
+    assert assign(T, [3], closed, {3: still}, ee, tracks={3: jitter}).stages == []
+
+
 def test_same_entity_twice_and_interpolation() -> None:
     T = 90
     closed = np.zeros(T, bool)

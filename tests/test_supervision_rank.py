@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mindvla.supervision.candidates import Candidate, DemoView, candidate_motion, recorded_candidates
-from mindvla.supervision.rank import WEIGHTS, lexical_similarity, motion_scores, rank
+from mindvla.supervision.rank import WEIGHTS, Looks, lexical_similarity, motion_scores, rank, word_scores
 
 
 def test_weights_fixed_and_sum_to_one() -> None:
@@ -103,6 +103,67 @@ def test_alike_targets_take_the_last_objects_the_gripper_held() -> None:
     # a single target is left to its scores
     r = rank(["bowl"], [0], names, [0, 1, 2, 3], np.ones(4), mot, times=times, handled=[3, 0, 2])[0]
     assert r.chosen == 3
+
+
+def _three_looks() -> Looks:
+    """A black bowl on the robot's left, a white one on its right (higher, bigger), a red block in front."""
+    rgb = np.array([[0.08, 0.08, 0.1], [0.9, 0.9, 0.88], [0.8, 0.1, 0.1]])
+    area = np.array([0.010, 0.016, 0.004])
+    pos = np.array([[0.0, 0.2, 0.90], [0.0, -0.2, 1.05], [0.2, 0.0, 0.90]])
+    return Looks(rgb, area, pos)
+
+
+def test_word_scores_read_colour_size_and_position() -> None:
+    lk = _three_looks()
+    for phrase, best in (("black bowl", 0), ("white bowl", 1), ("red block", 2), ("left bowl", 0),
+                         ("right bowl", 1), ("top drawer", 1), ("front block", 2), ("big bowl", 1),
+                         ("small thing", 2)):
+        fit, used = word_scores(phrase, lk, [0, 1, 2])
+        assert int(np.argmax(fit)) == best, phrase
+        assert used and used[0] in phrase
+    assert word_scores("bowl", lk, [0, 1, 2]) == (None, [])
+    no_depth = Looks(lk.rgb, np.full(3, np.nan), np.full((3, 3), np.nan))
+    assert word_scores("left bowl", no_depth, [0, 1, 2]) == (None, [])  # no position to check: no word used
+
+
+def test_looks_reads_colour_area_and_first_position_of_each_candidate() -> None:
+    from mindvla.supervision.candidates import looks
+
+    F, H, W = 3, 32, 32
+    K = np.array([[32.0, 0, 16], [0, 32.0, 16], [0, 0, 1]])
+    rgb = np.zeros((F, H, W, 3), np.uint8)
+    rgb[:, 4:12, 4:12] = (200, 20, 20)
+    rgb[:, 20:24, 20:24] = (240, 240, 240)
+    depth = np.full((F, H, W), 2.0, np.float32)
+    view = DemoView(path=None, name="d", T=F, frames=np.arange(F), rgb=rgb, depth=depth, seg=None,  # type: ignore[arg-type]
+                    ee=None, closed=np.zeros(F, bool), poses={}, K=K, T_world=np.eye(4), instance_names={})
+    masks = np.zeros((2, F, H, W), bool)
+    masks[0, :, 4:12, 4:12] = True
+    masks[1, :, 20:24, 20:24] = True
+    pos = np.array([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0], [0.2, 0.0, 2.0]])
+    cands = [Candidate(i, f"object#{i}", masks[i], 1.0, "rgbd", pos + i, np.ones(F, bool), world=True)
+             for i in range(2)]
+    lk = looks(view, cands)
+    assert np.allclose(lk.rgb[0], np.array([200, 20, 20]) / 255) and np.allclose(lk.position[1], pos[0] + 1)
+    assert np.allclose(lk.area, [64 * 4.0 / 32**2, 16 * 4.0 / 32**2])  # pixels x (z / f)²
+    fit, used = word_scores("red bowl", lk, [0, 1])
+    assert used == ["red"] and fit[0] > fit[1]
+
+
+def test_the_phrases_words_break_a_tie_and_only_a_tie() -> None:
+    names = ["object#0", "object#1", "object#2"]  # class-agnostic: semantic scores tie
+    lk = _three_looks()
+    mot = np.array([0.95, 1.0, 0.0])  # both bowls moved about as much (within TIE)
+    r = rank(["black bowl"], [0], names, [0, 1, 2], np.ones(3), mot, looks=lk)[0]
+    assert r.chosen == 0 and "'black'" in r.why
+    assert rank(["white bowl"], [0], names, [0, 1, 2], np.ones(3), mot, looks=lk)[0].chosen == 1
+    assert rank(["bowl"], [0], names, [0, 1, 2], np.ones(3), mot, looks=lk)[0].chosen == 1  # no words: scores
+    mot = np.array([0.5, 1.0, 0.0])  # the white one clearly moved: interaction beats the words
+    assert rank(["black bowl"], [0], names, [0, 1, 2], np.ones(3), mot, looks=lk)[0].chosen == 1
+    # two targets that each took one bowl: the words do not trade them (that is the order of interaction's)
+    rs = rank(["black bowl", "white bowl"], [0, 1], names, [0, 1, 2], np.ones(3), np.array([1.0, 1.0, 0.0]),
+              looks=lk)
+    assert sorted(r.chosen for r in rs) == [0, 1]
 
 
 def test_handled_in_order_names_one_object_per_closed_spell() -> None:

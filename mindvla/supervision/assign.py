@@ -4,8 +4,10 @@
    steps; runs separated by at most ``MAX_GAP`` open steps are one stage (re-grips).
 2. **Push stages** (needed when the gripper does not close: pushes, drawers, buttons): runs of open-gripper
    steps where one of the chosen instances moves faster than ``PUSH_SPEED`` (world m/step, or image
-   heights/step without depth) while the end effector is near it. A push of the object just released
-   (within ``SETTLE`` steps) is that grasp's object settling and extends the grasp stage.
+   heights/step without depth) while the end effector is near it, and goes at least ``MIN_STAGE`` such steps
+   far in all (jitter that goes back and forth is no push). The per-step motion is the instance's point
+   tracks (``tracks.track_steps``) where they are known, its key-frame positions elsewhere. A push of the
+   object just released (within ``SETTLE`` steps) is that grasp's object settling and extends the grasp stage.
 3. Each stage's **mover** is the chosen instance that travelled farthest during it (None if none moved
    more than ``MOVE_MIN``). A stage right after one that moved the current target, whose farthest mover is that
    target again while the next target moved at least ``NEXT_SHARE`` as far, is the next target's (the
@@ -83,18 +85,28 @@ def grasp_stages(closed: np.ndarray) -> list[Stage]:
     return [Stage(s, e, "grasp") for s, e in runs(closed, MIN_STAGE, MAX_GAP)]
 
 
+def motion(pos: np.ndarray, tracked: np.ndarray | None = None) -> np.ndarray:
+    """[T, D] per-step motion of one instance: point-track steps where known (``tracked`` [T, 3], NaN where
+    not), the key-frame positions' differences elsewhere (step 0: none)."""
+    vec = np.zeros_like(np.asarray(pos, float))
+    vec[1:] = np.diff(pos, axis=0)
+    if tracked is not None and tracked.shape == vec.shape:
+        known = np.isfinite(tracked).all(1)
+        vec[known] = tracked[known]
+    return vec
+
+
 def push_stages(closed: np.ndarray, positions: dict[int, np.ndarray], ee: np.ndarray | None,
-                speed: float = PUSH_SPEED) -> list[Stage]:
+                speed: float = PUSH_SPEED, tracks: dict[int, np.ndarray] | None = None) -> list[Stage]:
     """Open-gripper intervals where a chosen instance moves with the end effector near it."""
-    T = len(closed)
     out = []
     for inst, pos in positions.items():
-        v = np.zeros(T)
-        v[1:] = np.linalg.norm(np.diff(pos, axis=0), axis=1)
-        moving = (v > speed) & ~np.asarray(closed, bool)
+        vec = motion(pos, (tracks or {}).get(inst))
+        moving = (np.linalg.norm(vec, axis=1) > speed) & ~np.asarray(closed, bool)
         if ee is not None:
             moving &= np.linalg.norm(pos - ee, axis=1) < NEAR_M
-        out += [Stage(s, e, "push", inst) for s, e in runs(moving, MIN_STAGE, MAX_GAP)]
+        out += [Stage(s, e, "push", inst) for s, e in runs(moving, MIN_STAGE, MAX_GAP)
+                if np.linalg.norm(vec[s:e + 1].sum(0)) >= MIN_STAGE * speed]
     return out
 
 
@@ -119,11 +131,13 @@ def _mover(stage: Stage, positions: dict[int, np.ndarray], move_min: float) -> i
 
 def assign(T: int, target_instances: list[int | None], closed: np.ndarray,
            positions: dict[int, np.ndarray] | None = None, ee: np.ndarray | None = None,
-           move_min: float = MOVE_MIN, push_speed: float = PUSH_SPEED) -> Assignment:
+           move_min: float = MOVE_MIN, push_speed: float = PUSH_SPEED,
+           tracks: dict[int, np.ndarray] | None = None) -> Assignment:
     """m_t and the phase check of one demo.
 
     target_instances: chosen instance id per parsed target (None: no instance found); closed [T];
-    positions: instance id -> [T, 3] per-step position of the chosen instances (None: no motion cues).
+    positions: instance id -> [T, 3] per-step position of the chosen instances (None: no motion cues);
+    tracks: instance id -> [T, 3] point-track steps (``tracks.track_steps``; NaN where unknown) for push stages.
     """
     n = len(target_instances)
     positions = positions or {}
@@ -135,7 +149,7 @@ def assign(T: int, target_instances: list[int | None], closed: np.ndarray,
     grasped = np.zeros(T, bool)
     for s in stages:
         grasped[s.start:s.end + 1] = True
-    for p in push_stages(closed, positions, ee, push_speed):
+    for p in push_stages(closed, positions, ee, push_speed, tracks):
         if not grasped[p.start:p.end + 1].any():
             stages.append(p)
     stages.sort(key=lambda s: s.start)

@@ -11,7 +11,8 @@ Per task (one demo file), in this order:
 3. reconstruct each chosen instance (``sim-mesh`` or ``rgbd-fusion``) from the first demo that chose it,
    render its canonical views, hash the canonical geometry; the teachers encode a geometry only once per
    output directory (target id ``<instance>-<hash8>``: an object used by many tasks is encoded once);
-4. per demo: temporal assignment m_t and the phase check (``assign.assign``), dynamic-region masks,
+4. per demo: temporal assignment m_t and the phase check (``assign.assign``; push stages from the chosen
+   objects' point tracks, ``tracks.track_steps``), dynamic-region masks,
    scene-frame and target-crop teacher features on the key frames (float16, stored with ``geo_steps``;
    the store expands them to every step);
 5. the task's record and arrays go to ``SupervisionWriter`` (atomic; a finished task is skipped on rerun),
@@ -58,6 +59,7 @@ from mindvla.supervision.reconstruct import (
     sim_mesh,
 )
 from mindvla.supervision.store import SupervisionWriter
+from mindvla.supervision.tracks import track_steps
 from mindvla.teachers.registry import teacher_labels
 
 BUILD_VERSION = 1
@@ -138,7 +140,7 @@ def _choose(view: cand_mod.DemoView, phrases: list[str], entities: list[int], sa
     mot = cand_mod.candidate_motion(view, cands)
     ranked = rank(phrases, entities, [c.name for c in cands], [c.instance for c in cands],
                   np.array([c.seg_score for c in cands]), mot, sem, cand_mod.interaction_times(view, cands),
-                  cand_mod.handled_in_order(view, cands))
+                  cand_mod.handled_in_order(view, cands), cand_mod.looks(view, cands))
     by_id = {c.instance: c for c in cands}
     chosen = [by_id.get(r.chosen) if r.chosen is not None else None for r in ranked]
     if sam3 is None and candidates == "rgbd":  # a chosen part becomes its whole rigid body (not another target)
@@ -285,10 +287,19 @@ def _analyse(f: DemoFile, reconstruct: str, sam3: Any, clip: Any, parser: Any, k
                                      else assign_mod.interpolate_positions(view.frames, c.position, c.valid, view.T))
         world = all(c is None or c.world for c in chosen)
         scale = 1.0 if world else 0.5  # image-height units without depth: looser thresholds
-        a = assign_mod.assign(view.T, inst, view.closed, positions, view.ee if world else None,
-                              move_min=assign_mod.MOVE_MIN * scale, push_speed=assign_mod.PUSH_SPEED * scale)
         rgb_all = np.asarray(view.rgb_all)
-        depth_all = f.frames(name, "agentview_depth") if "agentview_depth" in f.data[name]["obs"] else None
+        obs = f.data[name]["obs"]
+        depth_all = f.frames(name, "agentview_depth") if "agentview_depth" in obs else None
+        tracked = {}
+        if world and depth_all is not None and view.K is not None and view.T_world is not None:
+            robot_all = f.frames(name, "agentview_robot_mask") > 0 if "agentview_robot_mask" in obs else None
+            for c in chosen:  # point tracks for push stages (a recorded pose, privileged, needs none)
+                if c is not None and c.pose_name is None and c.instance not in tracked:
+                    tracked[c.instance] = track_steps(rgb_all, depth_all, view.K, view.T_world, view.frames,
+                                                      c.masks, robot_all)
+        a = assign_mod.assign(view.T, inst, view.closed, positions, view.ee if world else None,
+                              move_min=assign_mod.MOVE_MIN * scale, push_speed=assign_mod.PUSH_SPEED * scale,
+                              tracks=tracked)
         dyn = dynamic_masks(rgb_all, depth_all, out_size=DYN_SIZE)
         gk = np.unique(np.linspace(0, len(view.frames) - 1, min(GEO_FRAMES, len(view.frames))).round().astype(int))
         steps = view.frames[gk]

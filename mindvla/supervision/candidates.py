@@ -29,7 +29,7 @@ import numpy as np
 from mindvla.formats.hdf5 import DemoFile, DemoFileError
 from mindvla.supervision import objects3d
 from mindvla.supervision.objects3d import back_project, mask_iou
-from mindvla.supervision.rank import motion_scores
+from mindvla.supervision.rank import Looks, motion_scores
 
 NON_OBJECT = ("panda", "gripper", "robot", "mount", "arena", "background", "table", "floor", "wall", "world",
               "mocap", "tablelink", "retainingwall", "sawyer", "pedestal", "controller", "occluder", "right_",
@@ -439,6 +439,27 @@ def _motion(view: DemoView, cands: list[Candidate]) -> np.ndarray:
                          else (c.ee_dist < NEAR_M) | (np.linalg.norm(c.position - ee, axis=1) < NEAR_M)
                          for c in cands])
     return motion_scores(pos, valid, ee, closed, near=near)
+
+
+def looks(view: DemoView, cands: list[Candidate]) -> Looks:
+    """Each candidate's mean colour over its visible key frames, and the area it shows (m²) and its world
+    position on the first of them (the scene as the instruction describes it, before anything moved)."""
+    C = len(cands)
+    rgb, area, pos = np.zeros((C, 3)), np.full(C, np.nan), np.full((C, 3), np.nan)
+    for i, c in enumerate(cands):
+        seen = np.nonzero(c.masks.reshape(len(c.masks), -1).sum(1) >= MIN_PIXELS)[0]
+        if not len(seen):
+            continue
+        rgb[i] = np.median([view.rgb[k][c.masks[k]].mean(0) for k in seen], axis=0) / 255.0
+        k = int(seen[0])
+        if c.world and c.valid[k]:
+            pos[i] = c.position[k]
+        if view.depth is not None and view.K is not None:
+            z = view.depth[k][c.masks[k]]
+            z = z[z > 0]
+            if len(z):
+                area[i] = len(z) * float(np.median(z)) ** 2 / (view.K[0, 0] * view.K[1, 1])
+    return Looks(rgb, area, pos)
 
 
 def crops(view: DemoView, cands: list[Candidate], size: int = 224) -> np.ndarray:

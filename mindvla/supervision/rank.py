@@ -19,6 +19,14 @@ earlier entity ("both moka pots": the second pot). Where nothing in the phrases 
 does: the chosen instances go to the targets in the order the demonstration handled them (``times``), as the
 parse lists targets in execution order ("open the top drawer and put the bowl inside": the drawer, then the
 bowl).
+
+**Tie-breakers** (``Looks``, ``word_scores``): where the chosen candidate and another one no other target took
+score within ``TIE`` of each other, the phrase's own words decide between them: colour words against the
+candidate's mean colour ("black bowl", "yellow and white mug"), size words against the area it shows in
+square metres ("the big bowl"), spatial words against its world position in the robot's frame ("top
+drawer": highest; "left": +y, the robot's left; "front": +x, away from the robot's base). Relations to other
+objects ("the bowl between the plate and the ramekin") need those objects named, which class-agnostic
+candidates are not: they are left to CLIP / SAM 3 when configured.
 """
 
 from __future__ import annotations
@@ -47,6 +55,15 @@ SYNONYMS: dict[str, tuple[str, ...]] = {
     "bottle": ("bottle",), "dressing": ("dressing",), "juice": ("juice",), "bowl": ("bowl",),
     "plate": ("plate",), "book": ("book",), "microwave": ("microwave",), "ketchup": ("ketchup",),
 }
+TIE = 0.05  # total scores this close are a tie the phrase's colour, size and spatial words may break
+WORD_MARGIN = 0.1  # ... when the other candidate fits those words this much better (scores in [0, 1])
+HUES = {"red": 0.0, "orange": 30.0, "yellow": 55.0, "green": 120.0, "blue": 220.0, "purple": 275.0,
+        "violet": 275.0, "pink": 330.0, "brown": 25.0}  # degrees
+SIZE_WORDS = {"big": 1, "bigger": 1, "large": 1, "larger": 1, "tall": 1, "taller": 1, "huge": 1,
+              "small": -1, "smaller": -1, "little": -1, "tiny": -1, "short": -1}
+SPATIAL_WORDS = {"left": (1, 1), "right": (1, -1), "front": (0, 1), "back": (0, -1), "rear": (0, -1),
+                 "top": (2, 1), "upper": (2, 1), "highest": (2, 1), "bottom": (2, -1), "lower": (2, -1),
+                 "lowest": (2, -1)}  # word -> (world axis, sign) in the robot's frame
 GENERIC_HEADS = {"box", "bottle", "can", "carton", "jar", "pack", "packet", "container", "package", "object",
                  "thing", "item", "tin", "bag"}  # "cream cheese box": the modifier names the object
 NAME_STOP = {"obj", "link", "body", "main", "base", "new", "libero", "akita", "bigger", "glazed", "rim",
@@ -124,6 +141,84 @@ def motion_scores(positions: np.ndarray, valid: np.ndarray, ee: np.ndarray | Non
 
 
 @dataclass
+class Looks:
+    """What a phrase's colour, size and spatial words are checked against, per candidate."""
+
+    rgb: np.ndarray  # [C, 3] mean colour of its pixels, in [0, 1]
+    area: np.ndarray  # [C] the area it shows (m², NaN without depth)
+    position: np.ndarray  # [C, 3] world position (NaN without depth)
+
+
+def _colour_fit(word: str, rgb: np.ndarray) -> float:
+    """How well a mean colour [3] in [0, 1] fits a colour word, in [0, 1]."""
+    import colorsys
+
+    h, s, v = colorsys.rgb_to_hsv(*map(float, rgb))
+    if word == "black":
+        return 1.0 - v
+    if word == "white":
+        return (1.0 - s) * v
+    if word in ("grey", "gray", "silver"):
+        return (1.0 - s) * (1.0 - abs(2.0 * v - 1.0))
+    dh = np.deg2rad(h * 360.0 - HUES[word])
+    fit = s * (0.5 + 0.5 * np.cos(dh))
+    return float(fit * ((1.0 - v) if word == "brown" else min(1.0, 2.0 * v)))
+
+
+def word_scores(phrase: str, looks: Looks, idx: list[int]) -> tuple[np.ndarray | None, list[str]]:
+    """How well candidates ``idx`` fit the phrase's colour, size and spatial words: the mean over those words
+    of a [0, 1] fit each (sizes and positions min-max over ``idx``), and the words used; (None, []) when the
+    phrase has none that the candidates can be checked against."""
+    words = [w for w in re.split(r"[^a-z]+", phrase.lower()) if w]
+    parts, used = [], []
+    for w in words:
+        if w in HUES or w in ("black", "white", "grey", "gray", "silver"):
+            parts.append(np.array([_colour_fit(w, looks.rgb[i]) for i in idx]))
+        elif w in SIZE_WORDS or w in SPATIAL_WORDS:
+            if w in SIZE_WORDS:
+                x = SIZE_WORDS[w] * np.asarray(looks.area, float)[idx]
+            else:
+                axis, sign = SPATIAL_WORDS[w]
+                x = sign * np.asarray(looks.position, float)[idx, axis]
+            if not np.isfinite(x).all():
+                continue
+            span = x.max() - x.min()
+            parts.append((x - x.min()) / span if span > 1e-9 else np.full(len(idx), 0.5))
+        else:
+            continue
+        used.append(w)
+    return (np.mean(parts, axis=0), used) if parts else (None, [])
+
+
+def _break_ties(out: list[Ranked], entities: list[int], looks: Looks, instance_ids: list[int]) -> None:
+    """Where the chosen candidate and a candidate no other target took tie (``TIE``), the one that fits the
+    phrase's colour, size and spatial words by ``WORD_MARGIN`` better is chosen."""
+    col = {int(i): c for c, i in enumerate(instance_ids)}
+    firsts: dict[int, Ranked] = {}
+    for r, ent in zip(out, entities, strict=True):
+        firsts.setdefault(ent, r)
+    for r in firsts.values():
+        if r.chosen is None:
+            continue
+        taken = {x.chosen for x in firsts.values() if x is not r}
+        best = next(s for s in r.scores if s["instance"] == r.chosen)
+        tied = [r.chosen] + [s["instance"] for s in r.scores if s["instance"] != r.chosen
+                             and s["instance"] not in taken and best["score"] - s["score"] <= TIE]
+        if len(tied) < 2:
+            continue
+        fit, used = word_scores(r.phrase, looks, [col[i] for i in tied])
+        if fit is None:
+            continue
+        k = int(np.argmax(fit))
+        if k == 0 or fit[k] - fit[0] < WORD_MARGIN:
+            continue
+        new = next(s for s in r.scores if s["instance"] == tied[k])
+        r.why = (f"{new['name']}: ties {best['name']} (score {new['score']:.3f} vs {best['score']:.3f}); "
+                 f"the phrase's {', '.join(repr(w) for w in used)} fit it better ({fit[k]:.2f} vs {fit[0]:.2f})")
+        r.chosen = tied[k]
+
+
+@dataclass
 class Ranked:
     """The ranking of one phrase: candidates best first, with their score parts."""
 
@@ -135,7 +230,8 @@ class Ranked:
 
 def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids: list[int],
          seg_scores: np.ndarray, motion: np.ndarray, semantic: np.ndarray | None = None,
-         times: np.ndarray | None = None, handled: list[int] | None = None) -> list[Ranked]:
+         times: np.ndarray | None = None, handled: list[int] | None = None,
+         looks: Looks | None = None) -> list[Ranked]:
     """Choose one candidate instance per target.
 
     names / instance_ids / seg_scores [C] / motion [C] describe the candidates; ``semantic`` [P, C] replaces
@@ -144,7 +240,8 @@ def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids
     phrases cannot tell the candidates apart, N targets take the last N distinct objects handled (an
     instruction's targets are what the demo handled last; what it moved before was out of the way), else the
     best N in the order ``times`` gives. A repeated entity keeps its first choice; a new entity takes the
-    best candidate not chosen for an earlier one.
+    best candidate not chosen for an earlier one. ``looks``: the candidates' colour, area and position, for
+    the phrase's own words to break ties (``_break_ties``).
     """
     C = len(names)
     if C == 0:
@@ -152,6 +249,8 @@ def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids
     out = _rank_each(phrases, entities, names, instance_ids, seg_scores, motion, semantic)
     if times is not None:
         _order_by_interaction(out, entities, instance_ids, np.asarray(times, float), handled or [])
+    if looks is not None:
+        _break_ties(out, entities, looks, instance_ids)
     return out
 
 
