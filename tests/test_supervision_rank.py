@@ -160,6 +160,17 @@ def test_the_phrases_words_break_a_tie_and_only_a_tie() -> None:
     assert rank(["bowl"], [0], names, [0, 1, 2], np.ones(3), mot, looks=lk)[0].chosen == 1  # no words: scores
     mot = np.array([0.5, 1.0, 0.0])  # the white one clearly moved: interaction beats the words
     assert rank(["black bowl"], [0], names, [0, 1, 2], np.ones(3), mot, looks=lk)[0].chosen == 1
+    # a candidate the hand never moved does not win by words, however close its score
+    mot = np.array([0.0, 0.1, 0.0])
+    assert rank(["black bowl"], [0], names, [0, 1, 2], np.ones(3), mot, looks=lk)[0].chosen == 1
+    # a choice the order of handling made stays: "bottom drawer" is the second object held, not the lowest
+    rs = rank(["black bowl", "bottom drawer"], [0, 1], names, [0, 1, 2], np.ones(3), np.array([0.4, 1.0, 0.45]),
+              times=np.array([30.0, 10.0, 40.0]), handled=[1, 0])
+    assert [r.chosen for r in rs] == [1, 0] and rs[1].by_interaction
+    low = Looks(lk.rgb, lk.area, lk.position + np.array([[0, 0, 0], [0, 0, 0], [0, 0, -0.2]]))  # #2 lowest
+    with_looks = rank(["black bowl", "bottom drawer"], [0, 1], names, [0, 1, 2], np.ones(3),
+                      np.array([0.4, 1.0, 0.45]), times=np.array([30.0, 10.0, 40.0]), handled=[1, 0], looks=low)
+    assert [r.chosen for r in with_looks] == [1, 0]
     # two targets that each took one bowl: the words do not trade them (that is the order of interaction's)
     rs = rank(["black bowl", "white bowl"], [0, 1], names, [0, 1, 2], np.ones(3), np.array([1.0, 1.0, 0.0]),
               looks=lk)

@@ -21,12 +21,15 @@ parse lists targets in execution order ("open the top drawer and put the bowl in
 bowl).
 
 **Tie-breakers** (``Looks``, ``word_scores``): where the chosen candidate and another one no other target took
-score within ``TIE`` of each other, the phrase's own words decide between them: colour words against the
-candidate's mean colour ("black bowl", "yellow and white mug"), size words against the area it shows in
-square metres ("the big bowl"), spatial words against its world position in the robot's frame ("top
-drawer": highest; "left": +y, the robot's left; "front": +x, away from the robot's base). Relations to other
-objects ("the bowl between the plate and the ramekin") need those objects named, which class-agnostic
-candidates are not: they are left to CLIP / SAM 3 when configured.
+score within ``TIE`` of each other (relative) and the hand moved both, the phrase's own words decide: colour
+words against the candidate's mean colour ("black bowl", "yellow and white mug"), size words against the area
+it shows in square metres ("the big bowl"), spatial words against its world position in the robot's frame
+("top drawer": highest; "left": +y, the robot's left; "front": +x, away from the robot's base). Relations to
+other objects ("the bowl between the plate and the ramekin") need those objects named, which class-agnostic
+candidates are not: they are left to CLIP / SAM 3 when configured. (First written as any candidate within
+0.05 of the chosen one's score, the rule took "bottom drawer" to objects the hand never touched in 5 of 10
+held-out LIBERO-10 demos, and then, relative and among moved objects, overrode the order of handling in 2:
+interaction cues come first.)
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ SYNONYMS: dict[str, tuple[str, ...]] = {
     "bottle": ("bottle",), "dressing": ("dressing",), "juice": ("juice",), "bowl": ("bowl",),
     "plate": ("plate",), "book": ("book",), "microwave": ("microwave",), "ketchup": ("ketchup",),
 }
-TIE = 0.05  # total scores this close are a tie the phrase's colour, size and spatial words may break
+TIE = 0.1  # total scores within this share of the chosen one's are a tie the phrase's words may break
 WORD_MARGIN = 0.1  # ... when the other candidate fits those words this much better (scores in [0, 1])
 HUES = {"red": 0.0, "orange": 30.0, "yellow": 55.0, "green": 120.0, "blue": 220.0, "purple": 275.0,
         "violet": 275.0, "pink": 330.0, "brown": 25.0}  # degrees
@@ -191,20 +194,21 @@ def word_scores(phrase: str, looks: Looks, idx: list[int]) -> tuple[np.ndarray |
 
 
 def _break_ties(out: list[Ranked], entities: list[int], looks: Looks, instance_ids: list[int]) -> None:
-    """Where the chosen candidate and a candidate no other target took tie (``TIE``), the one that fits the
-    phrase's colour, size and spatial words by ``WORD_MARGIN`` better is chosen."""
+    """Where the chosen candidate and a candidate no other target took tie (``TIE``) and both moved with the
+    hand (motion > 0), the one that fits the phrase's colour, size and spatial words by ``WORD_MARGIN`` better
+    is chosen; never where the order of handling chose (``_order_by_interaction``)."""
     col = {int(i): c for c, i in enumerate(instance_ids)}
     firsts: dict[int, Ranked] = {}
     for r, ent in zip(out, entities, strict=True):
         firsts.setdefault(ent, r)
     for r in firsts.values():
-        if r.chosen is None:
+        if r.chosen is None or r.by_interaction:
             continue
         taken = {x.chosen for x in firsts.values() if x is not r}
         best = next(s for s in r.scores if s["instance"] == r.chosen)
-        tied = [r.chosen] + [s["instance"] for s in r.scores if s["instance"] != r.chosen
-                             and s["instance"] not in taken and best["score"] - s["score"] <= TIE]
-        if len(tied) < 2:
+        tied = [r.chosen] + [s["instance"] for s in r.scores if s["instance"] != r.chosen and s["motion"] > 0
+                             and s["instance"] not in taken and best["score"] - s["score"] <= TIE * best["score"]]
+        if len(tied) < 2 or best["motion"] <= 0:
             continue
         fit, used = word_scores(r.phrase, looks, [col[i] for i in tied])
         if fit is None:
@@ -226,6 +230,7 @@ class Ranked:
     scores: list[dict] = field(default_factory=list)  # {instance, name, score, semantic, segmentation, motion}
     chosen: int | None = None  # instance id
     why: str = ""
+    by_interaction: bool = False  # chosen by the order the demo handled the targets (no tie-breaker then)
 
 
 def rank(phrases: list[str], entities: list[int], names: list[str], instance_ids: list[int],
@@ -291,7 +296,7 @@ def _order_by_interaction(out: list[Ranked], entities: list[int], instance_ids: 
     if ordered == chosen:
         return
     for r, c in zip(rs, ordered, strict=True):
-        r.chosen = c
+        r.chosen, r.by_interaction = c, True
         parts = next(s for s in r.scores if s["instance"] == c)
         r.why = (f"{parts['name']}: target {rs.index(r) + 1} of {len(rs)} {how} "
                  f"(the phrases rank the candidates alike); score {parts['score']:.3f}")
