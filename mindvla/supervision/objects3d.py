@@ -83,16 +83,21 @@ class Plane:
         return np.all((pts[:, :2] >= self.lo - margin) & (pts[:, :2] <= self.hi + margin), axis=1)
 
 
-def back_project(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray) -> np.ndarray:
-    """[H, W] z-depth -> [H, W, 3] world points (NaN where depth is 0)."""
-    H, W = depth.shape
-    v, u = np.mgrid[0:H, 0:W]
-    z = depth.astype(np.float64)
-    cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
+def unproject(x: np.ndarray, y: np.ndarray, z: np.ndarray, K: np.ndarray, T_world: np.ndarray) -> np.ndarray:
+    """Image positions (x, y: pixel i spans [i, i + 1)) at z-depth z -> world points [..., 3] (NaN where z <= 0)."""
+    z = np.asarray(z, np.float64)
+    cam = np.stack([(x - K[0, 2]) / K[0, 0] * z, (y - K[1, 2]) / K[1, 1] * z, z], -1)
     R, t = T_world[:3, :3], T_world[:3, 3]
     pts = (cam - t) @ R  # R^T (p - t)
     pts[z <= 0] = np.nan
     return pts
+
+
+def back_project(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray) -> np.ndarray:
+    """[H, W] z-depth -> [H, W, 3] world points of the pixel centres (NaN where depth is 0)."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W]
+    return unproject(u + 0.5, v + 0.5, depth, K, T_world)
 
 
 def fit_table(points: np.ndarray, seed: int = 0) -> Plane:

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mindvla.supervision.objects3d import unproject
+
 MAX_POINTS = 48  # seeded per object and key frame (a grid over the eroded mask)
 MIN_POINTS = 3  # fewer surviving points: speed unknown at that step
 FB_MAX = 0.01  # forward-backward error allowed, in image heights (0.64 px at 64²)
@@ -43,7 +45,7 @@ def seed_points(mask: np.ndarray, max_points: int = MAX_POINTS) -> np.ndarray:
 
 def lift(points: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world: np.ndarray) -> np.ndarray:
     """[N, 2] (x, y) sub-pixel points (OpenCV: pixel i's centre at i) -> [N, 3] world points, z from the nearest
-    pixel's depth (NaN off the image or where depth is 0); ``objects3d.back_project``'s camera convention. The
+    pixel's depth (NaN off the image or where depth is 0), by ``objects3d.unproject``. The
     ray goes through the sub-pixel position: rounding it would make every pixel crossed a step of one pixel's
     width (13 mm at 64² and a metre)."""
     H, W = depth.shape
@@ -52,12 +54,7 @@ def lift(points: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world: np.ndarr
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     z = np.zeros(len(points))
     z[inside] = depth[v[inside], u[inside]]
-    x, y = points[:, 0] + 0.5, points[:, 1] + 0.5
-    cam = np.stack([(x - K[0, 2]) / K[0, 0] * z, (y - K[1, 2]) / K[1, 1] * z, z], -1)
-    R, t = T_world[:3, :3], T_world[:3, 3]
-    out = (cam - t) @ R
-    out[~inside | (z <= 0)] = np.nan
-    return out
+    return unproject(points[:, 0] + 0.5, points[:, 1] + 0.5, z, K, T_world)  # z = 0 off the image: NaN
 
 
 def _on(mask: np.ndarray | None, points: np.ndarray) -> np.ndarray:
