@@ -100,6 +100,12 @@ def back_project(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray) -> np.nd
     return unproject(u + 0.5, v + 0.5, depth, K, T_world)
 
 
+def table_plane(depth: np.ndarray, robot: np.ndarray | None, K: np.ndarray, T_world: np.ndarray) -> Plane:
+    """The table plane of one frame: ``fit_table`` over its back-projected depth, the robot's pixels left out."""
+    points = back_project(depth, K, T_world)
+    return fit_table(points.reshape(-1, 3) if robot is None else points[~np.asarray(robot, bool)])
+
+
 def fit_table(points: np.ndarray, seed: int = 0) -> Plane:
     """RANSAC plane z = f(x, y) over world points [N, 3] (finite)."""
     from sklearn.linear_model import LinearRegression, RANSACRegressor
@@ -166,8 +172,7 @@ def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: 
 
     F, H, W = depth.shape
     points = [back_project(depth[k], K, T_world) for k in range(F)]
-    first = points[0].reshape(-1, 3)[~robot[0].reshape(-1)]
-    plane = fit_table(first)
+    plane = table_plane(depth[0], robot[0], K, T_world)
     tracks: list[dict] = []  # {"masks": {k: mask}, "last": mask, "centroid": xyz, "seen": k, "touched": bool}
     for k in range(F):
         clusters = frame_clusters(points[k], robot[k], plane, None if rgb is None else rgb[k], colour_m)

@@ -389,14 +389,10 @@ def support_points(view: Any, P: np.ndarray) -> np.ndarray:
     its lowest, projected onto the table plane (RANSAC over the first frame's depth, the robot excluded), when that
     lowest point is within ``SUPPORT_MAX_M`` of the table (an object resting on it; the camera never sees where it
     touches: the lowest pixels of its sides are hidden by the object itself or cut by the clustering's height)."""
-    from mindvla.supervision.objects3d import back_project, fit_table
+    from mindvla.supervision.objects3d import table_plane
 
-    table = back_project(view.depth[0], view.K, view.T_world)
-    ok = np.isfinite(table).all(-1)
-    if view.robot is not None:
-        ok &= ~view.robot[0]
     try:
-        plane = fit_table(table[ok])
+        plane = table_plane(view.depth[0], None if view.robot is None else view.robot[0], view.K, view.T_world)
     except ValueError:
         return np.zeros((0, 3))
     h = plane.height(P)
