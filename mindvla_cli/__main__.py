@@ -18,6 +18,10 @@ import importlib
 import os
 import sys
 
+# transformers' per-tensor "Loading weights" / "Writing model shards" bars (tens of thousands of items a second) are
+# read at its import: off for the command, whose own long steps show progress; a notebook keeps them
+os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+
 # name -> (module, one-line help). Each module has add_arguments(parser) and run(args) -> int.
 COMMANDS: dict[str, tuple[str, str]] = {
     "demos": ("mindvla_cli.demos", "record scripted expert demonstrations as LIBERO-layout HDF5"),

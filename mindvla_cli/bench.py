@@ -29,6 +29,9 @@ BENCHMARKS = {
 
 # the names of mindvla.experiments.bench.SCALES (kept here so that --help does not import torch; a test compares)
 SCALE_NAMES = ["quick", "libero-goal", "paper"]
+# mindvla.experiments.libero.STAGES and DEFAULT_STAGES, likewise
+LIBERO_STAGES = ["demos", "supervision", "main", "chains", "validation", "grid", "occlusion", "probe"]
+LIBERO_DEFAULT_STAGES = ["demos", "supervision", "main"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,9 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", help="comma-separated seeds: quick, each into <out>/seed<k>, then <out>/seeds.md "
                    "over every seed there (rates, mean, pooled paired test); libero-goal, the training seeds "
                    "--only main runs (default: the first of the scale's)")
-    p.add_argument("--only", help="libero-goal: comma-separated stages to run (demos, supervision, main, "
-                   "validation, grid, occlusion, probe; default demos,supervision,main); the tables are rewritten "
-                   "after any")
+    p.add_argument("--only", help=f"libero-goal: comma-separated stages to run ({', '.join(LIBERO_STAGES)}; "
+                   f"default {','.join(LIBERO_DEFAULT_STAGES)}); the tables are rewritten after any")
     p.add_argument("--grid-variants", help="libero-goal, --only grid: only these of the grid's variants "
                    "(comma-separated, in this order; e.g. A1,A3); a later invocation adds the rest to the same grid")
     p.add_argument("--demos-root", default=None, help="paper scale: folder with <suite>/*.hdf5 demos")

@@ -117,6 +117,24 @@ def test_help_of_every_command(capsys):
         assert "usage: mindvla " + name in capsys.readouterr().out
 
 
+def test_bench_help_names_what_the_library_runs():
+    from mindvla.experiments import bench, libero
+    from mindvla_cli import bench as cli
+
+    assert cli.SCALE_NAMES == list(bench.SCALES)
+    assert cli.LIBERO_STAGES == list(libero.STAGES) and cli.LIBERO_DEFAULT_STAGES == list(libero.DEFAULT_STAGES)
+
+
+def test_the_command_loads_transformers_models_without_per_tensor_bars(tmp_path):
+    code = ("import mindvla_cli.__main__; from transformers import GPT2Config, GPT2Model; "
+            f"GPT2Model(GPT2Config(n_layer=1, n_embd=8, n_head=2)).save_pretrained({str(tmp_path)!r}); "
+            f"GPT2Model.from_pretrained({str(tmp_path)!r})")
+    env = {k: v for k, v in os.environ.items() if k != "HF_HUB_DISABLE_PROGRESS_BARS"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert p.returncode == 0, p.stderr
+    assert "Loading weights" not in p.stderr and "Writing model shards" not in p.stderr
+
+
 def test_supervise_choose_reads_its_range_or_says_why(tmp_path, capsys):
     assert main(["supervise", "choose", "--demos", str(tmp_path), "--range", "a:b"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

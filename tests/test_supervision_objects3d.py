@@ -49,6 +49,17 @@ def test_back_projection_and_table_plane():
     assert plane.inliers > 0.9 * H * W
 
 
+def test_centroid_is_the_per_axis_median_of_the_finite_points():
+    rng = np.random.default_rng(0)
+    for n in (1, 7, 300, 900):
+        pts = rng.normal(size=(4, n, 3))
+        pts[rng.random((4, n)) < 0.2] = np.nan  # invalid depth: the whole point
+        pts[rng.random((4, n, 3)) < 0.05] = np.nan  # one coordinate alone
+        mask = rng.random((4, n)) < 0.7
+        np.testing.assert_array_equal(O._centroid(pts, mask), np.nanmedian(pts[mask], axis=0))
+    np.testing.assert_array_equal(O._centroid(np.ones((2, 2, 3)), np.ones((2, 2), bool)), [1.0, 1.0, 1.0])
+
+
 def test_tracks_find_the_two_boxes_and_not_the_robot():
     depth, robot = _scene()
     tracks, _ = O.track_objects(depth, robot, K, T_WORLD)

@@ -159,7 +159,13 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _centroid(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    return np.nanmedian(points[mask], axis=0)
+    """Per-axis median of the mask's finite points: ``np.nanmedian(points[mask], axis=0)``, which runs a masked
+    array for fewer than 600 points (10x slower: most of ``track_objects``' time), written per column."""
+    p = points[mask]
+    nan = np.isnan(p)
+    if not nan.any():
+        return np.median(p, axis=0)
+    return np.array([np.median(c[~n]) if not n.all() else np.nan for c, n in zip(p.T, nan.T)])
 
 
 def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: np.ndarray,
