@@ -60,6 +60,17 @@ def test_centroid_is_the_per_axis_median_of_the_finite_points():
     np.testing.assert_array_equal(O._centroid(np.ones((2, 2, 3)), np.ones((2, 2), bool)), [1.0, 1.0, 1.0])
 
 
+def test_eps_components_are_dbscan_with_two_samples():
+    from sklearn.cluster import DBSCAN
+
+    rng = np.random.default_rng(0)
+    for n, dims in ((1, 3), (2, 3), (60, 3), (400, 3), (300, 6)):
+        centres = rng.uniform(0, 0.5, (4, dims))
+        pts = centres[rng.integers(0, 4, n)] + rng.normal(0, 0.02, (n, dims))
+        np.testing.assert_array_equal(O.eps_components(pts, O.EPS), DBSCAN(eps=O.EPS, min_samples=2).fit_predict(pts))
+    assert O.eps_components(np.zeros((0, 3)), O.EPS).shape == (0,)
+
+
 def test_tracks_find_the_two_boxes_and_not_the_robot():
     depth, robot = _scene()
     tracks, _ = O.track_objects(depth, robot, K, T_WORLD)

@@ -66,16 +66,28 @@ class DemoView:
     wrist_rgb: np.ndarray | None = None  # [F, H, W, 3] uint8
     wrist_K: np.ndarray | None = None  # [3, 3]
     wrist_T_world: np.ndarray | None = None  # [F, 4, 4] world -> wrist camera (OpenCV), from the arm's kinematics
+    _points: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)  # key_points()
 
     @property
     def hw(self) -> tuple[int, int]:
         return self.rgb.shape[1], self.rgb.shape[2]
 
-    def world_points(self, k: int, mask: np.ndarray) -> np.ndarray | None:
-        """World points [N, 3] of mask pixels in key frame k (None without depth/camera)."""
+    def key_points(self) -> np.ndarray | None:
+        """[F, H, W, 3] world points of every key frame's pixels (``back_project``; None without depth/camera),
+        computed once: candidates, ranking and reconstruction read them hundreds of times a demo. Read-only."""
         if self.depth is None or self.K is None or self.T_world is None:
             return None
-        pts = back_project(self.depth[k], self.K, self.T_world)[mask]
+        if self._points is None:
+            self._points = np.stack([back_project(d, self.K, self.T_world) for d in self.depth])
+            self._points.flags.writeable = False
+        return self._points
+
+    def world_points(self, k: int, mask: np.ndarray) -> np.ndarray | None:
+        """World points [N, 3] of mask pixels in key frame k (None without depth/camera)."""
+        points = self.key_points()
+        if points is None:
+            return None
+        pts = points[k][mask]
         return pts[np.isfinite(pts).all(1)]
 
 
@@ -224,7 +236,8 @@ def rgbd_candidates(view: DemoView) -> list[Candidate]:
     try:
         ee = view.ee[view.frames] if view.ee is not None else None
         tracks, _ = objects3d.track_objects(view.depth, view.robot, view.K, view.T_world, view.rgb,
-                                            objects3d.COLOUR_M, ee=ee, closed=view.closed[view.frames])
+                                            objects3d.COLOUR_M, ee=ee, closed=view.closed[view.frames],
+                                            points=view.key_points())
     except ValueError as e:
         raise DemoFileError(f"{where}: {e}") from None
     out = [_rgbd_candidate(view, j, f"object#{j}", masks) for j, masks in enumerate(tracks)]
@@ -238,7 +251,7 @@ def _rgbd_candidate(view: DemoView, instance: int, name: str, masks: np.ndarray)
         return None
     c = Candidate(instance, name, masks, float(seen.mean()), "rgbd")
     locate(view, c)  # the end effector's distance to the nearest point, per key frame
-    c.position, c.valid = objects3d.track_positions(view.depth, masks, view.K, view.T_world)
+    c.position, c.valid = objects3d.track_positions(view.depth, masks, view.K, view.T_world, view.key_points())
     return c
 
 
@@ -247,7 +260,8 @@ def with_rigid_parts(view: DemoView, chosen: Candidate, others: list[Candidate])
     the whole body of a touched part (a knob is the stove). Unchanged when none is."""
     if view.depth is None or view.K is None or view.T_world is None:
         return chosen
-    parts = objects3d.rigid_parts(view.depth, view.K, view.T_world, chosen.masks, [o.masks for o in others])
+    parts = objects3d.rigid_parts(view.depth, view.K, view.T_world, chosen.masks, [o.masks for o in others],
+                                  view.key_points())
     if not parts:
         return chosen
     masks = chosen.masks | np.any([others[j].masks for j in parts], axis=0)

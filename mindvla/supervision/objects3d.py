@@ -125,8 +125,6 @@ def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane, rgb: np.
     """Pixel masks [H, W] bool of the objects standing on the table in one frame; with ``rgb`` [H, W, 3] (uint8)
     and ``colour_m`` > 0 the clustering also reads colour: an RGB distance of 1 (of [0, 1]^3) counts as
     ``colour_m`` metres, so that touching objects of different colours come apart."""
-    from sklearn.cluster import DBSCAN
-
     H, W = robot.shape
     flat = points.reshape(-1, 3)
     ok = np.isfinite(flat).all(1) & ~robot.reshape(-1)
@@ -141,7 +139,7 @@ def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane, rgb: np.
         return []
     if rgb is not None and colour_m > 0:
         p = np.concatenate([p, colour_m * rgb.reshape(-1, 3)[idx].astype(np.float64) / 255.0], 1)
-    labels = DBSCAN(eps=EPS, min_samples=2).fit_predict(p)
+    labels = eps_components(p, EPS)
     out = []
     for lab in np.unique(labels[labels >= 0]):
         sel = idx[labels == lab]
@@ -149,6 +147,31 @@ def frame_clusters(points: np.ndarray, robot: np.ndarray, plane: Plane, rgb: np.
             m = np.zeros(H * W, bool)
             m[sel] = True
             out.append(m.reshape(H, W))
+    return out
+
+
+def eps_components(points: np.ndarray, eps: float) -> np.ndarray:
+    """DBSCAN labels with ``min_samples=2`` ([N] int, -1 noise): the connected components of the graph joining
+    points at most ``eps`` apart, singletons as noise, numbered by their first point as DBSCAN finds them.
+    Written with scipy because sklearn's estimator spends 5 ms a key frame on its checks and parallel query."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, int)
+    pairs = cKDTree(points).query_pairs(eps, output_type="ndarray").reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    comp = connected_components(graph, directed=False)[1]
+    size = np.bincount(comp)
+    first = np.full(len(size), n)
+    np.minimum.at(first, comp, np.arange(n))  # each component's first point
+    first[size == 1] = n  # singletons after every cluster
+    label = np.empty(len(size), int)
+    label[np.argsort(first, kind="stable")] = np.arange(len(size))
+    out = label[comp]
+    out[size[comp] == 1] = -1
     return out
 
 
@@ -168,16 +191,23 @@ def _centroid(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.array([np.median(c[~n]) if not n.all() else np.nan for c, n in zip(p.T, nan.T)])
 
 
+def _frame_points(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray, points: np.ndarray | None
+                  ) -> list[np.ndarray] | np.ndarray:
+    return [back_project(d, K, T_world) for d in depth] if points is None else points
+
+
 def track_objects(depth: np.ndarray, robot: np.ndarray, K: np.ndarray, T_world: np.ndarray,
                   rgb: np.ndarray | None = None, colour_m: float = 0.0, ee: np.ndarray | None = None,
-                  closed: np.ndarray | None = None) -> tuple[list[np.ndarray], Plane]:
+                  closed: np.ndarray | None = None, points: np.ndarray | None = None
+                  ) -> tuple[list[np.ndarray], Plane]:
     """Object tracks over key frames: a list of [F, H, W] bool masks (see the module docstring); ``rgb``
     [F, H, W, 3] and ``colour_m``: colour-aware clustering (``frame_clusters``); ``ee`` [F, 3] (world) and
-    ``closed`` [F] bool: the end effector and gripper per key frame, which carry held tracks when linking."""
+    ``closed`` [F] bool: the end effector and gripper per key frame, which carry held tracks when linking;
+    ``points`` [F, H, W, 3]: ``back_project`` of every frame when the caller has it."""
     from scipy.optimize import linear_sum_assignment
 
     F, H, W = depth.shape
-    points = [back_project(depth[k], K, T_world) for k in range(F)]
+    points = _frame_points(depth, K, T_world, points)
     plane = table_plane(depth[0], robot[0], K, T_world)
     tracks: list[dict] = []  # {"masks": {k: mask}, "last": mask, "centroid": xyz, "seen": k, "touched": bool}
     for k in range(F):
@@ -403,16 +433,16 @@ def _carried(track: dict, ee: np.ndarray | None, closed: np.ndarray | None, k: i
 
 
 def rigid_parts(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray, masks: np.ndarray,
-                others: list[np.ndarray]) -> list[int]:
+                others: list[np.ndarray], points: np.ndarray | None = None) -> list[int]:
     """Indices of the tracks in ``others`` ([F, H, W] masks each) that are rigidly joined to the track ``masks``:
     seen together in at least half the key frames the rarer of the two is seen in (4 at least), never further
     apart than ``ATTACH_M`` (nearest points) and with an offset between their centroids that varies by less than
     ``RIGID_M``: a stove's knob and its body, which the clustering cut apart where a gap in depth runs between
-    them. Objects that only stand side by side come apart once one is moved."""
+    them. Objects that only stand side by side come apart once one is moved. ``points`` as in ``track_objects``."""
     from scipy.spatial import cKDTree
 
     F = len(masks)
-    points = [back_project(depth[k], K, T_world) for k in range(F)]
+    points = _frame_points(depth, K, T_world, points)
 
     def part(m: np.ndarray, k: int) -> np.ndarray:
         p = points[k][m[k]]
@@ -437,12 +467,14 @@ def rigid_parts(depth: np.ndarray, K: np.ndarray, T_world: np.ndarray, masks: np
     return out
 
 
-def track_positions(depth: np.ndarray, masks: np.ndarray, K: np.ndarray, T_world: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """([F, 3] position, [F] valid) of one track (see the module docstring, step 4)."""
+def track_positions(depth: np.ndarray, masks: np.ndarray, K: np.ndarray, T_world: np.ndarray,
+                    points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """([F, 3] position, [F] valid) of one track (see the module docstring, step 4); ``points`` as in
+    ``track_objects``."""
     from scipy.spatial import cKDTree
 
     F = len(masks)
+    points = _frame_points(depth, K, T_world, points)
     area = masks.reshape(F, -1).sum(1)
     early = max(1, F // 4)
     seen = np.flatnonzero(area >= MIN_POINTS)
@@ -451,13 +483,13 @@ def track_positions(depth: np.ndarray, masks: np.ndarray, K: np.ndarray, T_world
         return pos, valid
     first = seen[seen < seen[0] + early]
     ref_k = int(first[np.argmax(area[first])])
-    ref = back_project(depth[ref_k], K, T_world)[masks[ref_k]]
+    ref = points[ref_k][masks[ref_k]]
     ref = ref[np.isfinite(ref).all(1)]
     if len(ref) == 0:
         return pos, valid
     tree, centre = cKDTree(ref), np.median(ref, 0)
     for k in seen:
-        p = back_project(depth[k], K, T_world)[masks[k]]
+        p = points[k][masks[k]]
         p = p[np.isfinite(p).all(1)]
         if len(p) == 0:
             continue
