@@ -357,3 +357,22 @@ def test_sample_points_in_mask():
     assert len(np.unique(p, axis=0)) == 4  # without replacement while the mask is big enough
     assert sample_points_in_mask(mask, 10, seed=0).shape == (10, 2)
     assert sample_points_in_mask(np.zeros((4, 4), bool), 5).shape == (0, 2)
+
+
+def test_embedded_teachers_do_not_depend_on_torch_threads(geo):
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 1.5, (6, 32, 32)).astype(np.float32)
+    mask = rng.random((6, 32, 32)) < 0.5
+    before = torch.get_num_threads()
+    outs = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            outs.append((geo.frames(frames, depth, mask), geo.canonical(None, depth[:3], mask[:3]),
+                         AreaPoolLatents(latent_grid=8).encode_views(frames[:3], mask[:3])))
+            assert torch.get_num_threads() == n  # restored
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(*outs):
+        np.testing.assert_array_equal(a, b)

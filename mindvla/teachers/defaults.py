@@ -24,6 +24,10 @@ channels: RGB mapped to [-1, 1] and the silhouette as 2m-1 (+1 everywhere when n
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -32,6 +36,25 @@ VGGT_DEFAULT_NAME = "default:geom-descriptors-v1"
 VAE_DEFAULT_NAME = "default:area-pool-v1"
 
 _HIST_EDGES = np.linspace(-3.0, 3.0, 9)
+
+
+def _one_thread(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Run ``fn`` on one torch thread: the stand-ins' ops take microseconds, and torch's intra-op threads cost
+    milliseconds each once other processes share the cores (an area pool: 0.05 ms alone, 8 ms on two busy cores).
+    It also makes their output independent of the machine's core count (the projection's matmul was not)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        n = torch.get_num_threads()
+        if n == 1:
+            return fn(*args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(n)
+
+    return wrapper
 
 
 def _pool(maps: np.ndarray, r: int) -> np.ndarray:
@@ -118,6 +141,7 @@ class GeometryDescriptors:
             out.append(self._project(np.concatenate([np.stack(vecs), stats], axis=1), mode, j))
         return np.stack(out, axis=1).astype(np.float32)
 
+    @_one_thread
     def canonical(self, rgb: np.ndarray | None, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Three views: depth [3, S, S] float, mask [3, S, S] bool (rgb unused) -> [J, dim] float32."""
         mask = np.asarray(mask, bool)
@@ -126,6 +150,7 @@ class GeometryDescriptors:
         stats = np.concatenate([np.concatenate([[mask[v].mean()], _hist(d[v][mask[v]])]) for v in range(len(mask))])
         return self._levels([maps], stats[None], mode=0)[0]
 
+    @_one_thread
     def frames(self, frames: np.ndarray | list[np.ndarray], depth: np.ndarray | None = None,
                mask: np.ndarray | None = None) -> np.ndarray:
         """[N, H, W, 3] uint8 or a list of crops (+ depth [N, H, W], mask [N, H, W]) -> [N, J, dim] float32,
@@ -161,6 +186,7 @@ class AreaPoolLatents:
     def __init__(self, latent_grid: int = 28):
         self.latent_grid = latent_grid
 
+    @_one_thread
     def encode_views(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         x = np.asarray(rgb, np.float32).transpose(0, 3, 1, 2) / 127.5 - 1.0  # [3, 3, S, S]
         m = np.ones(x[:, :1].shape, np.float32) if mask is None else 2.0 * np.asarray(mask, bool)[:, None] - 1.0
