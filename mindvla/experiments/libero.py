@@ -474,7 +474,7 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
         tables["table4_tasks.csv"], tables["table4_tasks.md"] = render(layout_occlusion(rows))
         tables["table4.csv"], tables["table4.md"] = occlusion_table(
             [(k.removesuffix("_occluded"), plan_recs.get(k.removesuffix("_occluded"), []), rs)
-             for k, rs in kinds["occluded"].items()])
+             for k, rs in kinds["occluded"].items()], ref=f"A0_seed{s0}")
     return tables
 
 
@@ -526,9 +526,12 @@ def chains_paired_table(rows: list[tuple[str, list[dict[str, Any]]]], ref_label:
     return buf.getvalue(), "\n".join(lines) + "\n"
 
 
-def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, Any]]]]) -> tuple[str, str]:
+def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, Any]]]],
+                    ref: str | None = None) -> tuple[str, str]:
     """Table IV: per policy, success on the normal and the occluded episodes (the same plan entries but for the
-    occluder, paired by task and episode), the drop, the measured occluded fraction and the exact McNemar test."""
+    occluder, paired by task and episode), the drop, the measured occluded fraction and the exact McNemar test;
+    with ``ref`` (a row's label, A0) also each policy's occluded episodes against ``ref``'s, paired the same way."""
+    ref_occ = {(r["task"], r["episode"]): bool(r["success"]) for label, _, occ in rows if label == ref for r in occ}
     csv_rows, md = [], []
     for label, normal, occluded in rows:
         by = {(r["task"], r["episode"]): r for r in normal}
@@ -544,17 +547,31 @@ def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, A
         (nlo, nhi), (olo, ohi) = wilson(kn, n), wilson(ko, n)
         level = occluded[0].get("occlusion") if occluded else None
         passes = sum(bool(b.get("contact")) for _, b in pairs)
-        csv_rows.append({"policy": label, "n": n, "occlusion": level, "normal_k": kn, "normal_lo": f"{nlo:.4f}",
-                         "normal_hi": f"{nhi:.4f}", "occluded_k": ko, "occluded_lo": f"{olo:.4f}",
-                         "occluded_hi": f"{ohi:.4f}", "measured_occluded_fraction": "" if frac is None else
-                         f"{frac:.4f}", "only_normal": only_n, "only_occluded": only_o, "p_mcnemar_exact": f"{p:.4g}",
-                         "arm_through_occluder": passes})
-        md.append([label, str(n), _cell(kn, n, nlo, nhi), _cell(ko, n, olo, ohi), f"{100 * (kn - ko) / max(n, 1):.1f}",
-                   f"{level} (measured {frac:.3f})" if frac is not None else str(level),
-                   f"{only_n} vs {only_o}, p = {p:.3g}", f"{passes}/{n}"])
-    return render((csv_rows, md, ["policy", "n", "normal (Wilson 95%)", "occluded (Wilson 95%)", "drop (pts)",
-                                  "occluder: asked (measured fraction)", "only normal vs only occluded, exact p",
-                                  "arm through the (visual-only) occluder"]))
+        row = {"policy": label, "n": n, "occlusion": level, "normal_k": kn, "normal_lo": f"{nlo:.4f}",
+               "normal_hi": f"{nhi:.4f}", "occluded_k": ko, "occluded_lo": f"{olo:.4f}",
+               "occluded_hi": f"{ohi:.4f}", "measured_occluded_fraction": "" if frac is None else
+               f"{frac:.4f}", "only_normal": only_n, "only_occluded": only_o, "p_mcnemar_exact": f"{p:.4g}",
+               "arm_through_occluder": passes}
+        cells = [label, str(n), _cell(kn, n, nlo, nhi), _cell(ko, n, olo, ohi), f"{100 * (kn - ko) / max(n, 1):.1f}",
+                 f"{level} (measured {frac:.3f})" if frac is not None else str(level),
+                 f"{only_n} vs {only_o}, p = {p:.3g}", f"{passes}/{n}"]
+        if ref_occ:
+            both = [(bool(r["success"]), ref_occ[(r["task"], r["episode"])]) for r in occluded
+                    if (r["task"], r["episode"]) in ref_occ]
+            mine, theirs = sum(a and not b for a, b in both), sum(b and not a for a, b in both)
+            pr = mcnemar_exact(mine, theirs) if both else float("nan")
+            row.update({"occluded_only_this_vs_ref": "" if label == ref else mine,
+                        "occluded_only_ref": "" if label == ref else theirs,
+                        "occluded_p_vs_ref": "" if label == ref else f"{pr:.4g}"})
+            cells.append("(reference)" if label == ref else f"{mine} vs {theirs}, p = {pr:.3g}")
+        csv_rows.append(row)
+        md.append(cells)
+    header = ["policy", "n", "normal (Wilson 95%)", "occluded (Wilson 95%)", "drop (pts)",
+              "occluder: asked (measured fraction)", "only normal vs only occluded, exact p",
+              "arm through the (visual-only) occluder"]
+    if ref_occ:
+        header.append(f"occluded vs {ref} occluded: only this vs only {ref}, exact p")
+    return render((csv_rows, md, header))
 
 
 def _cell(k: int, n: int, lo: float, hi: float) -> str:
