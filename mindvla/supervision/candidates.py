@@ -258,10 +258,10 @@ def _rgbd_candidate(view: DemoView, instance: int, name: str, masks: np.ndarray)
 def with_rigid_parts(view: DemoView, chosen: Candidate, others: list[Candidate]) -> Candidate:
     """``chosen`` grown by the RGB-D candidates in ``others`` rigidly joined to it (``objects3d.rigid_parts``):
     the whole body of a touched part (a knob is the stove). Unchanged when none is."""
-    if view.depth is None or view.K is None or view.T_world is None:
+    points = view.key_points()
+    if points is None:
         return chosen
-    parts = objects3d.rigid_parts(view.depth, view.K, view.T_world, chosen.masks, [o.masks for o in others],
-                                  view.key_points())
+    parts = objects3d.rigid_parts(view.depth, view.K, view.T_world, chosen.masks, [o.masks for o in others], points)
     if not parts:
         return chosen
     masks = chosen.masks | np.any([others[j].masks for j in parts], axis=0)
