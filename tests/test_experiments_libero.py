@@ -26,8 +26,9 @@ def test_occlusion_table_pairs_normal_and_occluded_episodes_of_the_same_plan_ent
 
 def test_occlusion_table_tests_each_policy_occluded_against_a0_occluded():
     normal = [{"task": "t", "episode": i, "success": True} for i in range(10)]
-    a0 = [{"task": "t", "episode": i, "success": i < 2, "occlusion": 0.25} for i in range(10)]
-    a6 = [{"task": "t", "episode": i, "success": 1 <= i < 8, "occlusion": 0.25} for i in range(10)]
+    a0 = [{"suite": "libero_goal", "task": "t", "episode": i, "success": i < 2, "occlusion": 0.25} for i in range(10)]
+    a6 = [{"suite": "libero_goal", "task": "t", "episode": i, "success": 1 <= i < 8, "occlusion": 0.25}
+          for i in range(10)]
     csv_text, md = libero.occlusion_table([("A0_seed0", normal, a0), ("A6_seed0", normal, a6)], ref="A0_seed0")
     lines = csv_text.splitlines()
     rows = [dict(zip(lines[0].split(","), line.split(","))) for line in lines[1:]]
@@ -35,6 +36,9 @@ def test_occlusion_table_tests_each_policy_occluded_against_a0_occluded():
     # A6 alone on episodes 2-7 (6), A0 alone on episode 0 (1)
     assert (rows[1]["occluded_only_this_vs_ref"], rows[1]["occluded_only_ref"]) == ("6", "1")
     assert "| (reference) |" in md and "6 vs 1, p = 0.125 |" in md and "occluded vs A0_seed0 occluded" in md
+    # a stage stopped early: no occluded entry in common with A0's yet, nothing paired
+    _, md = libero.occlusion_table([("A0_seed0", normal, a0[:5]), ("A6_seed0", normal, a6[5:])], ref="A0_seed0")
+    assert "0 vs 0, p = nan |" in md
 
 
 def test_probe_summary_pairs_the_aligned_layers_per_held_out_object(tmp_path):

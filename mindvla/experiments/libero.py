@@ -47,7 +47,16 @@ import numpy as np
 from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
-from mindvla.evaluation.tables import layout_chains, layout_occlusion, mcnemar_exact, render, summarize, wilson
+from mindvla.evaluation.tables import (
+    TableError,
+    compare,
+    layout_chains,
+    layout_occlusion,
+    mcnemar_exact,
+    render,
+    summarize,
+    wilson,
+)
 from mindvla.experiments import bench as B
 from mindvla.experiments.ablate import (
     _trained,
@@ -530,8 +539,8 @@ def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, A
                     ref: str | None = None) -> tuple[str, str]:
     """Table IV: per policy, success on the normal and the occluded episodes (the same plan entries but for the
     occluder, paired by task and episode), the drop, the measured occluded fraction and the exact McNemar test;
-    with ``ref`` (a row's label, A0) also each policy's occluded episodes against ``ref``'s, paired the same way."""
-    ref_occ = {(r["task"], r["episode"]): bool(r["success"]) for label, _, occ in rows if label == ref for r in occ}
+    with ``ref`` (a row's label, A0) also each policy's occluded episodes against ``ref``'s (``tables.compare``)."""
+    ref_occ = next((occ for label, _, occ in rows if label == ref), [])
     csv_rows, md = [], []
     for label, normal, occluded in rows:
         by = {(r["task"], r["episode"]): r for r in normal}
@@ -555,15 +564,17 @@ def occlusion_table(rows: list[tuple[str, list[dict[str, Any]], list[dict[str, A
         cells = [label, str(n), _cell(kn, n, nlo, nhi), _cell(ko, n, olo, ohi), f"{100 * (kn - ko) / max(n, 1):.1f}",
                  f"{level} (measured {frac:.3f})" if frac is not None else str(level),
                  f"{only_n} vs {only_o}, p = {p:.3g}", f"{passes}/{n}"]
-        if ref_occ:
-            both = [(bool(r["success"]), ref_occ[(r["task"], r["episode"])]) for r in occluded
-                    if (r["task"], r["episode"]) in ref_occ]
-            mine, theirs = sum(a and not b for a, b in both), sum(b and not a for a, b in both)
-            pr = mcnemar_exact(mine, theirs) if both else float("nan")
-            row.update({"occluded_only_this_vs_ref": "" if label == ref else mine,
-                        "occluded_only_ref": "" if label == ref else theirs,
-                        "occluded_p_vs_ref": "" if label == ref else f"{pr:.4g}"})
-            cells.append("(reference)" if label == ref else f"{mine} vs {theirs}, p = {pr:.3g}")
+        if ref_occ and label == ref:
+            row.update({"occluded_only_this_vs_ref": "", "occluded_only_ref": "", "occluded_p_vs_ref": ""})
+            cells.append("(reference)")
+        elif ref_occ:
+            try:
+                c = compare(occluded, ref_occ)
+            except TableError:  # no entry in common yet (a stage stopped early): nothing to pair
+                c = {"a_only": 0, "b_only": 0, "p_value": float("nan")}
+            row.update({"occluded_only_this_vs_ref": c["a_only"], "occluded_only_ref": c["b_only"],
+                        "occluded_p_vs_ref": f"{c['p_value']:.4g}"})
+            cells.append(f"{c['a_only']} vs {c['b_only']}, p = {c['p_value']:.3g}")
         csv_rows.append(row)
         md.append(cells)
     header = ["policy", "n", "normal (Wilson 95%)", "occluded (Wilson 95%)", "drop (pts)",
