@@ -133,7 +133,8 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["policies"]) == {"expert", "replay", "A0_seed0", "A6_seed0", "A0_seed0_chains",
                                          "A6_seed0_chains", "A0_seed0_occluded", "A6_seed0_occluded",
-                                         "A0_seed0_validation", "A6_seed0_validation", "replay_validation"}
+                                         "A0_seed0_validation", "A6_seed0_validation", "replay_validation",
+                                         "expert_chains"}
     assert manifest["scale"]["name"] == "micro-libero"
     table1 = (out / "table1.md").read_text()
     assert "scripted expert (ceiling)" in table1 and "A6 (seed 0, test, 2 steps)" in table1
@@ -143,7 +144,9 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     assert "open-loop replay" in (out / "validation.md").read_text()
     assert "| A6 vs replay |" in (out / "validation_paired.md").read_text() and "Validation placements" in \
         (out / "README.md").read_text()
-    assert "Avg. Len." in (out / "table2.md").read_text()
+    table2 = (out / "table2.md").read_text()
+    assert "Avg. Len." in table2 and table2.strip().splitlines()[-1].startswith("| scripted expert (ceiling) |")
+    assert "| scripted expert (ceiling) vs" in (out / "table2_paired.md").read_text()
     assert "Occluded 0.25" in (out / "table4_tasks.md").read_text()
     assert "0.25 (measured" in (out / "table4.md").read_text()
     assert "| A6 |" in (out / "table3.md").read_text() and "seed0" in (out / "seeds.md").read_text()

@@ -13,7 +13,8 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
 - ``supervision``: built from the demonstration alone (``Scale.candidates`` / ``Scale.reconstruct``);
 - ``main``: per seed, A0 and A6 at equal budget, each on the protocol's 20 rollouts per task (official init
   states 0-19, 5 no-op steps, the protocol's step cap; one plan for every variant and seed); at the first seed
-  also the scripted expert (ceiling), blind replay (floor) and the first ``Scale.chains`` CALVIN-style chains;
+  also the scripted expert (ceiling), blind replay (floor) and the first ``Scale.chains`` CALVIN-style chains
+  (A0, A6 and the scripted expert on the same chains, Table II's ceiling);
 - ``chains``: the chains alone, for trained runs of the first seed (a run that stopped before them);
 - ``validation``: A0, A6 (first seed) and blind replay on ``Scale.validation_rollouts`` fresh validation
   placements per task (disjoint from the demos and the official init states): where a scale's demo count and
@@ -104,6 +105,9 @@ class Layout:
     def baseline(self, name: str, init_stream: str = "benchmark") -> Path:
         return self.work / "baselines" / name / "eval" / (self.suite + ("-validation" if init_stream == "validation"
                                                                         else ""))
+
+    def baseline_chains(self, name: str) -> Path:
+        return self.work / "baselines" / name / "eval" / "chains"
 
 
 def plan(scale: B.Scale, occlusion: float | None = None) -> list[dict[str, Any]]:
@@ -200,6 +204,9 @@ def _chains(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     calls = [("run", str(r), "chains", cp, "", 1, scale.image_size, min(scale.jobs, len(runs))) for r in runs]
     clock.run(f"chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls, list(scale.variants),
               min(scale.jobs, len(calls)))
+    # Table II's ceiling: the scripted expert on the same chains (what the states a chain leaves allow)
+    expert = [("expert", "", "chains", cp, str(lay.baseline_chains("expert")), scale.workers, scale.image_size, 1)]
+    clock.run(f"chains expert (first {scale.chains})", run_parallel, _eval_one, expert, ["expert"], 1)
 
 
 def _need_supervision(lay: Layout) -> None:
@@ -385,6 +392,7 @@ def _sources(scale: B.Scale, lay: Layout) -> dict[str, tuple[Path, str]]:
     for name, label in (("expert", "scripted expert (ceiling)"), ("replay", "open-loop replay (blind, floor)")):
         src[name] = (lay.baseline(name), label)
     src["replay_validation"] = (lay.baseline("replay", "validation"), "open-loop replay (blind, floor)")
+    src["expert_chains"] = (lay.baseline_chains("expert"), "scripted expert (ceiling)")
     trained = {int(d.name[4:]) for d in lay.work.glob("seed*") if d.name[4:].isdigit()}
     for seed in sorted(set(scale.seeds) | trained):
         for v in [*scale.variants, *scale.grid_variants]:
@@ -468,13 +476,14 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
         tables["validation_paired.csv"], tables["validation_paired.md"] = B.paired_table(
             named, {k: k for k in named}, floor="replay")
     if kinds["chains"]:
+        chains = dict(sorted(kinds["chains"].items(), key=lambda kv: kv[0] == "expert_chains"))  # the ceiling last
         tables["table2.csv"], tables["table2.md"] = render(layout_chains(
-            [(labels[k], summarize(rs)) for k, rs in kinds["chains"].items()]))
+            [(labels[k], summarize(rs)) for k, rs in chains.items()]))
         ref = f"A0_seed{s0}_chains"
-        others = [(k, rs) for k, rs in kinds["chains"].items() if k != ref]
-        if ref in kinds["chains"] and others:
+        others = [(k, rs) for k, rs in chains.items() if k != ref]
+        if ref in chains and others:
             tables["table2_paired.csv"], tables["table2_paired.md"] = chains_paired_table(
-                [(labels[k], rs) for k, rs in others], labels[ref], kinds["chains"][ref])
+                [(labels[k], rs) for k, rs in others], labels[ref], chains[ref])
     if kinds["occluded"]:
         rows = []
         for k, rs in kinds["occluded"].items():
@@ -663,7 +672,8 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
     sections = [("Table I row: success per task (n per cell, Wilson 95% over all tasks)", "table1.md"),
                 ("Paired tests against A0, the seed's pairs and blind replay (identical episodes, exact McNemar)",
                  "paired.md"),
-                ("Table II: CALVIN-style chains (first N of the fixed 1000; SR of 1..5 consecutive subtasks)",
+                ("Table II: CALVIN-style chains (first N of the fixed 1000; SR of 1..5 consecutive subtasks; the "
+                 "scripted expert on the same chains is the ceiling)",
                  "table2.md"),
                 ("Table II, paired: the same chains against A0", "table2_paired.md"),
                 ("Table III: ablation (first seed)", "table3.md"),
