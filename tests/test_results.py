@@ -115,21 +115,18 @@ def _jsonl_gz(path: Path) -> list[dict]:
     return [json.loads(x) for x in gzip.open(path, "rt") if x.strip()]
 
 
-def test_libero_goal_expert_chains_diagnosis_rederives() -> None:
-    """results/libero_goal_d6cd8aa/diagnosis/expert_chains: its table from its episodes, on the policies' chains
-    (same entries), and the second-subtask counts its README compares."""
-    from mindvla.evaluation.tables import layout_chains, render, summarize
-
+def test_libero_goal_table2_ceiling_ran_the_policies_chains() -> None:
+    """results/libero_goal_d6cd8aa: Table II's ceiling (the scripted expert, ``expert_chains``) ran the policies'
+    chain entries, and the second-subtask counts the README compares."""
     d = RESULTS / "libero_goal_d6cd8aa"
-    expert = _jsonl_gz(d / "diagnosis" / "expert_chains" / "episodes.jsonl.gz")
-    _, md = render(layout_chains([("expert_chains", summarize(expert))]))
-    assert md.strip() in (d / "diagnosis" / "expert_chains" / "README.md").read_text()
+    expert = _jsonl_gz(d / "episodes" / "expert_chains.jsonl.gz")
     fields = ("chain", "init_state", "seed", "subtasks", "max_steps", "wait_steps")
     second = {}
     for v in ("A0", "A6"):
-        rows = [json.loads(x) for x in (d / "runs" / f"{v}_seed0" / "eval" / "chains" / "episodes.jsonl").open()]
+        rows = _jsonl_gz(d / "episodes" / f"{v}_seed0_chains.jsonl.gz")
         by_chain = {r["chain"]: r for r in rows}
         assert all({k: r[k] for k in fields} == {k: by_chain[r["chain"]][k] for k in fields} for r in expert)
         second[v] = (sum(r["completed"] >= 2 for r in rows), sum(r["completed"] >= 1 for r in rows))
     second["expert"] = (sum(r["completed"] >= 2 for r in expert), sum(r["completed"] >= 1 for r in expert))
     assert second == {"A0": (2, 65), "A6": (0, 73), "expert": (12, 16)}
+    assert "| scripted expert (ceiling) |" in (d / "table2.md").read_text()
