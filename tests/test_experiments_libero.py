@@ -108,6 +108,13 @@ def test_grid_variants_must_be_the_scales_and_go_with_the_grid_stage(tmp_path):
         bench.run_bench("quick", tmp_path / "q", grid_variants=["A1"])
 
 
+
+def test_tables_list_variants_in_the_grids_order_not_the_order_they_ran():
+    scale = replace(bench.SCALES["libero-goal"], variants=["A0", "A6"], grid_variants=["A5", "TC", "A2"])
+    assert libero._grid_order(scale) == ["A0", "A2", "A5", "A6", "TC"]
+    unknown = replace(scale, grid_variants=["A9", "A2"])
+    assert libero._grid_order(unknown) == ["A0", "A2", "A6", "A9"]  # one the grid does not name goes last
+
 @pytest.mark.sim
 @pytest.mark.slow
 def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path):

@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from mindvla import config as C
 from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
@@ -443,6 +444,12 @@ def _split(recs: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, list[di
     return kinds
 
 
+def _grid_order(scale: B.Scale) -> list[str]:
+    """The scale's variants in the ablation grid's order (A0, A1, ..., A6, TC), whatever order they ran in."""
+    ran = [*scale.variants, *scale.grid_variants]
+    return sorted(ran, key=lambda v: list(C.VARIANTS).index(v) if v in C.VARIANTS else len(C.VARIANTS))
+
+
 def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
     """Every table of a LIBERO results folder, computed from its shipped episodes alone."""
     manifest, recs = B.read_shipped(out)
@@ -451,8 +458,7 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
     s0 = scale.seeds[0]
     tables: dict[str, str] = {}
     plan_recs = kinds["plan"]
-    first = [k for k in [*(f"{v}_seed{s0}" for v in [*scale.variants, *scale.grid_variants]), "expert", "replay"]
-             if k in plan_recs]
+    first = [k for k in [*(f"{v}_seed{s0}" for v in _grid_order(scale)), "expert", "replay"] if k in plan_recs]
     if first:
         csv_text, md = B.learning_table([(labels[k], summarize(plan_recs[k])) for k in first])
         tables["table1.csv"], tables["table1.md"] = csv_text, md
