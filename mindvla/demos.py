@@ -45,6 +45,7 @@ import io
 import json
 import multiprocessing as mp
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -396,38 +397,40 @@ def _record_task_worker(kwargs: dict[str, Any]) -> TaskReport:
     return record_task(**kwargs)
 
 
-def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_dir: str | Path, seed: int = 0,
+def record_demos(suite: str, tasks: str | list[str] | None, per_task: int | Mapping[str, int], out_dir: str | Path,
+                 seed: int = 0,
                  workers: int = 1, with_depth_seg: bool = False, image_size: int = 128, cameras: bool = True,
                  noise: float | None = None, occlusion: float | None = None, max_attempts: int | None = None,
                  max_steps: int | None = None, progress: bool | None = None, command: str = "",
                  meshes: str | None = None, continuations: float = 0.0) -> DemoReport:
-    """Record ``per_task`` successful demos of each task (see the module docstring); writes the report."""
+    """Record ``per_task`` successful demos of each task (see the module docstring); writes the report.
+    ``per_task`` may map task names to their own counts (a task it does not name: an error)."""
 
-    if per_task < 1:
-        raise UsageError(f"--per-task must be at least 1, got {per_task}")
     if seed < 0:
         raise UsageError(f"--seed must be >= 0 (negative streams are reserved for validation), got {seed}")
     if workers < 1:
         raise UsageError(f"--workers must be at least 1, got {workers}")
     _check_continuations(suite, continuations)
     names = resolve_tasks(suite, tasks)
+    counts = _task_counts(names, per_task)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    common = dict(suite=suite, per_task=per_task, out_dir=str(out_dir), seed=seed, with_depth_seg=with_depth_seg,
+    common = dict(suite=suite, out_dir=str(out_dir), seed=seed, with_depth_seg=with_depth_seg,
                   image_size=image_size, cameras=cameras, noise=noise, occlusion=occlusion,
                   max_attempts=max_attempts, max_steps=max_steps, meshes=meshes, continuations=continuations)
     rows: dict[str, TaskReport] = {}
     if workers == 1 or len(names) == 1:
         for name in tqdm(names, desc=suite, unit="task", disable=None if progress is None else not progress):
-            rows[name] = record_task(task=name, progress=progress, **common)
+            rows[name] = record_task(task=name, per_task=counts[name], progress=progress, **common)
     else:
         ctx = mp.get_context("spawn")
         with ctx.Manager() as manager:
             queue = manager.Queue()
-            total = sum(per_task if not cameras else (max_attempts or 3 * per_task + 5) for _ in names)
+            total = sum(k if not cameras else (max_attempts or 3 * k + 5) for k in counts.values())
             bar = tqdm(total=total, desc=suite, unit="ep", disable=None if progress is None else not progress)
             with spawn_pool(min(workers, len(names))) as pool:
-                futs = {pool.submit(_record_task_worker, dict(common, task=n, queue=queue)): n for n in names}
+                futs = {pool.submit(_record_task_worker, dict(common, task=n, per_task=counts[n], queue=queue)): n
+                        for n in names}
                 pending = set(futs)
                 while pending:
                     while not queue.empty():
@@ -443,6 +446,24 @@ def record_demos(suite: str, tasks: str | list[str] | None, per_task: int, out_d
     report = DemoReport(suite=suite, out_dir=str(out_dir), rows=[rows[n] for n in names])
     write_report(report, out_dir, command)
     return report
+
+
+def _task_counts(names: list[str], per_task: int | Mapping[str, int]) -> dict[str, int]:
+    """Each task's demo count from one count or a task -> count mapping (checked: every task named, each >= 1)."""
+    if isinstance(per_task, Mapping):
+        missing, extra = [n for n in names if n not in per_task], [n for n in per_task if n not in names]
+        if missing or extra:
+            raise UsageError(f"demo counts: no count for {', '.join(missing) or '-'}; not recorded here: "
+                             f"{', '.join(extra) or '-'}")
+        counts = {n: int(per_task[n]) for n in names}
+    elif per_task < 1:
+        raise UsageError(f"--per-task must be at least 1, got {per_task}")
+    else:
+        counts = {n: int(per_task) for n in names}
+    bad = {n: k for n, k in counts.items() if k < 1}
+    if bad:
+        raise UsageError(f"demo counts must be at least 1, got {', '.join(f'{n}={k}' for n, k in bad.items())}")
+    return counts
 
 
 def report_markdown(suite: str, rows: list[TaskReport], command: str = "") -> str:

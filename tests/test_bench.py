@@ -189,6 +189,17 @@ def test_paper_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
     assert res["estimated_s"] > 0 and not (tmp_path / "o").exists() and not (tmp_path / "w").exists()
 
 
+def test_a_scale_gives_a_task_its_own_demo_count():
+    s = bench.scale_with(bench.SCALES["quick"], ["task_demos=pick-place-v3=150,reach-v3=120"])
+    counts = s.demo_counts()
+    assert (counts["pick-place-v3"], counts["reach-v3"], counts["drawer-close-v3"]) == (150, 120, 100)
+    for bad in ("task_demos=pick-place-v9=5", "task_demos=reach-v3=0", "task_demos=reach-v3"):
+        with pytest.raises(UsageError, match="task_demos"):
+            bench.scale_with(bench.SCALES["quick"], [bad]).demo_counts()
+    with pytest.raises(UsageError, match="task_demos"):  # refused before the run makes a folder
+        bench.run_bench("quick", "/nonexistent/out", scale_set=["task_demos=reach-v3=x"])
+
+
 def test_scale_set_changes_fields_by_their_type_and_refuses_unknown_ones():
     s = bench.scale_with(bench.SCALES["libero-goal"], ["libero_demos=80", "seeds=0,1", "occlusion=none",
                                                       "candidates=sim"])

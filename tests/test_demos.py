@@ -119,6 +119,18 @@ def test_table_mode_writes_no_files(tmp_path):
     assert not list(tmp_path.glob("*.hdf5")) and (tmp_path / "experts.md").exists()
 
 
+def test_each_task_can_have_its_own_demo_count(tmp_path):
+    counts = {"reach-v3": 3, "drawer-close-v3": 1}
+    report = record_demos("metaworld_mt10", list(counts), per_task=counts, out_dir=tmp_path, cameras=False,
+                          progress=False)
+    assert {r.task: r.attempts for r in report.rows} == counts
+    for bad, match in (({"reach-v3": 3}, "no count for drawer-close-v3"), ({**counts, "window-close-v3": 2},
+                       "not recorded here: window-close-v3"), ({**counts, "reach-v3": 0}, "at least 1")):
+        with pytest.raises(UsageError, match=match):
+            record_demos("metaworld_mt10", list(counts), per_task=bad, out_dir=tmp_path / "x", cameras=False,
+                         progress=False)
+
+
 def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "mindvla_cli", "demos", *args], capture_output=True, text=True,
                           timeout=300, env={**os.environ, **(env or {})})

@@ -75,6 +75,18 @@ class Scale:
     probe_variants: list[str] = field(default_factory=list)  # runs of the first seed the layer-wise probe reads
     libero_continuations: float = 0.0  # share of LIBERO-Goal demos recorded after another task's expert (demos.py)
     validation_rollouts: int = 0  # episodes per task on validation placements (validation stage; 0: no stage)
+    task_demos: list[str] = field(default_factory=list)  # "TASK=N": that metaworld task's count, not demos_per_task
+
+    def demo_counts(self) -> dict[str, int]:
+        """Each metaworld task's demo count: ``demos_per_task`` unless ``task_demos`` names the task."""
+        counts = {t: self.demos_per_task for t in self.metaworld_tasks}
+        for item in self.task_demos:
+            task, sep, n = item.partition("=")
+            if not sep or task.strip() not in counts or not n.strip().isdigit() or int(n) < 1:
+                raise UsageError(f"task_demos {item!r}: want TASK=N with TASK one of {', '.join(counts) or '(none)'}"
+                                 " and N >= 1")
+            counts[task.strip()] = int(n)
+        return counts
 
 
 def same_scale(recorded: dict[str, Any] | None, scale: Scale) -> bool:
@@ -236,8 +248,8 @@ def hardware() -> dict[str, Any]:
 # ---------------------------------------------------------------- stages
 
 
-def _demos(suite: str, tasks: list[str] | str, per_task: int, out: Path, image_size: int, seed: int, workers: int,
-           command: str = "", continuations: float = 0.0) -> Path:
+def _demos(suite: str, tasks: list[str] | str, per_task: int | dict[str, int], out: Path, image_size: int,
+           seed: int, workers: int, command: str = "", continuations: float = 0.0) -> Path:
     """Scripted demos with depth, segmentation and the robot mask (what supervision from the demo needs)."""
     record_demos(suite, tasks, per_task, out, seed=seed, workers=workers, with_depth_seg=True,
                  image_size=image_size, command=command or f"mindvla bench ({suite})", continuations=continuations)
@@ -522,7 +534,7 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
     sup = work / "supervision" / suite
     teachers: dict[str, str] = {}
     if scale.metaworld_tasks:
-        clock.run("demos (metaworld)", _demos, suite, scale.metaworld_tasks, scale.demos_per_task, demos,
+        clock.run("demos (metaworld)", _demos, suite, scale.metaworld_tasks, scale.demo_counts(), demos,
                   scale.image_size, seed, rec)
         clock.run("supervision (metaworld)", _supervise, demos, sup, rec, scale.candidates, scale.reconstruct)
         teachers = _teachers(sup)
@@ -748,6 +760,7 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
     if only or grid_variants:
         raise UsageError(f"--only and --grid-variants apply to the libero scales, not --scale {scale_name}")
     if scale.runner == "quick":
+        scale.demo_counts()  # a bad task_demos item refused before anything runs
         return run_seeds(scale, out, work, seeds or [seed])
     return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed, teachers=teachers,
                      dry_run=dry_run)
