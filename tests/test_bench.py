@@ -91,6 +91,14 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     stamp = (last.stat().st_mtime_ns, demo.stat().st_mtime_ns)
     bench.run_seeds(scale, root, work_root, [0])
     assert (last.stat().st_mtime_ns, demo.stat().st_mtime_ns) == stamp
+    # choosing a scale: the same chain on validation placements, never an episode of the benchmark plan
+    val = replace(scale, eval_stream="validation")
+    bench.run_seeds(val, tmp_path / "vout", tmp_path / "vwork", [0])
+    vout = tmp_path / "vout" / "seed0"
+    _, recs = bench.read_shipped(vout)
+    assert {r["init_stream"] for rs in recs.values() for r in rs} == {"validation"}
+    assert "validation placements, not the benchmark" in (vout / "README.md").read_text()
+    assert "Evaluation runs on validation placements" in (tmp_path / "vout" / "README.md").read_text()
 
 
 def test_stopwatch_totals_belong_to_the_work_folder(tmp_path):

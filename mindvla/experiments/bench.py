@@ -32,7 +32,7 @@ from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
 from mindvla.evaluation.tables import compare, mcnemar_exact, render, summarize, wilson
-from mindvla.experiments.ablate import grid_pairs, run_ablation, train_cell, variant_config
+from mindvla.experiments.ablate import eval_dir_for, grid_pairs, run_ablation, train_cell, variant_config
 from mindvla.policies import ReplayPolicy
 from mindvla.runs import atomic_write_bytes, atomic_write_json, atomic_write_text, git_sha, package_versions
 from mindvla.supervision.build import build_supervision, candidates_label, reconstruction_label
@@ -76,6 +76,8 @@ class Scale:
     libero_continuations: float = 0.0  # share of LIBERO-Goal demos recorded after another task's expert (demos.py)
     validation_rollouts: int = 0  # episodes per task on validation placements (validation stage; 0: no stage)
     task_demos: list[str] = field(default_factory=list)  # "TASK=N": that metaworld task's count, not demos_per_task
+    eval_stream: str = "benchmark"  # quick job's episodes: the benchmark's init states, or "validation" placements
+    # (to choose a scale without looking at the benchmark plan)
 
     def demo_counts(self) -> dict[str, int]:
         """Each metaworld task's demo count: ``demos_per_task`` unless ``task_demos`` names the task."""
@@ -544,19 +546,22 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
         clock.run("train + eval A0, A6 (metaworld)", run_ablation, [suite], scale.variants, demos, grid,
                   supervision=sup, preset=scale.preset, overrides=overrides, tasks=scale.metaworld_tasks,
                   rollouts_per_task=scale.rollouts, max_steps=scale.max_steps, seed=seed, image_size=scale.image_size,
-                  jobs=scale.jobs, workers=scale.workers)
+                  jobs=scale.jobs, workers=scale.workers, init_stream=scale.eval_stream)
         plan = protocols.build_plan(suite, tasks=scale.metaworld_tasks, rollouts_per_task=scale.rollouts,
-                                    max_steps=scale.max_steps, seed=seed)
-        replay_dir = work / "replay" / "eval" / suite
+                                    max_steps=scale.max_steps, seed=seed, init_stream=scale.eval_stream)
+        replay_dir = eval_dir_for(work / "replay", suite, scale.eval_stream)
         clock.run("open-loop replay baseline", _replay, demos, suite, plan, replay_dir, scale.workers,
                   scale.image_size)
-        sources = {"replay": replay_dir, **{v: work / "grid" / "runs" / v / "eval" / suite for v in scale.variants}}
+        sources = {"replay": replay_dir,
+                   **{v: eval_dir_for(work / "grid" / "runs" / v, suite, scale.eval_stream) for v in scale.variants}}
         ship_episodes(out, sources, command=command or _command(scale, out, work, seed), bench_sha=sha,
                       labels={"replay": "open-loop replay (blind)",
                               **{v: f"{v} ({scale.preset}, {scale.train_steps} steps)" for v in scale.variants}})
         tables = write_quick_tables(out)
-        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task on held-out init "
-                         f"states, {plan[0]['max_steps']}-step cap; n, Wilson 95%)", tables["metaworld.md"]))
+        where = ("validation placements, not the benchmark's init states" if scale.eval_stream == "validation"
+                 else "held-out init states")
+        sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task on {where}, "
+                         f"{plan[0]['max_steps']}-step cap; n, Wilson 95%)", tables["metaworld.md"]))
         sections.append(("Paired tests (identical episodes, exact McNemar)", tables["paired.md"]))
         atomic_write_text(out / "supervision.md", supervision_table(sup))
         sections.append(("Target supervision per task (from the supervision audit)", supervision_table(sup)))
@@ -718,7 +723,9 @@ def run_seeds(scale: Scale, out: Path, work: Path, seeds: list[int]) -> dict[str
         f"# mindvla bench — scale `{scale.name}`, {len(dirs)} seed(s)", "",
         f"Produced by `mindvla bench --scale {scale.name} --seeds {','.join(d.name[4:] for d in dirs)} --out {out}`; "
         "each `seed<k>/` holds its tables, README (scale, versions, stage times), `manifest.json` and the "
-        "episodes every figure comes from. Evaluation runs on the benchmark's init states; every demo was recorded "
+        "episodes every figure comes from. Evaluation runs on "
+        + ("validation placements (choosing a scale; not the benchmark)" if scale.eval_stream == "validation"
+           else "the benchmark's init states") + "; every demo was recorded "
         "from the separate stream of fresh placements (held out by construction, checked in each "
         "`heldout.json`).", "",
         f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
@@ -761,6 +768,9 @@ def run_bench(scale_name: str, out: str | Path, work: str | Path | None = None, 
         raise UsageError(f"--only and --grid-variants apply to the libero scales, not --scale {scale_name}")
     if scale.runner == "quick":
         scale.demo_counts()  # a bad task_demos item refused before anything runs
+        if scale.eval_stream not in protocols.INIT_STREAMS:
+            raise UsageError(f"--scale-set eval_stream={scale.eval_stream}: want one of "
+                             f"{', '.join(protocols.INIT_STREAMS)}")
         return run_seeds(scale, out, work, seeds or [seed])
     return run_paper(scale, out, work, Path(demos_root) if demos_root else None, seed, teachers=teachers,
                      dry_run=dry_run)
