@@ -52,7 +52,8 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     """One metaworld task, 2 demos, 2 training steps, 1 rollout: every stage runs and the README states it."""
     from mindvla.supervision.store import SupervisionStore  # noqa: F401 - the chain imports it too
 
-    scale = replace(bench.SCALES["quick"], name="micro", metaworld_tasks=[TASK], demos_per_task=2, image_size=32,
+    scale = replace(bench.SCALES["quick"], name="micro", metaworld_tasks=[TASK], demos_per_task=2, task_demos=[],
+                    image_size=32,
                     train_steps=2, batch_size=4, rollouts=1, max_steps=30, libero_suite=None, chains=0, jobs=1,
                     workers=1,
                     preset="test", overrides=["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3",
@@ -200,7 +201,9 @@ def test_paper_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
 def test_a_scale_gives_a_task_its_own_demo_count():
     s = bench.scale_with(bench.SCALES["quick"], ["task_demos=pick-place-v3=150,reach-v3=120"])
     counts = s.demo_counts()
-    assert (counts["pick-place-v3"], counts["reach-v3"], counts["drawer-close-v3"]) == (150, 120, 100)
+    assert (counts["pick-place-v3"], counts["reach-v3"], counts["drawer-close-v3"]) == (150, 120, 50)
+    assert bench.SCALES["quick"].demo_counts() == {"drawer-close-v3": 50, "button-press-topdown-v3": 50,
+                                                   "window-close-v3": 50, "reach-v3": 175, "pick-place-v3": 175}
     for bad in ("task_demos=pick-place-v9=5", "task_demos=reach-v3=0", "task_demos=reach-v3"):
         with pytest.raises(UsageError, match="task_demos"):
             bench.scale_with(bench.SCALES["quick"], [bad]).demo_counts()

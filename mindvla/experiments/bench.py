@@ -139,9 +139,12 @@ SCALES: dict[str, Scale] = {
         name="quick", preset="quick",
         metaworld_tasks=["drawer-close-v3", "button-press-topdown-v3", "window-close-v3", "reach-v3",
                          "pick-place-v3"],
-        # 100 demos per task: chosen on validation placements, never on the benchmark plan (results/validation_probe):
-        # 40 demos A0 76/100, A6 67/100; 100 demos A0 79/100, A6 88/100 (seed 0)
-        demos_per_task=100, image_size=64, train_steps=6500, batch_size=16, variants=["A0", "A6"], rollouts=20,
+        # demo counts chosen on validation placements, never on the benchmark plan (seed 0): 40 a task A0 76/100,
+        # A6 67/100, 100 a task A0 79, A6 88 (results/validation_probe); the same 500 demos as 50 per easy task
+        # and 175 each for reach and pick-place (the two below the floor) A0 162/200, A6 173/200 against 152, 160
+        # with 100 each (results/validation_task_demos: A6 pick-place 27 vs 18 of 40)
+        demos_per_task=50, task_demos=["reach-v3=175", "pick-place-v3=175"],
+        image_size=64, train_steps=6500, batch_size=16, variants=["A0", "A6"], rollouts=20,
         # 300 steps: 3x the longest scripted demo (97 steps); a failing episode cost 500 steps, most of the
         # evaluation time. The LIBERO legs are path checks with short caps (a 100-step policy succeeds nowhere).
         max_steps=300,
