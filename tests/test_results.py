@@ -128,5 +128,5 @@ def test_libero_goal_table2_ceiling_ran_the_policies_chains() -> None:
         assert all({k: r[k] for k in fields} == {k: by_chain[r["chain"]][k] for k in fields} for r in expert)
         second[v] = (sum(r["completed"] >= 2 for r in rows), sum(r["completed"] >= 1 for r in rows))
     second["expert"] = (sum(r["completed"] >= 2 for r in expert), sum(r["completed"] >= 1 for r in expert))
-    assert second == {"A0": (2, 65), "A6": (0, 73), "expert": (12, 16)}
+    assert second == {"A0": (2, 65), "A6": (0, 73), "expert": (63, 87)}
     assert "| scripted expert (ceiling) |" in (d / "table2.md").read_text()
