@@ -53,9 +53,8 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     from mindvla.supervision.store import SupervisionStore  # noqa: F401 - the chain imports it too
 
     scale = replace(bench.SCALES["quick"], name="micro", metaworld_tasks=[TASK], demos_per_task=2, task_demos=[],
-                    image_size=32,
-                    train_steps=2, batch_size=4, rollouts=1, max_steps=30, libero_suite=None, chains=0, jobs=1,
-                    workers=1,
+                    image_size=32, train_steps=2, batch_size=4, rollouts=1, max_steps=30, libero_suite=None,
+                    chains=0, jobs=1, workers=1,
                     preset="test", overrides=["model.latent_shape=3,4,7,7", "model.align_layers=0,1,2,3",
                                               "model.teacher_layers=4,11,17,23", "model.teacher_dim=2048",
                                               "model.n_layer=4"])
