@@ -125,6 +125,21 @@ def test_stopwatch_keeps_stages_shipped_from_another_work_folder(tmp_path):
     assert "demos" not in clock.stages
 
 
+def test_stopwatch_resumed_stage_goes_on_from_its_shipped_time(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "timings.json").write_text(json.dumps({"demos": 500.0, "chains": 1680.0}))
+    work = tmp_path / "work" / "timings.json"
+    clock = bench.Stopwatch(work, out / "timings.json", keep=True)
+    clock.resume("chains", lambda: None)  # restored runs, every episode already there: nothing left to do
+    clock.run("demos", lambda: None)  # demos live in the work folder: recorded again from scratch
+    shipped = json.loads((out / "timings.json").read_text())
+    assert 1680.0 <= shipped["chains"] < 1685 and shipped["demos"] < 5
+    again = bench.Stopwatch(work, out / "timings.json", keep=True)  # the same work folder: its own total counts
+    again.resume("chains", lambda: None)
+    assert 1680.0 <= json.loads((out / "timings.json").read_text())["chains"] < 1690
+
+
 def test_two_invocations_on_one_work_folder_keep_each_others_stage_times(tmp_path):
     work, out = tmp_path / "work" / "timings.json", tmp_path / "out" / "timings.json"
     out.parent.mkdir()

@@ -190,7 +190,8 @@ class Stopwatch:
     The running totals live in the work folder (``work/timings.json``: a resumed run adds to the time its
     work folder has already cost, a fresh work folder starts at zero) and are copied to ``copy_to``. With
     ``keep``, the stages ``copy_to`` already lists (shipped from another work folder) stay there; a stage run
-    again replaces its time. Two invocations timing different stages of one work folder at once keep both.
+    again replaces its time (``run``: its work is redone) or adds to it (``resume``: its work is restored). Two
+    invocations timing different stages of one work folder at once keep both.
     """
 
     def __init__(self, path: Path, copy_to: Path | None = None, beat_s: float = 60.0, keep: bool = False):
@@ -216,7 +217,17 @@ class Stopwatch:
                 atomic_write_json(self.copy_to, {**self._shipped, **shipped, **self.stages})
 
     def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
-        prior, t = self.stages.get(name, 0.0), time.perf_counter()
+        """Time ``fn(*args, **kwargs)`` as stage ``name`` (added to what this work folder spent on it before)."""
+        return self._time(name, self.stages.get(name, 0.0), fn, *args, **kwargs)
+
+    def resume(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        """As ``run``, for a stage whose finished work comes back from ``copy_to``'s folder (shipped runs and their
+        episodes): a fresh work folder goes on from the time shipped there, so a stage that finds everything done
+        keeps its time instead of taking the seconds it spent finding out."""
+        return self._time(name, self.stages.get(name, self._shipped.get(name, 0.0)), fn, *args, **kwargs)
+
+    def _time(self, name: str, prior: float, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        t = time.perf_counter()
         stop = threading.Event()
 
         def beat() -> None:

@@ -187,7 +187,7 @@ def _train_eval(scale: B.Scale, lay: Layout, seed: int, variants: list[str], out
 
 
 def _main(scale: B.Scale, lay: Layout, seed: int, clock: B.Stopwatch, out: Path) -> None:
-    clock.run(f"train + eval A0, A6 (seed {seed})", _train_eval, scale, lay, seed, list(scale.variants), out)
+    clock.resume(f"train + eval A0, A6 (seed {seed})", _train_eval, scale, lay, seed, list(scale.variants), out)
     if seed != scale.seeds[0]:
         return
     p = plan(scale)
@@ -203,7 +203,7 @@ def _chains(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     runs = _trained_runs(scale, lay, list(scale.variants), "chains")
     cp = chain_plan(scale)
     calls = [("run", str(r), "chains", cp, "", 1, scale.image_size, min(scale.jobs, len(runs))) for r in runs]
-    clock.run(f"chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls, list(scale.variants),
+    clock.resume(f"chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls, list(scale.variants),
               min(scale.jobs, len(calls)))
     # Table II's ceiling: the scripted expert on the same chains (what the states a chain leaves allow)
     expert = [("expert", "", "chains", cp, str(lay.baseline_chains("expert")), scale.workers, scale.image_size, 1)]
@@ -312,13 +312,13 @@ def _validation(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
         raise UsageError(f"scale {scale.name} has no validation stage (validation_rollouts = 0)")
     seed = scale.seeds[0]
     if not all((lay.run(seed, v) / "last").exists() for v in scale.variants):
-        clock.run(f"train A0, A6 (seed {seed})", _train, scale, lay, seed, list(scale.variants))
+        clock.resume(f"train A0, A6 (seed {seed})", _train, scale, lay, seed, list(scale.variants))
     vp = validation_plan(scale)
     n = min(scale.jobs, len(scale.variants) + 1)
     calls = [("run", str(lay.run(seed, v)), lay.suite, vp, "", 1, scale.image_size, n) for v in scale.variants]
     calls.append(("replay", str(lay.demos), lay.suite, vp, str(lay.baseline("replay", "validation")), 1,
                   scale.image_size, n))
-    clock.run(f"validation ({scale.validation_rollouts} placements per task) A0, A6, replay", run_parallel,
+    clock.resume(f"validation ({scale.validation_rollouts} placements per task) A0, A6, replay", run_parallel,
               _eval_one, calls, [*scale.variants, "replay"], n)
 
 
@@ -328,7 +328,7 @@ def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
     p = plan(scale, occlusion=scale.occlusion)
     n = min(scale.jobs, len(scale.variants))
     calls = [("run", str(lay.run(seed, v)), lay.suite, p, "", 1, scale.image_size, n) for v in scale.variants]
-    clock.run(f"occlusion {scale.occlusion} A0, A6", run_parallel, _eval_one, calls, list(scale.variants), n)
+    clock.resume(f"occlusion {scale.occlusion} A0, A6", run_parallel, _eval_one, calls, list(scale.variants), n)
 
 
 def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
@@ -373,7 +373,7 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
     if "validation" in stages:
         _validation(scale, lay, clock)
     if "grid" in stages:
-        clock.run("grid (first seed)", _train_eval, scale, lay, scale.seeds[0], list(scale.variants) + grid, out)
+        clock.resume("grid (first seed)", _train_eval, scale, lay, scale.seeds[0], list(scale.variants) + grid, out)
     if "occlusion" in stages:
         _occlusion(scale, lay, clock)
     if "probe" in stages:
