@@ -6,11 +6,12 @@
 Legs (one env each, all built first, then stepped in lockstep with the same seeded random actions from
 the same init state; each leg's time counts only its own steps):
 
-    before    full meshes, collision geoms drawn (mindvla's rendering before dcee226); recording: the agentview
-              depth in its own pass (before the depth was read from the segmentation pass)
+    before    full meshes, collision geoms drawn, every geom sent to GL (mindvla's rendering before dcee226);
+              recording: the agentview depth in its own pass (before the depth was read from the segmentation pass)
     full      full meshes, collision geoms hidden (robosuite's and the official datasets' look)
     lod-N     decimated visual meshes drawn from a render-only model (the default up to 128²)
     lod-N-2pass  recording only: lod-N with the depth in its own pass (what one-pass depth saves)
+    lod-N-nocull  lod-N sending every geom to GL, also those outside the camera's view (what culling saves)
     lod-N-readK  evaluation only: lod-N rendering only every K-th step (``--read-every``, default 3: the
               quick preset's chunk of 3 runs open-loop with a one-step history, so the harness renders only the
               frames the policy reads); what one simulated evaluation step costs in the harness
@@ -38,11 +39,13 @@ class _Leg:
     """One env of one rendering choice, stepped in lockstep with the others."""
 
     def __init__(self, task: str, image_size: int, init_state: int, *, cameras: bool, depth_seg: bool,
-                 meshes: str | None, collision_geoms: bool, depth_pass: bool = False):
+                 meshes: str | None, collision_geoms: bool, depth_pass: bool = False, cull: bool = True):
         from mindvla.sims.libero import LiberoEnv
 
         self.env = LiberoEnv("libero_goal", task, image_size=image_size, cameras=cameras, depth_seg=depth_seg,
                              meshes=meshes, collision_geoms=collision_geoms)
+        if self.env._renderer is not None:
+            self.env._renderer.cull = cull
         self.cameras, self.seconds, self.frames = cameras, 0.0, []
         self.depth_pass = depth_pass  # one more render: the depth pass observe() no longer makes
         self.env.reset(init_state)
@@ -79,8 +82,12 @@ def run(task: str = "open_the_middle_drawer_of_the_cabinet", image_size: int = 6
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 7))
     kinds = {"before": ("full", True), "full": ("full", False), **{n: (n, False) for n in lods}}
     legs = {f"{mode}/{name}": _Leg(task, image_size, init_state, cameras=True, depth_seg=depth_seg, meshes=m,
-                                   collision_geoms=c, depth_pass=depth_seg and name == "before")
+                                   collision_geoms=c, depth_pass=depth_seg and name == "before",
+                                   cull=name != "before")
             for mode, depth_seg in (("eval", False), ("record", True)) for name, (m, c) in kinds.items()}
+    for mode, depth_seg in (("eval", False), ("record", True)):
+        legs[f"{mode}/{lods[0]}-nocull"] = _Leg(task, image_size, init_state, cameras=True, depth_seg=depth_seg,
+                                                meshes=lods[0], collision_geoms=False, cull=False)
     legs[f"record/{lods[0]}-2pass"] = _Leg(task, image_size, init_state, cameras=True, depth_seg=True,
                                            meshes=lods[0], collision_geoms=False, depth_pass=True)
     read = f"{lods[0]}-read{read_every}"
@@ -101,7 +108,7 @@ def run(task: str = "open_the_middle_drawer_of_the_cabinet", image_size: int = 6
     out["physics_identical"] = all(np.array_equal(states[0], s) for s in states)
     for mode in ("eval", "record"):
         base = legs[f"{mode}/before"].seconds
-        names = ("full", *lods, *([f"{lods[0]}-2pass"] if mode == "record" else [read]))
+        names = ("full", *lods, f"{lods[0]}-nocull", *([f"{lods[0]}-2pass"] if mode == "record" else [read]))
         out[f"{mode}_speedup_vs_before"] = {n: round(base / legs[f"{mode}/{n}"].seconds, 2) for n in names}
     out["pixel_error_vs_full"] = {n: {k: round(v, 3) for k, v in _pixel_error(legs[f"eval/{n}"].frames,
                                                                             legs["eval/full"].frames).items()}

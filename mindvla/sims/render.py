@@ -108,10 +108,14 @@ class CameraRenderer:
     Depth and segmentation passes draw no sites: a transparent site adds nothing to the RGB image but writes
     the depth buffer (robosuite's invisible grip-site cylinder, a 15-pixel line of depth under the open
     gripper at 64²), which no RGB-D sensor would see.
+    ``cull``: leave out of each frame the geoms whose bounding sphere lies wholly outside the camera's view
+    frustum (no shadows or reflections are drawn, so such a geom adds no pixel: the images are the same bit for
+    bit, tested; the wrist camera sees well under half the scene). MuJoCo culls nothing before the GPU, and on
+    a software GL every geom sent costs vertex work.
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, flip_cameras: tuple[str, ...] = (),
-                 hidden_groups: tuple[int, ...] = (), render_model: object | None = None):
+                 hidden_groups: tuple[int, ...] = (), render_model: object | None = None, cull: bool = True):
         check_gl()
         self.render_model = render_model
         drawn = render_model.model if render_model is not None else model
@@ -131,6 +135,48 @@ class CameraRenderer:
         self._sensor_opt.geomgroup[:] = self._opt.geomgroup
         self._sensor_opt.sitegroup[:] = 0
         self._mode = "rgb"
+        # culled geoms move for one scene update to a geom group no geom uses, hidden in both options
+        spare = sorted(set(range(mujoco.mjNGROUP)) - set(np.unique(drawn.geom_group).tolist()))
+        self.cull = cull  # may be switched off later (a benchmark's "before" leg)
+        self._cull_group = spare[-1] if cull and spare else None
+        if self._cull_group is not None:
+            self._opt.geomgroup[self._cull_group] = self._sensor_opt.geomgroup[self._cull_group] = 0
+            self._groups = drawn.geom_group.copy()
+            self._cull_setup(drawn)
+
+    def _cull_setup(self, m: mujoco.MjModel) -> None:
+        """What culling needs of the drawn model that does not change while it runs."""
+        G = mujoco.mjtGeom
+        t = m.geom_type
+        kinds = (G.mjGEOM_SPHERE, G.mjGEOM_CAPSULE, G.mjGEOM_ELLIPSOID, G.mjGEOM_CYLINDER, G.mjGEOM_BOX)
+        self._meshes = np.flatnonzero((t == G.mjGEOM_MESH) & (m.geom_rbound > 0))
+        self._prims = [np.flatnonzero(t == k) for k in kinds]  # a primitive's bound comes from its size now
+        self._cullable = np.concatenate([self._meshes, *self._prims])  # planes, lines etc. are always drawn
+        self._mesh_rbound = m.geom_rbound[self._meshes].copy()
+        self._cams: dict[str, int] = {}
+        self._plain_cam = ~(m.cam_orthographic.astype(bool) | np.any(m.cam_sensorsize != 0, axis=1))
+
+    def _outside(self, m: mujoco.MjModel, d: mujoco.MjData, camera: str) -> np.ndarray:
+        """Indices of the geoms whose bounding sphere lies wholly outside the camera's frustum."""
+        cid = self._cams.get(camera)
+        if cid is None:
+            cid = self._cams[camera] = m.camera(camera).id
+        if not self._plain_cam[cid]:
+            return self._cullable[:0]  # a camera not described by its fovy alone: draw everything
+        size = m.geom_size
+        sph, cap, ell, cyl, box = self._prims
+        # an occluder is resized after compiling, so a primitive's bound is taken from its size now
+        r = np.concatenate([self._mesh_rbound, size[sph, 0], size[cap, 0] + size[cap, 1], size[ell].max(1),
+                            np.hypot(size[cyl, 0], size[cyl, 1]), np.sqrt((size[box] ** 2).sum(1))])
+        p = (d.geom_xpos[self._cullable] - d.cam_xpos[cid]) @ d.cam_xmat[cid].reshape(3, 3)  # looks along -z
+        z = -p[:, 2]
+        ty = np.tan(np.deg2rad(m.cam_fovy[cid]) / 2)
+        tx = ty * self.width / self.height
+        vmap, extent = m.vis.map, m.stat.extent
+        out = (z + r < vmap.znear * extent) | (z - r > vmap.zfar * extent)
+        out |= np.abs(p[:, 0]) - z * tx > r * np.sqrt(1.0 + tx * tx)  # side planes: |x| cos a - z sin a > r
+        out |= np.abs(p[:, 1]) - z * ty > r * np.sqrt(1.0 + ty * ty)
+        return self._cullable[out]
 
     def _set_mode(self, mode: str) -> None:
         if mode == self._mode:
@@ -147,7 +193,18 @@ class CameraRenderer:
         self._set_mode(mode)
         if self.render_model is not None:
             data = self.render_model.sync(self.model, data)
-        self._r.update_scene(data, camera=camera, scene_option=self._opt if mode == "rgb" else self._sensor_opt)
+        option = self._opt if mode == "rgb" else self._sensor_opt
+        if self._cull_group is None or not self.cull:
+            self._r.update_scene(data, camera=camera, scene_option=option)
+        else:
+            m = self._r.model
+            groups = m.geom_group
+            self._groups[:] = groups
+            groups[self._outside(m, data, camera)] = self._cull_group
+            try:
+                self._r.update_scene(data, camera=camera, scene_option=option)
+            finally:
+                groups[:] = self._groups
         img = self._r.render()
         if camera in self.flip_cameras:
             img = img[::-1, ::-1]
