@@ -141,7 +141,6 @@ class CameraRenderer:
         self._cull_group = spare[-1] if cull and spare else None
         if self._cull_group is not None:
             self._opt.geomgroup[self._cull_group] = self._sensor_opt.geomgroup[self._cull_group] = 0
-            self._groups = drawn.geom_group.copy()
             self._cull_setup(drawn)
 
     def _cull_setup(self, m: mujoco.MjModel) -> None:
@@ -197,14 +196,14 @@ class CameraRenderer:
         if self._cull_group is None or not self.cull:
             self._r.update_scene(data, camera=camera, scene_option=option)
         else:
-            m = self._r.model
-            groups = m.geom_group
-            self._groups[:] = groups
-            groups[self._outside(m, data, camera)] = self._cull_group
+            groups = self._r.model.geom_group
+            outside = self._outside(self._r.model, data, camera)
+            kept = groups[outside]  # fancy indexing: a copy
+            groups[outside] = self._cull_group
             try:
                 self._r.update_scene(data, camera=camera, scene_option=option)
             finally:
-                groups[:] = self._groups
+                groups[outside] = kept
         img = self._r.render()
         if camera in self.flip_cameras:
             img = img[::-1, ::-1]
