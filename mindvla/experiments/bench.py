@@ -144,9 +144,10 @@ SCALES: dict[str, Scale] = {
         # and 175 each for reach and pick-place (the two below the floor) A0 162/200, A6 173/200 against 152, 160
         # with 100 each (results/validation_task_demos: A6 pick-place 27 vs 18 of 40)
         demos_per_task=50, task_demos=["reach-v3=175", "pick-place-v3=175"],
-        # 96² images (demos, model and evaluation; the preset stays 64², as the LIBERO-Goal scale uses it): reach's
-        # goal marker is 1-2 px at 64²; on the same 200 validation placements A0 reach 31 vs 21 of 40 (p = 0.006),
-        # A6 32 vs 26, totals 179 vs 162 and 176 vs 173 (results/validation_task_demos/i96)
+        # 96² images (demos, model and evaluation: run_quick sets model.image_size from it; the preset stays 64²,
+        # as the LIBERO-Goal scale uses it): reach's goal marker is 1-2 px at 64²; on the same 200 validation
+        # placements A0 reach 31 vs 21 of 40 (p = 0.006), A6 32 vs 26, totals 179 vs 162 and 176 vs 173
+        # (results/validation_task_demos/i96)
         image_size=96, train_steps=6500, batch_size=16, variants=["A0", "A6"], rollouts=20,
         # 300 steps: 3x the longest scripted demo (97 steps); a failing episode cost 500 steps, most of the
         # evaluation time. The LIBERO legs are path checks with short caps (a 100-step policy succeeds nowhere).
@@ -156,8 +157,7 @@ SCALES: dict[str, Scale] = {
         libero_suite=None, libero_tasks=[], libero_demos=0, libero_train_steps=0,
         libero_rollouts=0, libero_max_steps=None, chains=0, chain_max_steps=None, workers=4,
         record_workers=5,  # one process per task (measured: demos 245 s vs 247 s with 4, supervision 65 vs 75 s)
-        # the quick preset (config.py) holds the model and training settings and why; only its image size changes
-        overrides=["model.image_size=96"],
+        overrides=[],  # the quick preset (config.py) holds the model and training settings and why
         # supervision from the demonstration alone (results/supervision/metaworld/: 9 of 12 targets on 3 demos a task)
         candidates="rgbd", reconstruct="rgbd-fusion",
     ),
@@ -558,8 +558,9 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
                   scale.image_size, seed, rec)
         clock.run("supervision (metaworld)", _supervise, demos, sup, rec, scale.candidates, scale.reconstruct)
         teachers = _teachers(sup)
-        overrides = scale.overrides + [f"train.steps={scale.train_steps}", f"train.batch_size={scale.batch_size}",
-                                       f"train.seed={seed}"]
+        # the model sees the demos' size (a --set model.image_size=... in scale.overrides still wins)
+        overrides = [f"model.image_size={scale.image_size}"] + scale.overrides + [
+            f"train.steps={scale.train_steps}", f"train.batch_size={scale.batch_size}", f"train.seed={seed}"]
         grid = work / "grid"
         clock.run("train + eval A0, A6 (metaworld)", run_ablation, [suite], scale.variants, demos, grid,
                   supervision=sup, preset=scale.preset, overrides=overrides, tasks=scale.metaworld_tasks,
