@@ -72,6 +72,17 @@ def test_chains_paired_table_pairs_the_same_chains():
     assert "| A6 vs A0 | 6 | 1.67 ± 0.49 vs 1.17 ± 0.48 | +0.50 ± 0.22 | 0.25 | 1 vs 0, p = 1 |" in md
 
 
+def test_chain_task_table_counts_a_subtask_after_its_predecessors_succeeded():
+    chains = [{"subtasks": ["a", "b", "c", "d", "e"], "completed": 0},  # a tried first, failed
+              {"subtasks": ["b", "a", "c", "d", "e"], "completed": 2},  # b first ok, a later ok, c later failed
+              {"subtasks": ["a", "b", "c", "d", "e"], "completed": 5}]  # all done: nothing tried beyond e
+    csv_text, md = libero.chain_task_table([("A0", chains)])
+    rows = {r.split(",")[1]: r.split(",")[2:] for r in csv_text.splitlines()[1:]}
+    assert rows == {"a": ["1", "2", "1", "1"], "b": ["1", "1", "1", "1"], "c": ["0", "0", "1", "2"],
+                    "d": ["0", "0", "1", "1"], "e": ["0", "0", "1", "1"]}
+    assert "| c | – | 1/2 |" in md and "| **all** | 2/3 | 5/6 |" in md
+
+
 def test_stages_parse_in_run_order():
     assert libero.parse_stages(None) == ["demos", "supervision", "main"]
     assert libero.parse_stages("probe,main,validation") == ["main", "validation", "probe"]

@@ -490,6 +490,8 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
         if ref in chains and others:
             tables["table2_paired.csv"], tables["table2_paired.md"] = chains_paired_table(
                 [(labels[k], rs) for k, rs in others], labels[ref], chains[ref])
+        tables["table2_tasks.csv"], tables["table2_tasks.md"] = chain_task_table(
+            [(labels[k], rs) for k, rs in chains.items()])
     if kinds["occluded"]:
         rows = []
         for k, rs in kinds["occluded"].items():
@@ -547,6 +549,44 @@ def chains_paired_table(rows: list[tuple[str, list[dict[str, Any]]]], ref_label:
         w.writerows(csv_rows)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in md]
+    return buf.getvalue(), "\n".join(lines) + "\n"
+
+
+def chain_task_table(rows: list[tuple[str, list[dict[str, Any]]]]) -> tuple[str, str]:
+    """Where chains stop, per policy and subtask task: the task's successes as a chain's first subtask and as a
+    later one (reached only after every earlier subtask of the chain succeeded, from the state they left)."""
+    csv_rows, per = [], []
+    tasks: list[str] = []
+    for label, recs in rows:
+        counts: dict[str, list[int]] = {}  # task -> [first k, first n, later k, later n]
+        for r in recs:
+            done = int(r.get("completed", 0))
+            for i, task in enumerate(r["subtasks"][:done + 1]):
+                c = counts.setdefault(task, [0, 0, 0, 0])
+                c[2 * (i > 0) + 1] += 1
+                c[2 * (i > 0)] += i < done
+        tasks += [t for t in counts if t not in tasks]
+        per.append((label, counts))
+        for task, (fk, fn, lk, ln) in sorted(counts.items()):
+            csv_rows.append({"policy": label, "task": task, "first_k": fk, "first_n": fn, "later_k": lk,
+                             "later_n": ln})
+    tasks.sort()
+
+    def frac(k: int, n: int) -> str:
+        return f"{k}/{n}" if n else "–"
+
+    header = ["subtask", *(f"{label}: {when}" for label, _ in per for when in ("first", "after a success"))]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for task in [*tasks, None]:
+        cells = []
+        for _, counts in per:
+            c = counts.get(task, [0, 0, 0, 0]) if task else [sum(v[i] for v in counts.values()) for i in range(4)]
+            cells += [frac(c[0], c[1]), frac(c[2], c[3])]
+        lines.append("| " + " | ".join([task or "**all**", *cells]) + " |")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, ["policy", "task", "first_k", "first_n", "later_k", "later_n"], lineterminator="\n")
+    w.writeheader()
+    w.writerows(csv_rows)
     return buf.getvalue(), "\n".join(lines) + "\n"
 
 
@@ -682,6 +722,8 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
                  "scripted expert on the same chains is the ceiling)",
                  "table2.md"),
                 ("Table II, paired: the same chains against A0", "table2_paired.md"),
+                ("Where the chains stop: each subtask's successes as a chain's first subtask and after the chain's "
+                 "earlier subtasks succeeded (from the state they left)", "table2_tasks.md"),
                 ("Table III: ablation (first seed)", "table3.md"),
                 ("Table IV: normal vs occluded (the same episodes with a visual-only occluder hiding the asked "
                  "share of the target's agentview pixels; the arm passes through it)", "table4.md"),
