@@ -1,4 +1,4 @@
-"""Training-step overhead of Mind-VLA's losses: base vs L_tri + L_geo (cached features) vs online VGGT.
+"""Training-step overhead of Mind-VLA: base, the grid's A0 (object queries), + L_tri + L_geo, online VGGT.
 
     mindvla bench train-overhead                          # tiny preset, CPU, small VGGT for the online row
     mindvla bench train-overhead --preset paper --vggt official --device cuda --json
@@ -8,6 +8,9 @@ Three rows, same preset, batch and seed, timed side by side (interleaved step by
 floating-point operations for one step (torch's FLOP counter, forward + backward; machine-independent):
 
 - ``base``: DreamVLA objectives only (L_act + L_pred + L_dyn), no object queries.
+- ``a0``: the ablation grid's A0: the object queries (read by the action queries, trained by L_act) and the
+  DreamVLA objectives, no L_tri or L_geo. ``mindvla`` against it is what the two losses themselves cost;
+  ``a0`` against ``base`` is what the queries cost as tokens of the backbone.
 - ``mindvla``: + L_tri + L_geo with the teacher features read from the supervision cache (as training
   does: they are part of the batch, so the extra cost is the object queries and the heads).
 - ``online-vggt``: Spatial-Forcing style: the scene-frame VGGT features are computed every batch by
@@ -117,14 +120,15 @@ def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kin
         enc = [f"model.vision_path={paths['vision_path']}", f"model.text_path={paths['text_path']}"]
     base_cfg = make_config(preset, None, enc + ["model.object_queries=false", "objective.use_tri=false",
                                                 "objective.use_geo=false"])
+    a0_cfg = make_config(preset, "A0", enc)
     mind_cfg = make_config(preset, "A6", enc)
     sf_cfg = make_config(preset, "A2", enc)
     vcfg = _vggt_config(vggt_kind)
-    for cfg in (base_cfg, mind_cfg, sf_cfg):  # the projection heads map to this VGGT's width
+    for cfg in (base_cfg, a0_cfg, mind_cfg, sf_cfg):  # the projection heads map to this VGGT's width
         cfg.model.teacher_dim = 2 * vcfg.embed_dim
     torch.manual_seed(0)
     vggt = Aggregator(vcfg).to(device).eval().requires_grad_(False)
-    rows = [Row("base", base_cfg, device, action_dim, state_dim),
+    rows = [Row("base", base_cfg, device, action_dim, state_dim), Row("a0", a0_cfg, device, action_dim, state_dim),
             Row("mindvla", mind_cfg, device, action_dim, state_dim)]
     if online:
         rows.append(Row("online-vggt", sf_cfg, device, action_dim, state_dim, vggt))
@@ -143,11 +147,14 @@ def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kin
                 r.times.append(ms)
     med = {r.name: statistics.median(r.times) if r.times else float("nan") for r in rows}
     return {"preset": preset, "device": device, "batch": batch, "vggt": vggt_kind, "repeats": repeats,
-            "base_ms": round(med["base"], 2), "mindvla_ms": round(med["mindvla"], 2),
+            "base_ms": round(med["base"], 2), "a0_ms": round(med["a0"], 2), "mindvla_ms": round(med["mindvla"], 2),
             "online_vggt_ms": round(med["online-vggt"], 2) if online else None,
-            "mindvla_ratio": round(med["mindvla"] / med["base"], 4),
-            "gflops_base": round(flops["base"] / 1e9, 2), "gflops_mindvla": round(flops["mindvla"] / 1e9, 2),
+            "mindvla_ratio": round(med["mindvla"] / med["base"], 4), "a0_ratio": round(med["a0"] / med["base"], 4),
+            "losses_ratio": round(med["mindvla"] / med["a0"], 4),
+            "gflops_base": round(flops["base"] / 1e9, 2), "gflops_a0": round(flops["a0"] / 1e9, 2),
+            "gflops_mindvla": round(flops["mindvla"] / 1e9, 2),
             "mindvla_flops_ratio": round(flops["mindvla"] / flops["base"], 4),
+            "losses_flops_ratio": round(flops["mindvla"] / flops["a0"], 4),
             "online_vggt_ratio": round(med["online-vggt"] / med["base"], 4) if online else None,
             "threads": torch.get_num_threads()}
 
@@ -172,9 +179,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(r))
     else:
         print(f"preset {r['preset']}, {r['device']}, batch {r['batch']}, VGGT {r['vggt']}, median of {r['repeats']}")
-        print(f"{'row':<12} {'ms/step':>9} {'x base':>7}")
+        print(f"{'row':<12} {'ms/step':>9} {'x base':>7} {'x a0':>7}")
         print(f"{'base':<12} {r['base_ms']:>9.1f} {1.0:>7.3f}")
-        print(f"{'mindvla':<12} {r['mindvla_ms']:>9.1f} {r['mindvla_ratio']:>7.3f}")
+        print(f"{'a0':<12} {r['a0_ms']:>9.1f} {r['a0_ratio']:>7.3f} {1.0:>7.3f}")
+        print(f"{'mindvla':<12} {r['mindvla_ms']:>9.1f} {r['mindvla_ratio']:>7.3f} {r['losses_ratio']:>7.3f}")
         if r["online_vggt_ms"] is not None:
             print(f"{'online-vggt':<12} {r['online_vggt_ms']:>9.1f} {r['online_vggt_ratio']:>7.3f}")
     return 0

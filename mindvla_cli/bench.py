@@ -3,7 +3,7 @@
     mindvla bench --scale quick --out results/quick              # demos -> supervision -> train -> eval -> tables
     mindvla bench --scale paper --out results/paper --demos-root /data/libero
     mindvla bench latency [--presets tiny,paper] [--json]          # base vs Mind-VLA action-chunk latency
-    mindvla bench train-overhead [--json]                          # L_tri + L_geo vs base vs online VGGT
+    mindvla bench train-overhead [--json]                          # base, A0 (queries), Mind-VLA, online VGGT
     mindvla bench eval-throughput [--json]                         # harness vs serial loop
     mindvla bench libero-speed [--json]                            # LIBERO steps/s per rendering choice
     mindvla bench metaworld-speed [--json]                         # metaworld steps/s: full vs decimated meshes
