@@ -106,6 +106,18 @@ def test_chain_plan_lines() -> None:
     assert P.build_plan("chains", chains=3) == P.build_plan("chains")[:3]
 
 
+def test_validation_chain_entries() -> None:
+    from mindvla.sims.chains import validation_chains
+    from mindvla.sims.libero import ARM_INIT_NOISE
+
+    val, ev = P.build_plan("chains", chains=3, init_stream="validation"), P.build_plan("chains", chains=3)
+    assert [(e["chain"], e["init_state"], tuple(e["subtasks"])) for e in val] == [
+        (c, k, seq) for c, (k, seq) in enumerate(validation_chains()[:3])]
+    assert {e["init_stream"] for e in val} == {"validation"} and {e["arm_init_noise"] for e in val} == {ARM_INIT_NOISE}
+    assert all(a["seed"] != b["seed"] and P.entry_signature(a) != P.entry_signature(b) for a, b in zip(val, ev))
+    assert all("init_stream" not in e for e in ev)
+
+
 def test_bad_suite_and_protocol() -> None:
     with pytest.raises(UsageError, match="valid: .*libero_goal.*chains"):
         P.build_plan("libero_100")

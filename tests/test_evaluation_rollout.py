@@ -254,6 +254,31 @@ def test_chain_progress_in_the_libero_goal_scene(tmp_path: Path) -> None:
     env.close()
 
 
+def test_validation_chains_start_from_fresh_placements(tmp_path: Path) -> None:
+    """A validation chain runs from fresh validation placement <chain> of the chains' scene: no official init
+    state, the symbolic start state holds there as in the official ones, and the episode runs and records."""
+    plan = P.build_plan("chains", chains=2, init_stream="validation")
+    entry = {**plan[1], "max_steps": 2}
+    made: list[_ScriptedLiberoGoal] = []
+
+    def factory(*a: object, **kw: object) -> _ScriptedLiberoGoal:
+        made.append(_ScriptedLiberoGoal(*a, **kw))  # type: ignore[arg-type]
+        return made[-1]
+
+    rec = run_plan(_Zero(), "chains", [entry], tmp_path, plan_hash="h", workers=0, progress=False,
+                   env_factory=factory)[0]
+    assert (rec["key"], rec["completed"], rec["steps"]) == ("chains/1", 0, 2)
+    env = made[0].env
+    official = np.stack([env.reset(s, 0) is not None and env.fingerprint() for s in range(P.N_INIT_STATES)])
+    preds = {pred for t in G.CHAIN_TASKS.values() for _, pred in t.pre}
+    for k in range(6):
+        env.reset_fresh(k, P.VALIDATION_STREAM, 0)
+        assert np.abs(official - env.fingerprint()).max(axis=1).min() > 1e-3  # not an official init state
+        assert {p: env.eval_predicate(list(p)) for p in preds} == {p: p in G.CHAIN_INIT for p in preds}
+        assert not any(env.check_predicates(G.goal_of(t)) for t in G.CHAIN_TASKS)
+    env.close()
+
+
 def test_replay_never_replays_the_demo_of_the_episodes_own_init_state(tmp_path: Path) -> None:
     from mindvla.formats.hdf5 import Demo, DemoWriter
 

@@ -129,8 +129,8 @@ def test_tables_list_variants_in_the_grids_order_not_the_order_they_ran():
 @pytest.mark.sim
 @pytest.mark.slow
 def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path):
-    """One LIBERO-Goal task, 1 demo, 2 training steps, 1 rollout of 8 steps, 1 chain: main, validation and
-    occlusion run, every table rebuilds from the shipped episodes, a rerun retrains nothing."""
+    """One LIBERO-Goal task, 1 demo, 2 training steps, 1 rollout of 8 steps, 1 chain: main, validation (with a
+    validation chain) and occlusion run, every table rebuilds from the shipped episodes, a rerun retrains nothing."""
     pytest.importorskip("libero.libero")
     scale = replace(bench.SCALES["libero-goal"], name="micro-libero", libero_tasks=["put_the_bowl_on_the_plate"],
                     libero_demos=1, image_size=32, libero_train_steps=2, batch_size=4, libero_rollouts=1,
@@ -152,7 +152,8 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     assert set(manifest["policies"]) == {"expert", "replay", "A0_seed0", "A6_seed0", "A0_seed0_chains",
                                          "A6_seed0_chains", "A0_seed0_occluded", "A6_seed0_occluded",
                                          "A0_seed0_validation", "A6_seed0_validation", "replay_validation",
-                                         "expert_chains"}
+                                         "expert_chains", "A0_seed0_chains_validation",
+                                         "A6_seed0_chains_validation"}
     assert manifest["scale"]["name"] == "micro-libero"
     table1 = (out / "table1.md").read_text()
     assert "scripted expert (ceiling)" in table1 and "A6 (seed 0, test, 2 steps)" in table1
@@ -161,6 +162,11 @@ def test_micro_libero_scale_runs_its_stages_ships_episodes_and_resumes(tmp_path)
     assert [r["init_stream"] for r in val] == ["validation"]
     assert "open-loop replay" in (out / "validation.md").read_text()
     assert "| A6 vs replay |" in (out / "validation_paired.md").read_text() and "Validation placements" in \
+        (out / "README.md").read_text()
+    vch = bench.read_shipped(out)[1]["A6_seed0_chains_validation"]  # the validation chains, not the benchmark's
+    assert [(r["init_stream"], r["key"]) for r in vch] == [("validation", "chains/0")]
+    assert "Avg. Len." in (out / "validation_chains.md").read_text()
+    assert "| A6" in (out / "validation_chains_paired.md").read_text() and "Validation chains" in \
         (out / "README.md").read_text()
     table2 = (out / "table2.md").read_text()
     assert "Avg. Len." in table2 and table2.strip().splitlines()[-1].startswith("| scripted expert (ceiling) |")

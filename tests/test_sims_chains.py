@@ -60,3 +60,12 @@ def test_predecessors_are_the_second_positions_a_chain_allows() -> None:
     # the bowl in the top drawer is not free: nothing that needs it may follow
     assert "open_the_top_drawer_and_put_the_bowl_inside" not in G.predecessors("put_the_bowl_on_the_plate")
     assert "put_the_bowl_on_the_stove" in G.predecessors("turn_on_the_stove")
+
+
+def test_validation_chains_are_other_valid_chains_from_fresh_placements() -> None:
+    val, fixed = G.validation_chains(), G.fixed_chains()
+    assert len(val) == 1000 and len({c for _, c in val}) == 1000
+    assert not {c for _, c in val} & {c for _, c in fixed}  # no evaluation chain is a validation chain
+    assert [k for k, _ in val] == list(range(1000))  # chain c starts from validation placement c
+    assert all(_simulate(c) and G.chain_is_valid(c) for _, c in val)
+    assert {c[0] for _, c in val} == set(G.CHAIN_TASKS)

@@ -15,7 +15,8 @@ Protocols
         object 280 / goal 300 / libero_10 520 / libero_90 400.
     ``metaworld_mt10``: 20 seeded episodes per task (init state = the MT1 train task index), 500-step cap.
     ``chains``: 1000 CALVIN-style chains of five distinct LIBERO-Goal subtasks, 360 steps each;
-        the chains come from the task graph below and are the same for every ``--seed``.
+        the chains come from the task graph below and are the same for every ``--seed``;
+        ``--init-stream validation``: 1000 other chains, each from a fresh validation placement.
     ``--rollouts-per-task`` and ``--max-steps`` override a protocol's episode count and step cap; the
     entries carry both, so a plan line still reproduces its episode.
 
@@ -35,7 +36,7 @@ from typing import Any
 
 from mindvla.errors import UsageError
 from mindvla.seeding import stable_seed
-from mindvla.sims.chains import N_CHAINS, fixed_chains
+from mindvla.sims.chains import N_CHAINS, fixed_chains, validation_chains
 from mindvla.sims.suites import Suite, eval_suites, get_suite
 
 SUITES = tuple(eval_suites())  # the suites with an evaluation protocol (mindvla.sims.suites)
@@ -169,9 +170,8 @@ def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "d
         raise PlanError(f"unknown init stream {init_stream!r}; valid: {', '.join(INIT_STREAMS)}")
     p = protocol_for(suite, protocol, rollouts_per_task, max_steps)
     if suite_of(suite).chained:
-        if init_stream != "benchmark":
-            raise PlanError("chains start from the benchmark's init states only")
-        return chain_plan(chains, occlusion=occlusion, seed=seed, tasks=tasks, max_steps=max_steps)
+        return chain_plan(chains, occlusion=occlusion, seed=seed, tasks=tasks, max_steps=max_steps,
+                          init_stream=init_stream)
     if chains is not None:
         raise PlanError("--chains applies to --suite chains only")
     entries = []
@@ -192,18 +192,29 @@ def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "d
 
 
 def chain_plan(n: int | None = None, *, occlusion: float | None = None, seed: int = 0,
-               tasks: list[str] | None = None, max_steps: int | None = None) -> list[dict[str, Any]]:
-    """The first ``n`` (default all 1000) of the fixed chains; ``tasks`` keeps chains starting with one."""
+               tasks: list[str] | None = None, max_steps: int | None = None,
+               init_stream: str = "benchmark") -> list[dict[str, Any]]:
+    """The first ``n`` (default all 1000) of the fixed chains; ``tasks`` keeps chains starting with one.
+
+    ``init_stream="validation"``: the first ``n`` validation chains instead (``chains.validation_chains``: other
+    subtask sequences, each from a fresh validation placement), for choosing chain settings."""
     if n is not None and not 1 <= n <= N_CHAINS:
         raise PlanError(f"--chains must be in 1..{N_CHAINS}, got {n}")
     p = protocol_for("chains", max_steps=max_steps)
     entries = []
-    for c, (init_state, subtasks) in enumerate(fixed_chains()[: n or N_CHAINS]):
+    validation = init_stream == "validation"
+    drawn = validation_chains() if validation else fixed_chains()
+    for c, (init_state, subtasks) in enumerate(drawn[: n or N_CHAINS]):
         if tasks and subtasks[0] not in tasks:
             continue
-        entries.append({"suite": "chains", "chain": c, "init_state": init_state,
-                        "seed": stable_seed("chains", c, seed), "subtasks": list(subtasks),
-                        "max_steps": p.max_steps, "wait_steps": p.wait_steps, "occlusion": occlusion})
+        e = {"suite": "chains", "chain": c, "init_state": init_state,
+             "seed": stable_seed("chains", c, seed, *(["validation"] if validation else [])),
+             "subtasks": list(subtasks), "max_steps": p.max_steps, "wait_steps": p.wait_steps, "occlusion": occlusion}
+        if validation:
+            from mindvla.sims.libero import ARM_INIT_NOISE
+
+            e["init_stream"], e["arm_init_noise"] = "validation", ARM_INIT_NOISE
+        entries.append(e)
     if tasks:
         _select_tasks("chains", tasks)
     return entries

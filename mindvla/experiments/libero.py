@@ -17,8 +17,9 @@ Stages (``--only``; each resumable, each meant as one uninterrupted invocation o
   (A0, A6 and the scripted expert on the same chains, Table II's ceiling);
 - ``chains``: the chains alone, for trained runs of the first seed (a run that stopped before them);
 - ``validation``: A0, A6 (first seed) and blind replay on ``Scale.validation_rollouts`` fresh validation
-  placements per task (disjoint from the demos and the official init states): where a scale's demo count and
-  steps are chosen, never on the benchmark plan;
+  placements per task (disjoint from the demos and the official init states), and A0, A6 on the first
+  ``Scale.chains`` validation chains (other subtask sequences, each from a fresh validation placement): where a
+  scale's demo count and steps are chosen, never on the benchmark plan or chains;
 - ``grid``: the other variants at the first seed, on the same plan (``--grid-variants``: only those, in that
   order; a later invocation adds the rest to the same grid);
 - ``occlusion``: A0 and A6 (first seed) on the same episodes with the occluder (``sims.occlusion``: seen, never
@@ -124,8 +125,10 @@ def validation_plan(scale: B.Scale) -> list[dict[str, Any]]:
                                 init_stream="validation")
 
 
-def chain_plan(scale: B.Scale) -> list[dict[str, Any]]:
-    return protocols.build_plan("chains", chains=scale.chains, max_steps=scale.chain_max_steps, seed=0)
+def chain_plan(scale: B.Scale, init_stream: str = "benchmark") -> list[dict[str, Any]]:
+    """The first ``Scale.chains`` chains (``init_stream="validation"``: of the validation chains)."""
+    return protocols.build_plan("chains", chains=scale.chains, max_steps=scale.chain_max_steps, seed=0,
+                                init_stream=init_stream)
 
 
 def _tasks(scale: B.Scale) -> list[str] | None:
@@ -320,6 +323,12 @@ def _validation(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
                   scale.image_size, n))
     clock.resume(f"validation ({scale.validation_rollouts} placements per task) A0, A6, replay", run_parallel,
               _eval_one, calls, [*scale.variants, "replay"], n)
+    if scale.chains:
+        cp = chain_plan(scale, "validation")
+        n = min(scale.jobs, len(scale.variants))
+        calls = [("run", str(lay.run(seed, v)), "chains", cp, "", 1, scale.image_size, n) for v in scale.variants]
+        clock.resume(f"validation chains A0, A6 (first {scale.chains})", run_parallel, _eval_one, calls,
+                     list(scale.variants), n)
 
 
 def _occlusion(scale: B.Scale, lay: Layout, clock: B.Stopwatch) -> None:
@@ -404,6 +413,7 @@ def _sources(scale: B.Scale, lay: Layout) -> dict[str, tuple[Path, str]]:
                 src[f"{v}_seed{seed}_chains"] = (run / "eval" / "chains", tag)
                 src[f"{v}_seed{seed}_occluded"] = (run / "eval" / f"{lay.suite}-occluded", tag + ", occluded")
                 src[f"{v}_seed{seed}_validation"] = (run / "eval" / f"{lay.suite}-validation", tag)
+                src[f"{v}_seed{seed}_chains_validation"] = (run / "eval" / "chains-validation", tag)
     return src
 
 
@@ -436,10 +446,13 @@ def _finished(eval_dir: Path) -> bool:
 
 
 def _split(recs: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, list[dict[str, Any]]]]:
-    """Shipped records by kind: "plan" (the suite, normal), "chains", "occluded", "validation"."""
-    kinds: dict[str, dict[str, list[dict[str, Any]]]] = {"plan": {}, "chains": {}, "occluded": {}, "validation": {}}
+    """Shipped records by kind: "plan" (the suite, normal), "chains", "occluded", "validation",
+    "chains_validation"."""
+    kinds: dict[str, dict[str, list[dict[str, Any]]]] = {"plan": {}, "chains": {}, "occluded": {}, "validation": {},
+                                                         "chains_validation": {}}
     for key, rs in recs.items():
-        kind = next((k for k in ("chains", "occluded", "validation") if key.endswith(f"_{k}")), "plan")
+        kind = next((k for k in ("chains_validation", "chains", "occluded", "validation") if key.endswith(f"_{k}")),
+                    "plan")
         kinds[kind][key] = rs
     return kinds
 
@@ -492,6 +505,15 @@ def libero_tables(out: Path, scale: B.Scale) -> dict[str, str]:
                 [(labels[k], rs) for k, rs in others], labels[ref], chains[ref])
         tables["table2_tasks.csv"], tables["table2_tasks.md"] = chain_task_table(
             [(labels[k], rs) for k, rs in chains.items()])
+    vch = kinds["chains_validation"]
+    if vch:
+        order = [k for k in (f"{v}_seed{s0}_chains_validation" for v in scale.variants) if k in vch]
+        tables["validation_chains.csv"], tables["validation_chains.md"] = render(layout_chains(
+            [(labels[k], summarize(vch[k])) for k in order]))
+        ref = f"A0_seed{s0}_chains_validation"
+        if ref in vch and len(order) > 1:
+            tables["validation_chains_paired.csv"], tables["validation_chains_paired.md"] = chains_paired_table(
+                [(labels[k], vch[k]) for k in order if k != ref], labels[ref], vch[ref])
     if kinds["occluded"]:
         rows = []
         for k, rs in kinds["occluded"].items():
@@ -732,7 +754,10 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
                  "takes the seed as the unit)", "seeds.md"),
                 (f"Validation placements (not the benchmark: {scale.validation_rollouts} fresh placements per task, "
                  "disjoint from the demos and the official init states; where the scale is chosen)", "validation.md"),
-                ("Validation placements: paired tests (A6 vs A0, each against blind replay)", "validation_paired.md")]
+                ("Validation placements: paired tests (A6 vs A0, each against blind replay)", "validation_paired.md"),
+                (f"Validation chains (not the benchmark's: the first {scale.chains} of 1000 other chains, each from a "
+                 "fresh validation placement; where chain settings are chosen)", "validation_chains.md"),
+                ("Validation chains, paired: A6 against A0", "validation_chains_paired.md")]
     for title, name in sections:
         if name in tables:
             lines += [f"## {title}", "", tables[name], ""]

@@ -43,6 +43,7 @@ N_CHAINS = 1000  # CALVIN's number of evaluation sequences
 CHAIN_LENGTH = 5  # subtasks per chain
 CHAIN_STEPS = 360  # step budget per subtask (CALVIN's EP_LEN)
 CHAIN_SEED = 0  # the fixed seed the 1000 chains are drawn with (independent of --seed)
+VALIDATION_CHAIN_SEED = 1  # the seed the 1000 validation chains are drawn with (disjoint from the 1000)
 N_INIT_STATES = 50  # LIBERO ships 50 init states per task
 SCENE_SUITE, SCENE_TASK = "libero_goal", CHAIN_SCENE_TASK  # the suite and task whose scene every chain runs in
 
@@ -156,17 +157,17 @@ def chain_is_valid(subtasks: list[str] | tuple[str, ...], state: frozenset = CHA
     return True
 
 
-@functools.lru_cache(maxsize=1)
-def fixed_chains() -> tuple[tuple[int, tuple[str, ...]], ...]:
-    """The 1000 evaluation chains as (init_state, subtasks), drawn once with ``CHAIN_SEED``.
+def _draw_chains(seed: int, exclude: frozenset = frozenset()) -> list[tuple[str, ...]]:
+    """``N_CHAINS`` distinct valid chains drawn with ``seed``, none of them in ``exclude``.
 
     Each chain is a random walk over the task graph: at every step one subtask is drawn uniformly
     from the unused ones whose precondition holds; a walk that gets stuck, or repeats an earlier
-    chain, is redrawn (the graph has 9529 valid chains, so the 1000 are distinct). Draws come from
-    SHA-256 (``stable_seed``), so the chains are the same on every machine.
+    chain or an excluded one, is redrawn (the graph has 9529 valid chains). Draws come from SHA-256
+    (``stable_seed``), so the chains are the same on every machine.
     """
     names = list(CHAIN_TASKS)
-    chains, seen = [], set()
+    chains: list[tuple[str, ...]] = []
+    seen = set(exclude)
     for c in range(N_CHAINS):
         attempt = 0
         while True:
@@ -175,15 +176,32 @@ def fixed_chains() -> tuple[tuple[int, tuple[str, ...]], ...]:
                 options = [t for t in names if t not in seq and preconditions_hold(t, state)]
                 if not options:
                     break
-                t = options[stable_seed("chain", CHAIN_SEED, c, attempt, k) % len(options)]
+                t = options[stable_seed("chain", seed, c, attempt, k) % len(options)]
                 seq.append(t)
                 state = apply_effect(t, state)
             if len(seq) == CHAIN_LENGTH and tuple(seq) not in seen:
                 break
             attempt += 1
         seen.add(tuple(seq))
-        chains.append((stable_seed("chain-init", CHAIN_SEED, c) % N_INIT_STATES, tuple(seq)))
-    return tuple(chains)
+        chains.append(tuple(seq))
+    return chains
+
+
+@functools.lru_cache(maxsize=1)
+def fixed_chains() -> tuple[tuple[int, tuple[str, ...]], ...]:
+    """The 1000 evaluation chains as (init_state, subtasks), drawn once with ``CHAIN_SEED`` (``_draw_chains``);
+    each starts from one of the 50 official init states, drawn by hash."""
+    return tuple((stable_seed("chain-init", CHAIN_SEED, c) % N_INIT_STATES, seq)
+                 for c, seq in enumerate(_draw_chains(CHAIN_SEED)))
+
+
+@functools.lru_cache(maxsize=1)
+def validation_chains() -> tuple[tuple[int, tuple[str, ...]], ...]:
+    """1000 validation chains as (placement index, subtasks): drawn with ``VALIDATION_CHAIN_SEED`` and none of
+    them an evaluation chain; chain c starts from fresh validation placement c (never an official init state),
+    so chain settings can be chosen without reading the evaluation chains."""
+    exclude = frozenset(seq for _, seq in fixed_chains())
+    return tuple(enumerate(_draw_chains(VALIDATION_CHAIN_SEED, exclude)))
 
 
 def predecessors(task: str, state: frozenset = CHAIN_INIT) -> list[str]:
