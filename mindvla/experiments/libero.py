@@ -755,8 +755,8 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
                 (f"Validation placements (not the benchmark: {scale.validation_rollouts} fresh placements per task, "
                  "disjoint from the demos and the official init states; where the scale is chosen)", "validation.md"),
                 ("Validation placements: paired tests (A6 vs A0, each against blind replay)", "validation_paired.md"),
-                (f"Validation chains (not the benchmark's: the first {scale.chains} of 1000 other chains, each from a "
-                 "fresh validation placement; where chain settings are chosen)", "validation_chains.md"),
+                ("Validation chains (not the benchmark's: the first n of 1000 other chains, each from a fresh "
+                 "validation placement; where chain settings are chosen)", "validation_chains.md"),
                 ("Validation chains, paired: A6 against A0", "validation_chains_paired.md")]
     for title, name in sections:
         if name in tables:
