@@ -156,6 +156,15 @@ def _select_tasks(suite: str, tasks: list[str] | None) -> list[str]:
 # ---------------------------------------------------------------- plans
 
 
+def _mark_validation(entry: dict[str, Any], libero: bool) -> None:
+    """Mark ``entry`` as starting from the validation stream (and, in LIBERO, with a fresh placement's arm noise)."""
+    entry["init_stream"] = "validation"
+    if libero:  # what a fresh LIBERO placement does to the arm (sims/libero.py)
+        from mindvla.sims.libero import ARM_INIT_NOISE
+
+        entry["arm_init_noise"] = ARM_INIT_NOISE
+
+
 def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "dreamvla",
                rollouts_per_task: int | None = None, chains: int | None = None,
                occlusion: float | None = None, seed: int = 0, max_steps: int | None = None,
@@ -182,11 +191,7 @@ def build_plan(suite: str, *, tasks: list[str] | None = None, protocol: str = "d
                  "seed": stable_seed(suite, task, ep, seed, *(["validation"] if validation else [])),
                  "max_steps": p.max_steps, "wait_steps": p.wait_steps, "occlusion": occlusion}
             if validation:
-                e["init_stream"] = "validation"
-                if suite_of(suite).is_libero:  # what a fresh LIBERO placement does to the arm (sims/libero.py)
-                    from mindvla.sims.libero import ARM_INIT_NOISE
-
-                    e["arm_init_noise"] = ARM_INIT_NOISE
+                _mark_validation(e, suite_of(suite).is_libero)
             entries.append(e)
     return entries
 
@@ -211,9 +216,7 @@ def chain_plan(n: int | None = None, *, occlusion: float | None = None, seed: in
              "seed": stable_seed("chains", c, seed, *(["validation"] if validation else [])),
              "subtasks": list(subtasks), "max_steps": p.max_steps, "wait_steps": p.wait_steps, "occlusion": occlusion}
         if validation:
-            from mindvla.sims.libero import ARM_INIT_NOISE
-
-            e["init_stream"], e["arm_init_noise"] = "validation", ARM_INIT_NOISE
+            _mark_validation(e, libero=True)  # the chains run in LIBERO-Goal's scene
         entries.append(e)
     if tasks:
         _select_tasks("chains", tasks)
