@@ -226,13 +226,23 @@ def test_a_scale_gives_a_task_its_own_demo_count():
 
 
 def test_scale_set_changes_fields_by_their_type_and_refuses_unknown_ones():
-    s = bench.scale_with(bench.SCALES["libero-goal"], ["libero_demos=80", "seeds=0,1", "occlusion=none",
+    s = bench.scale_with(bench.SCALES["libero-goal"], ["libero_demos=120", "seeds=0,1", "occlusion=none",
                                                       "candidates=sim"])
-    assert (s.libero_demos, s.seeds, s.occlusion, s.candidates) == (80, [0, 1], None, "sim")
-    assert bench.SCALES["libero-goal"].libero_demos == 40  # the named scale is untouched
+    assert (s.libero_demos, s.seeds, s.occlusion, s.candidates) == (120, [0, 1], None, "sim")
+    assert bench.SCALES["libero-goal"].libero_demos == 80  # the named scale is untouched
     for bad in ("libero_demos=many", "no_such_field=1", "name=x", "libero_demos"):
         with pytest.raises(UsageError, match="--scale-set"):
             bench.scale_with(bench.SCALES["libero-goal"], [bad])
+
+
+def test_scale_command_names_the_flags_that_give_a_scale():
+    named = bench.SCALES["libero-goal"]
+    assert bench.scale_command(named) == "mindvla bench --scale libero-goal"
+    s = bench.scale_with(named, ["libero_demos=40", "libero_continuations=0", "seeds=0,1", "occlusion=none"])
+    assert bench.scale_command(s) == ("mindvla bench --scale libero-goal --scale-set libero_demos=40 "
+                                      "--scale-set seeds=0,1 --scale-set occlusion=none "
+                                      "--scale-set libero_continuations=0")
+    assert bench.scale_with(named, bench.scale_changes(s)) == s  # the flags give the scale back
 
 
 def test_stopwatch_keeps_the_time_of_a_stage_that_failed_or_is_still_running(tmp_path):

@@ -120,6 +120,18 @@ def test_grid_variants_must_be_the_scales_and_go_with_the_grid_stage(tmp_path):
 
 
 
+def test_a_results_folder_of_another_scale_is_refused_with_the_command_that_wrote_it(tmp_path):
+    old = bench.scale_with(bench.SCALES["libero-goal"], ["libero_demos=40", "libero_train_steps=20000"])
+    out = tmp_path / "out"
+    out.mkdir()
+    bench.ship_episodes(out, {}, command="c", bench_sha="s", labels={}, scale=old)
+    before = (out / bench.MANIFEST).read_bytes()
+    with pytest.raises(UsageError, match=r"manifest.json: written at another scale \(`mindvla bench --scale "
+                                         r"libero-goal --scale-set libero_demos=40 --scale-set libero_train_steps"):
+        libero.run_libero(bench.SCALES["libero-goal"], out, tmp_path / "work", stages=["chains"])
+    assert (out / bench.MANIFEST).read_bytes() == before and not (tmp_path / "work").exists()
+
+
 def test_tables_list_variants_in_the_grids_order_not_the_order_they_ran():
     scale = replace(bench.SCALES["libero-goal"], variants=["A0", "A6"], grid_variants=["A5", "TC", "A2"])
     assert libero._grid_order(scale) == ["A0", "A2", "A5", "A6", "TC"]

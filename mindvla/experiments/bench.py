@@ -101,6 +101,23 @@ def same_scale(recorded: dict[str, Any] | None, scale: Scale) -> bool:
         return False
 
 
+def scale_changes(scale: Scale) -> list[str]:
+    """``FIELD=VALUE`` items (``--scale-set``) that make the named scale ``scale.name`` into ``scale``."""
+    named = asdict(SCALES[scale.name]) if scale.name in SCALES else {}
+    items = []
+    for key, value in asdict(scale).items():
+        if key in named and named[key] != value:
+            text = ("none" if value is None else ",".join(str(x) for x in value) if isinstance(value, list)
+                    else str(value))
+            items.append(f"{key}={text}")
+    return items
+
+
+def scale_command(scale: Scale) -> str:
+    """``mindvla bench --scale NAME`` with the ``--scale-set`` flags that give ``scale``."""
+    return " ".join([f"mindvla bench --scale {scale.name}", *(f"--scale-set {x}" for x in scale_changes(scale))])
+
+
 def scale_with(scale: Scale, items: list[str]) -> Scale:
     """``scale`` with ``FIELD=VALUE`` items applied (``--scale-set``), each parsed as its field's current type:
     ints, floats, strings, ``none`` for optional fields, comma-separated lists."""
@@ -166,10 +183,13 @@ SCALES: dict[str, Scale] = {
     "libero-goal": Scale(
         name="libero-goal", preset="quick", runner="libero", metaworld_tasks=[], demos_per_task=0,
         image_size=64, train_steps=0, batch_size=16, variants=["A0", "A6"], rollouts=0, max_steps=None,
-        libero_suite="libero_goal", libero_tasks=[], libero_demos=40, libero_train_steps=20000,
+        # 80 demos a task, half after another task's expert, 60000 steps: chosen on validation chains (results/
+        # NOTES.md, session 35; 40 demos, none continued, 20000 steps was the scale of results/libero_goal/)
+        libero_suite="libero_goal", libero_tasks=[], libero_demos=80, libero_train_steps=60000,
         libero_rollouts=20, libero_max_steps=None, chains=100, chain_max_steps=None, jobs=2, workers=2,
         record_workers=2, candidates="rgbd", reconstruct="rgbd-fusion", seeds=[0, 1, 2],
         grid_variants=["A1", "A2", "A3", "A4", "A5", "TC"], occlusion=0.25, probe_variants=["A0", "A5", "A6"],
+        libero_continuations=0.5,
         validation_rollouts=10,  # 100 fresh placements: where the demo count and steps are chosen
     ),
     "paper": Scale(

@@ -1,10 +1,10 @@
 """The seed's experiment on one LIBERO suite at CPU scale (``mindvla bench --scale libero-goal``).
 
-    mindvla bench --scale libero-goal --out results/libero_goal                    # demos, supervision, seed 0
-    mindvla bench --scale libero-goal --out results/libero_goal --only main --seeds 1,2
-    mindvla bench --scale libero-goal --out results/libero_goal --only grid        # A1-A5, TC at seed 0
-    mindvla bench --scale libero-goal --out results/libero_goal --only grid --grid-variants A1,A3  # a share
-    mindvla bench --scale libero-goal --out results/libero_goal --only occlusion,probe
+    mindvla bench --scale libero-goal --out results/libero_goal_60k                    # demos, supervision, seed 0
+    mindvla bench --scale libero-goal --out results/libero_goal_60k --only main --seeds 1,2
+    mindvla bench --scale libero-goal --out results/libero_goal_60k --only grid        # A1-A5, TC at seed 0
+    mindvla bench --scale libero-goal --out results/libero_goal_60k --only grid --grid-variants A1,A3  # a share
+    mindvla bench --scale libero-goal --out results/libero_goal_60k --only occlusion,probe
 
 Stages (``--only``; each resumable, each meant as one uninterrupted invocation on two cores):
 
@@ -350,6 +350,24 @@ def _probe(scale: B.Scale, lay: Layout, out: Path) -> None:
     probe_layerwise(runs, lay.suite, lay.demos, lay.supervision, out / "probe")
 
 
+def _same_scale_as_out(scale: B.Scale, out: Path) -> None:
+    """Refuse a results folder written at another scale (its tables and shipped runs are of that scale)."""
+    manifest = out / B.MANIFEST
+    if not manifest.exists():
+        return
+    try:
+        recorded = json.loads(manifest.read_text()).get("scale")
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{manifest}: not JSON ({e})") from None
+    if recorded is None or B.same_scale(recorded, scale):
+        return
+    try:
+        was = f"`{B.scale_command(B.Scale(**recorded))}`"
+    except TypeError:  # a field this version no longer has
+        was = "an older version's scale"
+    raise UsageError(f"{manifest}: written at another scale ({was}); run that or give another --out")
+
+
 def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = None,
                stages: list[str] | None = None, grid_variants: list[str] | None = None) -> dict[str, Any]:
     """The stages asked for (default: demos, supervision, main at the scale's first seed), then the tables.
@@ -363,6 +381,7 @@ def run_libero(scale: B.Scale, out: Path, work: Path, seeds: list[int] | None = 
                              f"{','.join(scale.grid_variants) or '(this scale has no grid)'}")
         if "grid" not in stages:
             raise UsageError("--grid-variants applies to --only grid")
+    _same_scale_as_out(scale, out)
     lay = Layout(scale, work)
     out.mkdir(parents=True, exist_ok=True)
     clock = B.Stopwatch(work / "timings.json", out / "timings.json", keep=True)
@@ -421,7 +440,7 @@ def ship(scale: B.Scale, lay: Layout, out: Path, sha: str) -> dict[str, str]:
     """Copy every finished evaluation's episodes into ``out`` (manifest.json) and rewrite every table."""
     done = {k: v for k, v in _sources(scale, lay).items() if _finished(v[0])}
     if done:
-        command = f"mindvla bench --scale {scale.name} --out {out} --work {lay.work}"
+        command = f"{B.scale_command(scale)} --out {out} --work {lay.work}"
         B.ship_episodes(out, {k: d for k, (d, _) in done.items()}, command=command, bench_sha=sha,
                         labels={k: lab for k, (_, lab) in done.items()}, scale=scale, keep=True)
     for src, name in ((lay.demos / "experts.md", "demos.md"), (lay.supervision / "audit.md", "supervision.md")):
@@ -725,7 +744,7 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
     n_tasks = len(_tasks(scale) or protocols.task_names(scale.libero_suite or ""))
     p0 = plan(scale)[0]
     lines = [f"# mindvla bench — scale `{scale.name}` ({scale.libero_suite})", "",
-             f"Produced by `mindvla bench --scale {scale.name} --out {out}` and its `--only` stages (module "
+             f"Produced by `{B.scale_command(scale)} --out {out}` and its `--only` stages (module "
              "docstring of `mindvla/experiments/libero.py`). Every figure below is computed from the episodes in "
              "`episodes/` (listed in `manifest.json` with checkpoint hashes and training SHAs).", "",
              f"- git SHA of the last tabulation: `{sha}`", *B._trained_at(out),
