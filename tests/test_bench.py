@@ -6,6 +6,7 @@ import csv
 import io
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -243,6 +244,9 @@ def test_scale_command_names_the_flags_that_give_a_scale():
                                       "--scale-set seeds=0,1 --scale-set occlusion=none "
                                       "--scale-set libero_continuations=0")
     assert bench.scale_with(named, bench.scale_changes(s)) == s  # the flags give the scale back
+    quick = bench.scale_with(bench.SCALES["quick"], ["task_demos=reach-v3=5"])
+    assert bench._command(quick, Path("o"), Path("w"), 1) == ("mindvla bench --scale quick --scale-set "
+                                                             "task_demos=reach-v3=5 --out o --work w --seed 1")
 
 
 def test_stopwatch_keeps_the_time_of_a_stage_that_failed_or_is_still_running(tmp_path):

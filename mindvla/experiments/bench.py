@@ -404,7 +404,7 @@ MANIFEST = "manifest.json"
 
 
 def _command(scale: Scale, out: Path, work: Path, seed: int) -> str:
-    return f"mindvla bench --scale {scale.name} --out {out} --work {work} --seed {seed}"
+    return f"{scale_command(scale)} --out {out} --work {work} --seed {seed}"
 
 
 def ship_episodes(out: Path, sources: dict[str, Path], *, command: str, bench_sha: str,
