@@ -29,6 +29,16 @@ def test_mcnemar_exact_hand_cases() -> None:
     assert T.mcnemar_exact(4, 4) == 1.0 and T.mcnemar_exact(0, 0) == 1.0
 
 
+def test_one_sample_t_p_hand_cases() -> None:
+    # two seeds +50 and 0: mean 25, s.e.m. 25, t = 1 on 1 df -> p = 0.5 (Cauchy: 2 * (1/2 - atan(1)/pi))
+    assert T.one_sample_t_p([50.0, 0.0]) == pytest.approx(0.5)
+    # three seeds +10, +4.5, -2: t = 4.17 / 3.47 on 2 df
+    assert T.one_sample_t_p([10.0, 4.5, -2.0]) == pytest.approx(0.3526, abs=1e-4)
+    assert T.one_sample_t_p([-3.0, 3.0]) == pytest.approx(1.0)
+    assert T.one_sample_t_p([2.0, 2.0]) == 0.0 and T.one_sample_t_p([0.0, 0.0]) == 1.0
+    assert T.one_sample_t_p([7.0]) != T.one_sample_t_p([7.0])  # nan: one seed has no spread to test against
+
+
 def _libero_records(suite: str, successes: dict[str, list[bool]], ckpt: str = "c") -> list[dict]:
     out = []
     for task, flags in successes.items():

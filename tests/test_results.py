@@ -80,6 +80,7 @@ def test_seeds_table_pools_discordant_pairs(tmp_path: Path) -> None:
     assert rows["A6"][4:6] == ["3", "1"] and float(rows["A6"][6]) == pytest.approx(mcnemar_exact(3, 1), rel=1e-3)
     assert "| A6 | 4/4 (100%) | 2/4 (50%) | 75.0% | 3 vs 1, p = 0.625 | +25.0 ± 25.0 (+50.0, +0.0) |" in md
     assert rows["A6"][7:9] == ["25.00", "25.00"]  # the seed as the unit: mean and s.e.m. of the differences
+    assert rows["A6"][9] == "0.5" and md.splitlines()[3].endswith("(+50.0, +0.0) | p = 0.5 |")  # t on 1 df
     assert "(reference)" in md.splitlines()[2]
 
 

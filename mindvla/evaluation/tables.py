@@ -57,6 +57,15 @@ def mcnemar_exact(b: int, c: int) -> float:
     return float(stats.binomtest(b, b + c, 0.5).pvalue)
 
 
+def one_sample_t_p(values: list[float]) -> float:
+    """Two-sided p of a one-sample t test of mean 0 (``scipy.stats``; n - 1 df); nan below two values."""
+    if len(values) < 2:
+        return float("nan")
+    if max(values) == min(values):  # no spread: scipy gives nan
+        return 1.0 if values[0] == 0 else 0.0
+    return float(stats.ttest_1samp(values, 0.0).pvalue)
+
+
 def rate(k: int, n: int) -> dict[str, Any]:
     lo, hi = wilson(k, n)
     return {"k": k, "n": n, "rate": k / n if n else None, "ci95": [lo, hi]}

@@ -31,7 +31,7 @@ from mindvla.demos import record_demos
 from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
-from mindvla.evaluation.tables import compare, mcnemar_exact, render, summarize, wilson
+from mindvla.evaluation.tables import compare, mcnemar_exact, one_sample_t_p, render, summarize, wilson
 from mindvla.experiments.ablate import eval_dir_for, grid_pairs, run_ablation, train_cell, variant_config
 from mindvla.policies import ReplayPolicy
 from mindvla.runs import atomic_write_bytes, atomic_write_json, atomic_write_text, git_sha, package_versions
@@ -513,7 +513,9 @@ def write_quick_tables(out: Path) -> dict[str, str]:
 def seeds_table(dirs: list[Path], policies: tuple[str, ...] = ("A0", "A6"), base: str = "A0") -> tuple[str, str]:
     """Per seed (one results folder each) every policy's success, the mean over seeds, and a pooled paired test
     against ``base``: the exact McNemar test on the discordant pairs summed over seeds (under the null each
-    discordant pair is equally likely either way in every seed, so the pooled count is Binomial(b + c, 1/2))."""
+    discordant pair is equally likely either way in every seed, so the pooled count is Binomial(b + c, 1/2)).
+    That test is about these trained policies; the seed as the unit (what another training run would give) is
+    the mean ± s.e.m. of the per-seed differences and their two-sided one-sample t test (n - 1 df)."""
 
     return seeds_table_from([read_shipped(d)[1] for d in dirs], [d.name for d in dirs], policies, base)
 
@@ -543,19 +545,24 @@ def seeds_table_from(shipped: list[dict[str, list[dict[str, Any]]]], names: list
         d_mean = sum(diffs) / len(diffs)
         d_sem = (sum((d - d_mean) ** 2 for d in diffs) / (len(diffs) - 1) / len(diffs)) ** 0.5 if len(diffs) > 1 \
             else float("nan")
+        t_p = one_sample_t_p(diffs) if key != base and len(diffs) > 1 else None
         csv_rows.append({"policy": key, **{f"seed_{i}": f"{r:.4f}" for i, r in enumerate(rates)},
                          "mean": f"{mean:.4f}", "pooled_only_policy": b_sum if key != base else "",
                          "pooled_only_base": c_sum if key != base else "",
                          "pooled_p_mcnemar_exact": f"{p:.4g}" if p is not None else "",
                          "diff_mean_pp": f"{d_mean:.2f}" if key != base else "",
-                         "diff_sem_pp": f"{d_sem:.2f}" if key != base and len(diffs) > 1 else ""})
+                         "diff_sem_pp": f"{d_sem:.2f}" if key != base and len(diffs) > 1 else "",
+                         "diff_t_p": f"{t_p:.4g}" if t_p is not None else ""})
         over = (f"{d_mean:+.1f} ± {d_sem:.1f}" if len(diffs) > 1 else f"{d_mean:+.1f} (one seed)") + \
             f" ({', '.join(f'{d:+.1f}' for d in diffs)})"
         md.append([key, *cells, f"{100 * mean:.1f}%",
                    f"{b_sum} vs {c_sum}, p = {p:.3g}" if p is not None else "(reference)",
-                   over if key != base else "(reference)"])
+                   over if key != base else "(reference)",
+                   "(reference)" if key == base else f"p = {t_p:.3g}" if t_p is not None else "(one seed)"])
     return render((csv_rows, md, ["policy", *names, "mean", f"pooled vs {base}: only policy vs only {base}, exact p",
-                                  f"vs {base} per seed (points): mean ± s.e.m. over seeds (each seed)"]))
+                                  f"vs {base} per seed (points): mean ± s.e.m. over seeds (each seed)",
+                                  "seed as the unit: one-sample t, p"]))
+
 
 
 # ---------------------------------------------------------------- the quick scale
@@ -769,7 +776,8 @@ def run_seeds(scale: Scale, out: Path, work: Path, seeds: list[int]) -> dict[str
         "`heldout.json`).", "",
         f"- hardware: {hw['cpu']}, {hw['cores']} cores" + (f", GPU {hw['gpu']}" if hw["gpu"] else ", no GPU"),
         "- wall time per seed: " + ", ".join(f"{k} {v:.1f} min" for k, v in walls.items()), "",
-        "## Success over all tasks per seed (n per cell in the cell), mean over seeds, pooled paired test", "",
+        "## Success over all tasks per seed (n per cell in the cell), mean over seeds, pooled paired test, the seed "
+        "as the unit (mean ± s.e.m. of the per-seed differences, one-sample t)", "",
         md, "Per-task tables and per-task paired tests: `seed<k>/metaworld.md`, `seed<k>/paired.md`.", ""]))
     return {"out": str(out), "seeds": res}
 

@@ -769,8 +769,9 @@ def _readme(scale: B.Scale, out: Path, tables: dict[str, str], probe_md: str, st
                 ("Table IV: normal vs occluded (the same episodes with a visual-only occluder hiding the asked "
                  "share of the target's agentview pixels; the arm passes through it)", "table4.md"),
                 ("A0 vs A6 over training seeds (rates, mean, pooled exact McNemar on the summed discordant pairs, "
-                 "which counts episodes and so ignores how much a training seed moves a variant; the last column "
-                 "takes the seed as the unit)", "seeds.md"),
+                 "which counts episodes and so ignores how much a training seed moves a variant; the last two "
+                 "columns take the seed as the unit: mean ± s.e.m. of the per-seed differences, one-sample t)",
+                 "seeds.md"),
                 (f"Validation placements (not the benchmark: {scale.validation_rollouts} fresh placements per task, "
                  "disjoint from the demos and the official init states; where the scale is chosen)", "validation.md"),
                 ("Validation placements: paired tests (A6 vs A0, each against blind replay)", "validation_paired.md"),
