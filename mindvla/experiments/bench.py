@@ -564,7 +564,6 @@ def seeds_table_from(shipped: list[dict[str, list[dict[str, Any]]]], names: list
                                   "seed as the unit: one-sample t, p"]))
 
 
-
 # ---------------------------------------------------------------- the quick scale
 
 
