@@ -3,6 +3,7 @@
     mindvla bench train-overhead                          # tiny preset, CPU, small VGGT for the online row
     mindvla bench train-overhead --preset paper --vggt official --device cuda --json
     mindvla bench train-overhead --preset paper --batch 2 --repeats 3 --no-online-vggt   # CPU, ~15 GB
+    mindvla bench train-overhead --preset paper --batch 1 --flops-only --no-online-vggt  # CPU, one row at a time
 
 Three rows, same preset, batch and seed, timed side by side (interleaved step by step), and each row's
 floating-point operations for one step (torch's FLOP counter, forward + backward; machine-independent):
@@ -109,23 +110,70 @@ class Row:
         return feats.float().view(B, T, *feats.shape[1:])
 
 
-def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kind: str = "small",
-            warmup: int = 2, repeats: int = 10, online: bool = True) -> dict[str, Any]:
-    action_dim, state_dim = 7, 8
+def count_flops(row: Row, data: dict[str, torch.Tensor]) -> int:
+    """Floating-point operations of one counted step (forward, backward, optimizer): machine-independent."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        row.step(data)
+    return counter.get_total_flops()
+
+
+def measure_flops(preset: str = "paper", batch: int = 1, device: str = "cpu", vggt_kind: str = "small",
+                  online: bool = False) -> dict[str, Any]:
+    """FLOPs of one step per row, building one row at a time (a paper-preset row and its optimizer state
+    alone, not four side by side: what fits beside other work on a CPU machine); no timing."""
+    cfgs, vcfg = _configs(preset, vggt_kind)
+    data = make_batch(cfgs["mindvla"].model, batch, 7, 8)
+    flops = {}
+    for name in ("base", "a0", "mindvla") + (("online-vggt",) if online else ()):
+        vggt = Aggregator(vcfg).to(device).eval().requires_grad_(False) if name == "online-vggt" else None
+        row = Row(name, cfgs[name], device, 7, 8, vggt)
+        flops[name] = count_flops(row, data)
+        del row, vggt
+    out = {"preset": preset, "device": device, "batch": batch, "vggt": vggt_kind, "flops_only": True,
+           **{f"gflops_{k.replace('-', '_')}": round(v / 1e9, 2) for k, v in flops.items()},
+           "a0_flops_ratio": round(flops["a0"] / flops["base"], 4),
+           "mindvla_flops_ratio": round(flops["mindvla"] / flops["base"], 4),
+           "losses_flops_ratio": round(flops["mindvla"] / flops["a0"], 4)}
+    if online:
+        out["online_vggt_flops_ratio"] = round(flops["online-vggt"] / flops["base"], 4)
+    return out
+
+
+def time_row(preset: str, name: str = "mindvla", batch: int = 32, device: str = "cpu", warmup: int = 1,
+             repeats: int = 2) -> float:
+    """Median ms of one training step of one row (``base``, ``a0`` or ``mindvla``), that row alone in memory."""
+    cfgs, _ = _configs(preset, "small")
+    row = Row(name, cfgs[name], device, 7, 8)
+    data = make_batch(cfgs["mindvla"].model, batch, 7, 8)
+    times = [row.step(data) for _ in range(warmup + repeats)][warmup:]
+    return statistics.median(times)
+
+
+def _configs(preset: str, vggt_kind: str) -> tuple[dict[str, Any], VGGTConfig]:
+    """The four rows' configs (base, a0, mindvla, online-vggt) and the VGGT the heads map to."""
     enc: list[str] = []
     if preset == "paper":  # frozen encoders of the official sizes, random weights (same compute)
         from benchmarks.latency import DEFAULT_ENCODERS, random_paper_encoders
 
         paths = random_paper_encoders(DEFAULT_ENCODERS)
         enc = [f"model.vision_path={paths['vision_path']}", f"model.text_path={paths['text_path']}"]
-    base_cfg = make_config(preset, None, enc + ["model.object_queries=false", "objective.use_tri=false",
-                                                "objective.use_geo=false"])
-    a0_cfg = make_config(preset, "A0", enc)
-    mind_cfg = make_config(preset, "A6", enc)
-    sf_cfg = make_config(preset, "A2", enc)
+    cfgs = {"base": make_config(preset, None, enc + ["model.object_queries=false", "objective.use_tri=false",
+                                                      "objective.use_geo=false"]),
+            "a0": make_config(preset, "A0", enc), "mindvla": make_config(preset, "A6", enc),
+            "online-vggt": make_config(preset, "A2", enc)}
     vcfg = _vggt_config(vggt_kind)
-    for cfg in (base_cfg, a0_cfg, mind_cfg, sf_cfg):  # the projection heads map to this VGGT's width
+    for cfg in cfgs.values():  # the projection heads map to this VGGT's width
         cfg.model.teacher_dim = 2 * vcfg.embed_dim
+    return cfgs, vcfg
+
+
+def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kind: str = "small",
+            warmup: int = 2, repeats: int = 10, online: bool = True) -> dict[str, Any]:
+    action_dim, state_dim = 7, 8
+    cfgs, vcfg = _configs(preset, vggt_kind)
+    base_cfg, a0_cfg, mind_cfg, sf_cfg = (cfgs[k] for k in ("base", "a0", "mindvla", "online-vggt"))
     torch.manual_seed(0)
     vggt = Aggregator(vcfg).to(device).eval().requires_grad_(False)
     rows = [Row("base", base_cfg, device, action_dim, state_dim), Row("a0", a0_cfg, device, action_dim, state_dim),
@@ -133,13 +181,7 @@ def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kin
     if online:
         rows.append(Row("online-vggt", sf_cfg, device, action_dim, state_dim, vggt))
     data = make_batch(mind_cfg.model, batch, action_dim, state_dim)
-    from torch.utils.flop_counter import FlopCounterMode
-
-    flops = {}
-    for r in rows:  # one counted step each (forward, backward, optimizer): machine-independent
-        with FlopCounterMode(display=False) as counter:
-            r.step(data)
-        flops[r.name] = counter.get_total_flops()
+    flops = {r.name: count_flops(r, data) for r in rows}
     for i in range(warmup + repeats):
         for r in rows:
             ms = r.step(data)
@@ -169,10 +211,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--no-online-vggt", action="store_true", help="time base and Mind-VLA only")
+    p.add_argument("--flops-only", action="store_true",
+                   help="count each row's FLOPs, one row in memory at a time; no timing")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.flops_only:
+        r = measure_flops(args.preset, args.batch, args.device, args.vggt, online=not args.no_online_vggt)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"preset {r['preset']}, batch {r['batch']}, GFLOPs of one step (forward + backward)")
+            print(f"base {r['gflops_base']}, a0 {r['gflops_a0']} (x{r['a0_flops_ratio']} base), "
+                  f"mindvla {r['gflops_mindvla']} (x{r['mindvla_flops_ratio']} base, x{r['losses_flops_ratio']} a0)")
+        return 0
     r = measure(args.preset, args.batch, args.device, args.vggt, args.warmup, args.repeats,
                 online=not args.no_online_vggt)
     if args.json:

@@ -654,10 +654,10 @@ def measure_costs(scale: Scale, device: str) -> dict[str, Any]:
     """Seconds per training step of Mind-VLA (the scale's preset, random weights of the official sizes, this device
     and batch; every variant is costed at it, an upper bound for those with fewer losses) and per LIBERO control
     step (physics + rendering at the scale's image size, this machine; the policy's time is not included)."""
-    from benchmarks.train_overhead import measure
+    from benchmarks.train_overhead import time_row
     from mindvla.sims import make_env
 
-    train = measure(scale.preset, batch=scale.batch_size, device=device, online=False, warmup=1, repeats=2)
+    train_ms = time_row(scale.preset, "mindvla", batch=scale.batch_size, device=device)  # one model in memory
     env = make_env("libero_goal", 0, image_size=scale.image_size)
     env.reset(init_state=0)
     t = time.perf_counter()
@@ -666,7 +666,7 @@ def measure_costs(scale: Scale, device: str) -> dict[str, Any]:
         env.step([0.0] * 7)
     env_s = (time.perf_counter() - t) / n
     env.close()
-    return {"train_step_s": train["mindvla_ms"] / 1000, "env_step_s": env_s, "device": device}
+    return {"train_step_s": train_ms / 1000, "env_step_s": env_s, "device": device}
 
 
 def estimate(plan: list[dict[str, Any]], costs: dict[str, Any]) -> list[dict[str, Any]]:
