@@ -38,6 +38,8 @@ from mindvla.model.vla import MindVLA
 from mindvla.objectives import compute_losses
 from mindvla.teachers.vggt import Aggregator, VGGTConfig
 
+ACTION_DIM, STATE_DIM = 7, 8  # a LIBERO-sized robot (delta pose + gripper; joint and gripper state)
+
 
 def _vggt_config(kind: str) -> VGGTConfig:
     if kind == "official":
@@ -124,11 +126,11 @@ def measure_flops(preset: str = "paper", batch: int = 1, device: str = "cpu", vg
     """FLOPs of one step per row, building one row at a time (a paper-preset row and its optimizer state
     alone, not four side by side: what fits beside other work on a CPU machine); no timing."""
     cfgs, vcfg = _configs(preset, vggt_kind)
-    data = make_batch(cfgs["mindvla"].model, batch, 7, 8)
+    data = make_batch(cfgs["mindvla"].model, batch, ACTION_DIM, STATE_DIM)
     flops = {}
     for name in ("base", "a0", "mindvla") + (("online-vggt",) if online else ()):
         vggt = Aggregator(vcfg).to(device).eval().requires_grad_(False) if name == "online-vggt" else None
-        row = Row(name, cfgs[name], device, 7, 8, vggt)
+        row = Row(name, cfgs[name], device, ACTION_DIM, STATE_DIM, vggt)
         flops[name] = count_flops(row, data)
         del row, vggt
     out = {"preset": preset, "device": device, "batch": batch, "vggt": vggt_kind, "flops_only": True,
@@ -145,8 +147,8 @@ def time_row(preset: str, name: str = "mindvla", batch: int = 32, device: str = 
              repeats: int = 2) -> float:
     """Median ms of one training step of one row (``base``, ``a0`` or ``mindvla``), that row alone in memory."""
     cfgs, _ = _configs(preset, "small")
-    row = Row(name, cfgs[name], device, 7, 8)
-    data = make_batch(cfgs["mindvla"].model, batch, 7, 8)
+    row = Row(name, cfgs[name], device, ACTION_DIM, STATE_DIM)
+    data = make_batch(cfgs["mindvla"].model, batch, ACTION_DIM, STATE_DIM)
     times = [row.step(data) for _ in range(warmup + repeats)][warmup:]
     return statistics.median(times)
 
@@ -171,7 +173,7 @@ def _configs(preset: str, vggt_kind: str) -> tuple[dict[str, Any], VGGTConfig]:
 
 def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kind: str = "small",
             warmup: int = 2, repeats: int = 10, online: bool = True) -> dict[str, Any]:
-    action_dim, state_dim = 7, 8
+    action_dim, state_dim = ACTION_DIM, STATE_DIM
     cfgs, vcfg = _configs(preset, vggt_kind)
     base_cfg, a0_cfg, mind_cfg, sf_cfg = (cfgs[k] for k in ("base", "a0", "mindvla", "online-vggt"))
     torch.manual_seed(0)
