@@ -173,16 +173,15 @@ def _configs(preset: str, vggt_kind: str) -> tuple[dict[str, Any], VGGTConfig]:
 
 def measure(preset: str = "tiny", batch: int = 32, device: str = "cpu", vggt_kind: str = "small",
             warmup: int = 2, repeats: int = 10, online: bool = True) -> dict[str, Any]:
-    action_dim, state_dim = ACTION_DIM, STATE_DIM
     cfgs, vcfg = _configs(preset, vggt_kind)
     base_cfg, a0_cfg, mind_cfg, sf_cfg = (cfgs[k] for k in ("base", "a0", "mindvla", "online-vggt"))
     torch.manual_seed(0)
     vggt = Aggregator(vcfg).to(device).eval().requires_grad_(False)
-    rows = [Row("base", base_cfg, device, action_dim, state_dim), Row("a0", a0_cfg, device, action_dim, state_dim),
-            Row("mindvla", mind_cfg, device, action_dim, state_dim)]
+    rows = [Row("base", base_cfg, device, ACTION_DIM, STATE_DIM), Row("a0", a0_cfg, device, ACTION_DIM, STATE_DIM),
+            Row("mindvla", mind_cfg, device, ACTION_DIM, STATE_DIM)]
     if online:
-        rows.append(Row("online-vggt", sf_cfg, device, action_dim, state_dim, vggt))
-    data = make_batch(mind_cfg.model, batch, action_dim, state_dim)
+        rows.append(Row("online-vggt", sf_cfg, device, ACTION_DIM, STATE_DIM, vggt))
+    data = make_batch(mind_cfg.model, batch, ACTION_DIM, STATE_DIM)
     flops = {r.name: count_flops(r, data) for r in rows}
     for i in range(warmup + repeats):
         for r in rows:
