@@ -84,6 +84,7 @@ def test_micro_scale_runs_the_chain_writes_readme_and_resumes(tmp_path):
     assert all(json.loads((out / p["heldout"]).read_text())["overlaps"] == 0 for p in trained)
     for name, text in bench.quick_tables(out).items():
         assert (out / name).read_text() == text
+    assert "Where the failed episodes stopped" in (out / "README.md").read_text()  # metaworld records progress
     assert "A6 (test, 2 steps) vs A0 (test, 2 steps)" in (out / "paired.md").read_text()
     assert res["out"] == str(root)
     # a second run resumes: the trained runs and the demos are not redone

@@ -240,6 +240,7 @@ def test_chain_progress_in_the_libero_goal_scene(tmp_path: Path) -> None:
     rec = run_plan(policy, "chains", [entry], tmp_path, plan_hash="h", workers=0, progress=False,
                    env_factory=factory)[0]
     assert (rec["completed"], rec["subtask_steps"], rec["success"], rec["steps"]) == (2, [2, 2], False, 7)
+    assert "progress" not in rec  # LIBERO names no step info to fold (``SimEnv.progress_info``)
     langs = [task_language("libero_goal", t) for t in entry["subtasks"][:3]]
     assert policy.languages == [langs[0]] * 2 + [langs[1]] * 2 + [langs[2]] * 3
     assert policy.resets == 3  # episode start + two subtask switches
@@ -346,3 +347,29 @@ def test_a_slot_keeps_its_two_most_recently_used_envs_and_closes_the_rest() -> N
     assert closed == ["push-v3", "reach-v3"]  # least recently used first; never more than two alive
     runner.close()
     assert sorted(closed[2:]) == ["pick-place-v3", "push-v3"]
+
+
+class _StillArm(ExpertPolicy):
+    """Never moves: the metaworld arm stays where the episode starts it."""
+
+    needs_expert = False
+    action_dim, checkpoint_hash = 4, "still"
+
+    def act(self, obs_batch: list[dict]) -> np.ndarray:
+        return np.zeros((len(obs_batch), 4), np.float32)
+
+
+def test_metaworld_records_keep_how_far_a_failed_episode_got(tmp_path: Path) -> None:
+    """pick-place: the expert grasps and brings the object to its goal; an arm that never moves does neither,
+    and its object stays where it started."""
+    plan = [{**e, "max_steps": 200} for e in P.build_plan(SUITE, tasks=["pick-place-v3"], rollouts_per_task=1)]
+    expert = run_plan(ExpertPolicy(), SUITE, plan, tmp_path / "expert", plan_hash="h", workers=0,
+                      progress=False)[0]
+    still = run_plan(_StillArm(), SUITE, [{**plan[0], "max_steps": 20}], tmp_path / "still", plan_hash="h",
+                     workers=0, progress=False)[0]
+    assert expert["success"] and not still["success"]
+    assert set(expert["progress"]) == {"min_obj_to_target", "final_obj_to_target", "max_grasp_success"}
+    assert expert["progress"]["max_grasp_success"] == 1.0 and still["progress"]["max_grasp_success"] == 0.0
+    assert expert["progress"]["min_obj_to_target"] <= 0.07 < still["progress"]["min_obj_to_target"]
+    assert still["progress"]["min_obj_to_target"] == pytest.approx(still["progress"]["final_obj_to_target"],
+                                                                  abs=1e-3)

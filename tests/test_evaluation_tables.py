@@ -179,3 +179,15 @@ def test_eval_info_has_lerobots_shape(tmp_path: Path) -> None:
     assert overall["eval_s"] == 10.0 and overall["eval_ep_s"] == pytest.approx(2.0)
     assert info["per_group"]["metaworld_mt10"]["pc_success"] == pytest.approx(40.0)
     assert json.loads((d / "summary.json").read_text())["held_out"] == {"overlaps": 0, "allowed": False}
+
+
+def test_failure_table_counts_only_failed_episodes_with_progress() -> None:
+    recs = _libero_records("metaworld_mt10", {"pick-place-v3": [False, False, False, True]})
+    progress = [(1.0, 0.10, 0.12), (0.0, 0.30, 0.30), (0.0, 0.20, 0.40), (1.0, 0.01, 0.01)]
+    for r, (grasp, near, final) in zip(recs, progress):
+        r["progress"] = {"max_grasp_success": grasp, "min_obj_to_target": near, "final_obj_to_target": final}
+    csv_rows, md, _ = T.failure_table([("A6", recs)])
+    assert csv_rows == [{"run": "A6", "task": "pick-place-v3", "failed": 3, "grasped": 1,
+                         "median_min_obj_to_target_cm": "20.0", "median_final_obj_to_target_cm": "30.0"}]
+    assert md == [["A6", "pick-place-v3", "3", "1/3", "20.0", "30.0"]]
+    assert T.failure_table([("A0", [{k: v for k, v in r.items() if k != "progress"} for r in recs])]) is None

@@ -213,6 +213,7 @@ class EpisodeRunner:
         self.entry, self.sub, self.t, self.steps = entry, 0, 0, 0
         self.sub_steps: list[int] = []
         self.contact, self.occ = False, []
+        self.progress: dict[str, float] = {}
         self.action_hash = hashlib.sha256()
         self.env = self._env_for(entry)
         if hasattr(self.env, "set_language") and self.chained:
@@ -256,6 +257,7 @@ class EpisodeRunner:
             self.occ.append(occ)
         if _contact(info):  # the arm passed through the (visual-only) occluder: recorded, not an end
             self.contact = True
+        self._fold_progress(info)
         if self.chained:
             if self.env.check_predicates(goal_of(self.entry["subtasks"][self.sub])):
                 self.sub_steps.append(self.t)
@@ -277,11 +279,25 @@ class EpisodeRunner:
             return "done", self._finish(False)
         return "obs", self._observe(obs)
 
+    def _fold_progress(self, info: dict[str, Any]) -> None:
+        """Fold this step's info into the episode's progress (``min_<key>``, ``max_<key>``, ``final_<key>``) for
+        the keys the env names in ``progress_info`` (``SimEnv``)."""
+        for key, folds in self.env.progress_info.items():
+            if key not in info:
+                continue
+            v = float(info[key])
+            for fold in folds:
+                name, old = f"{fold}_{key}", self.progress.get(f"{fold}_{key}")
+                self.progress[name] = (v if old is None or fold == "final"
+                                       else min(old, v) if fold == "min" else max(old, v))
+
     def _finish(self, success: bool) -> dict[str, Any]:
         rec: dict[str, Any] = {**self.entry, "key": entry_key(self.entry), "success": bool(success),
                                "steps": self.steps, "contact": self.contact,
                                "actions_sha256": self.action_hash.hexdigest()[:16],
                                "occluded_fraction": float(np.mean(self.occ)) if self.occ else None}
+        if self.progress:
+            rec["progress"] = {k: round(v, 4) for k, v in sorted(self.progress.items())}
         if self.chained:
             rec["completed"] = self.sub
             rec["subtask_steps"] = self.sub_steps

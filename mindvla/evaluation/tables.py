@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import statistics
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -254,6 +255,30 @@ def layout_tasks(runs: list[tuple[str, dict[str, Any]]]) -> Table:
             csv_rows.append({"run": label, "suite": s["suite"], "occlusion": occl, "task": "all",
                              **_csv_cells("success", s)})
     return csv_rows, md, header
+
+
+def failure_table(runs: list[tuple[str, list[dict[str, Any]]]]) -> Table | None:
+    """Where each run's failed episodes stopped, per task, from the records' ``progress`` (metaworld: how many
+    grasped the object at some step, the median closest and final distance of the object from its goal); None when
+    no record carries progress (LIBERO, or episodes from before it was recorded)."""
+    header = ["Run", "Task", "failed", "grasped at some step", "closest to goal, cm (median)",
+              "final distance, cm (median)"]
+    csv_rows, md = [], []
+    for label, recs in runs:
+        fails = [r for r in recs if not r["success"] and "progress" in r]
+        for t in list(dict.fromkeys(r["task"] for r in recs if "progress" in r)):
+            f = [r["progress"] for r in fails if r["task"] == t]
+            grasped = sum(p["max_grasp_success"] >= 1.0 for p in f)
+            near = _median_cm([p["min_obj_to_target"] for p in f])
+            final = _median_cm([p["final_obj_to_target"] for p in f])
+            csv_rows.append({"run": label, "task": t, "failed": len(f), "grasped": grasped,
+                             "median_min_obj_to_target_cm": near, "median_final_obj_to_target_cm": final})
+            md.append([label, t, str(len(f)), f"{grasped}/{len(f)}" if f else "", near, final])
+    return (csv_rows, md, header) if csv_rows else None
+
+
+def _median_cm(metres: list[float]) -> str:
+    return f"{100 * statistics.median(metres):.1f}" if metres else ""
 
 
 LAYOUT_FUNCS = {"libero": layout_libero, "chains": layout_chains, "occlusion": layout_occlusion,

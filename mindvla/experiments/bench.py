@@ -31,7 +31,7 @@ from mindvla.demos import record_demos
 from mindvla.errors import UsageError
 from mindvla.evaluation import protocols
 from mindvla.evaluation.runner import evaluate
-from mindvla.evaluation.tables import compare, mcnemar_exact, one_sample_t_p, render, summarize, wilson
+from mindvla.evaluation.tables import compare, failure_table, mcnemar_exact, one_sample_t_p, render, summarize, wilson
 from mindvla.experiments.ablate import eval_dir_for, grid_pairs, run_ablation, train_cell, variant_config
 from mindvla.policies import ReplayPolicy
 from mindvla.runs import atomic_write_bytes, atomic_write_json, atomic_write_text, git_sha, package_versions
@@ -489,7 +489,11 @@ def quick_tables(out: Path) -> dict[str, str]:
     labels = {k: p["label"] for k, p in manifest["policies"].items()}
     csv_text, md = learning_table([(labels[k], summarize(rs)) for k, rs in recs.items()])
     p_csv, p_md = paired_table(recs, labels)
-    return {"metaworld.csv": csv_text, "metaworld.md": md, "paired.csv": p_csv, "paired.md": p_md}
+    tables = {"metaworld.csv": csv_text, "metaworld.md": md, "paired.csv": p_csv, "paired.md": p_md}
+    fails = failure_table([(labels[k], rs) for k, rs in recs.items()])
+    if fails is not None:  # episodes that record progress (evaluated since it was recorded)
+        tables["failures.csv"], tables["failures.md"] = render(fails)
+    return tables
 
 
 def results_tables(out: Path) -> dict[str, str]:
@@ -608,6 +612,9 @@ def run_quick(scale: Scale, out: Path, work: Path, seed: int = 0, command: str |
         sections.append((f"metaworld: success rate ({scale.rollouts} seeded rollouts per task on {where}, "
                          f"{plan[0]['max_steps']}-step cap; n, Wilson 95%)", tables["metaworld.md"]))
         sections.append(("Paired tests (identical episodes, exact McNemar)", tables["paired.md"]))
+        if "failures.md" in tables:
+            sections.append(("Where the failed episodes stopped (metaworld's step info: the object held above its "
+                             "start; its distance from the goal, reach: the hand's)", tables["failures.md"]))
         atomic_write_text(out / "supervision.md", supervision_table(sup))
         sections.append(("Target supervision per task (from the supervision audit)", supervision_table(sup)))
 

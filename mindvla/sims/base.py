@@ -45,6 +45,8 @@ class SimEnv(ABC):
     action_dim: int  # 7 (LIBERO OSC_POSE + gripper) / 4 (metaworld)
     max_steps: int  # the suite's hard cap for one episode
     instance_names: dict[int, str]  # segmentation id -> instance name (depth_seg=True)
+    # step-info keys an episode record folds into its ``progress`` ("min", "max", "final" over the steps); none here
+    progress_info: dict[str, tuple[str, ...]] = {}
 
     @abstractmethod
     def reset(self, init_state: int = 0, seed: int = 0) -> dict[str, Any]:

@@ -160,6 +160,10 @@ class MetaworldEnv(SimEnv):
 
     action_dim = 4
     max_steps = 500  # metaworld's max_path_length; step() refuses to go past it
+    # what an episode record keeps of metaworld's per-step info (key -> how it folds over the steps), so that a
+    # failure can be told apart: obj_to_target is the distance (m) of the task's object (reach: the hand) from its
+    # goal; grasp_success is 1 while the object is held above its start (1 throughout where nothing is grasped)
+    progress_info = {"obj_to_target": ("min", "final"), "grasp_success": ("max",)}
 
     def __init__(self, task: str, suite: str = "metaworld", image_size: int = 128, cameras: bool = True,
                  depth_seg: bool = False, occlusion: float | None = None, seed: int = 0, meshes: str | None = None):
