@@ -287,7 +287,8 @@ class EpisodeRunner:
                 continue
             v = float(info[key])
             for fold in folds:
-                name, old = f"{fold}_{key}", self.progress.get(f"{fold}_{key}")
+                name = f"{fold}_{key}"
+                old = self.progress.get(name)
                 self.progress[name] = (v if old is None or fold == "final"
                                        else min(old, v) if fold == "min" else max(old, v))
 
